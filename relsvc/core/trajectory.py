@@ -1,0 +1,97 @@
+"""References in the object frame {C}, with analytic velocity and acceleration.
+
+A reference is a frozen dataclass with `sample(t) -> RefSample`; t is seconds since the
+reference started (engage time in the daemon, mission start offline).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+_I3 = np.eye(3)
+_Z3 = np.zeros(3)
+
+
+@dataclass(frozen=True)
+class RefSample:
+    P_d: np.ndarray     # desired position of B in C [m]
+    v_d: np.ndarray     # dP_d/dt [m/s]
+    a_d: np.ndarray     # d2P_d/dt2 [m/s^2]
+    R_d: np.ndarray     # desired R_CB
+    w_d: np.ndarray     # desired angular velocity of B relative to C, in C [rad/s]
+    dw_d: np.ndarray    # its derivative [rad/s^2]
+
+    @property
+    def Cnu_d(self) -> np.ndarray:
+        return np.concatenate((self.v_d, self.w_d))
+
+    @property
+    def Cx_dd_d(self) -> np.ndarray:
+        return np.concatenate((self.a_d, self.dw_d))
+
+
+@dataclass(frozen=True)
+class Petal:
+    """The project's stand-in for the paper's Figure 3: a rose r = A cos(k theta) in the x-y plane
+    of {C} at height z, theta = theta0 + 2 pi t / period; R_d = I."""
+    amplitude_m: float = 5.0
+    petals_k: int = 2           # k = 2 gives four petals
+    period_s: float = 120.0
+    z_m: float = -1.0           # NED: 1 m above the object
+    theta0_rad: float = math.pi / 2
+
+    def sample(self, t: float) -> RefSample:
+        A, k = self.amplitude_m, self.petals_k
+        om = 2.0 * math.pi / self.period_s
+        th = self.theta0_rad + om * t
+        c, s = math.cos(th), math.sin(th)
+        ck, sk = math.cos(k * th), math.sin(k * th)
+        r, dr, ddr = A * ck, -A * k * sk, -A * k * k * ck      # d/dtheta
+        # x = r cos th, y = r sin th; product rule in theta, then chain rule (dtheta/dt = om).
+        x, y = r * c, r * s
+        dx, dy = dr * c - r * s, dr * s + r * c
+        ddx = ddr * c - 2.0 * dr * s - r * c
+        ddy = ddr * s + 2.0 * dr * c - r * s
+        return RefSample(np.array([x, y, self.z_m]), np.array([dx * om, dy * om, 0.0]),
+                         np.array([ddx * om * om, ddy * om * om, 0.0]), _I3, _Z3, _Z3)
+
+
+@dataclass(frozen=True)
+class Hold:
+    """Station keeping: a constant offset and attitude in {C}."""
+    P_m: tuple = (0.0, -2.0, -1.0)
+    R_d: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+    def sample(self, t: float) -> RefSample:
+        return RefSample(np.array(self.P_m, float), _Z3, _Z3, np.array(self.R_d, float), _Z3, _Z3)
+
+
+@dataclass(frozen=True)
+class Circle:
+    """A circle of given radius around the object's z axis at height z, facing the object:
+    the desired body x axis points at C's z axis, so the vehicle yaws with the circle."""
+    radius_m: float = 3.0
+    period_s: float = 60.0
+    z_m: float = -1.0
+    phase_rad: float = -math.pi / 2
+    face_center: bool = True
+
+    def sample(self, t: float) -> RefSample:
+        om = 2.0 * math.pi / self.period_s
+        a = self.phase_rad + om * t
+        c, s = math.cos(a), math.sin(a)
+        rr = self.radius_m
+        P = np.array([rr * c, rr * s, self.z_m])
+        v = np.array([-rr * s * om, rr * c * om, 0.0])
+        acc = np.array([-rr * c * om * om, -rr * s * om * om, 0.0])
+        if not self.face_center:
+            return RefSample(P, v, acc, _I3, _Z3, _Z3)
+        psi = a + math.pi      # heading of the vector from the vehicle to the centre
+        cp, sp = math.cos(psi), math.sin(psi)
+        R_d = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
+        return RefSample(P, v, acc, R_d, np.array([0.0, 0.0, om]), _Z3)
+
+
+REFERENCES = {"petal": Petal, "hold": Hold, "circle": Circle}
