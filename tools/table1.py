@@ -1,0 +1,68 @@
+#!/usr/bin/env python3
+"""Reproduce the paper's Table 1: the Section 4 scenario with the proposed and the compared
+controller, printed beside the paper's numbers (or as one JSON object with --json)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from relsvc.core.step import StepParams  # noqa: E402
+from sim.runner import Scenario, run  # noqa: E402
+
+PAPER = {
+    "proposed": {"x_mm": 10.9, "y_mm": 13.6, "z_mm": 16.0, "roll_deg": 0.286, "pitch_deg": 3.873,
+                 "yaw_deg": 0.709},
+    "compared": {"x_mm": 219.3, "y_mm": 220.4, "z_mm": 220.0, "roll_deg": 3.898, "pitch_deg": 4.911,
+                 "yaw_deg": 3.729},
+}
+CHAINS = ("ideal",)
+AXES = ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")
+
+
+def run_table(chain: str = "ideal", duration_s: float = 120.0) -> dict:
+    if chain not in CHAINS:
+        raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
+    sc = Scenario(duration_s=duration_s)
+    result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
+    for name, moving in (("proposed", True), ("compared", False)):
+        log = run(sc, StepParams(moving_object=moving))
+        result["controllers"][name] = log.metrics(sc.control_dt_s)
+        if name == "proposed":
+            result["realtime_factor"] = duration_s / log.wall_s
+    return result
+
+
+def format_table(res: dict) -> str:
+    lines = [f"Table 1 (RMSE in {{C}}), chain '{res['chain']}', {res['duration_s']:.0f} s, "
+             f"{res['realtime_factor']:.0f}x real time",
+             f"{'controller':<18}" + "".join(f"{a:>11}" for a in AXES)]
+    for name in ("proposed", "compared"):
+        r = res["controllers"][name]["rmse"]
+        lines.append(f"{name + ' (ours)':<18}" + "".join(f"{r[a]:>11.3f}" for a in AXES))
+        lines.append(f"{name + ' (paper)':<18}" + "".join(f"{PAPER[name][a]:>11.3f}" for a in AXES))
+    p, c = res["controllers"]["proposed"]["rmse"], res["controllers"]["compared"]["rmse"]
+    lines.append(f"{'ours 1/2 x 100 %':<18}" + "".join(f"{100 * p[a] / c[a]:>11.2f}" for a in AXES))
+    lines.append("")
+    lines.append(f"{'metric':<18}{'proposed':>12}{'compared':>12}")
+    for k in ("mae_pos_m", "mae_ori_deg", "mai_pos_N", "mai_ori_Nm", "mti_pos_N_per_s", "mti_ori_Nm_per_s"):
+        lines.append(f"{k:<18}{res['controllers']['proposed'][k]:>12.4f}{res['controllers']['compared'][k]:>12.4f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--chain", default="ideal", choices=CHAINS, help="actuation/sensing chain")
+    ap.add_argument("--duration", type=float, default=120.0, help="mission length [s]")
+    a = ap.parse_args(argv)
+    res = run_table(a.chain, a.duration)
+    print(json.dumps(res) if a.json else format_table(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
