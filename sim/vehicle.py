@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from relsvc.core.so3 import quat_to_R, R_to_quat, skew
+from relsvc.core.so3 import cross, quat_to_R, R_to_quat, skew
 
 GRAVITY = 9.81
 
@@ -56,20 +56,32 @@ def coriolis(M: np.ndarray, nu) -> np.ndarray:
     Ms = 0.5 * (M + M.T)
     a = Ms @ nu
     v, w = nu[:3], nu[3:]
-    return np.concatenate((np.cross(w, a[:3]), np.cross(w, a[3:]) + np.cross(v, a[:3])))
+    return np.concatenate((cross(w, a[:3]), cross(w, a[3:]) + cross(v, a[:3])))
 
 
 def restoring(p: VehicleParams, R_WB) -> np.ndarray:
     """g(eta) = -[f_g + f_b; r_g x f_g + r_b x f_b], forces in B."""
     down_B = R_WB.T @ np.array([0.0, 0.0, 1.0])
     f_g, f_b = p.W * down_B, -p.B * down_B
-    return -np.concatenate((f_g + f_b, np.cross(p.r_g, f_g) + np.cross(p.r_b, f_b)))
+    return -np.concatenate((f_g + f_b, cross(p.r_g, f_g) + cross(p.r_b, f_b)))
 
 
 def damping(p: VehicleParams, nu_r) -> np.ndarray:
     """D(nu_r) nu_r with D = diag(lin + quad |nu_r|)."""
     nu_r = np.asarray(nu_r, float)
     return (np.array(p.lin_damping) + np.array(p.quad_damping) * np.abs(nu_r)) * nu_r
+
+
+def _sparse_solver(Minv: np.ndarray):
+    """rhs -> M^-1 rhs, skipping the zeros of M^-1 (with r_g on the z axis only surge-pitch and
+    sway-roll couple): a generated closure is several times faster than a 6x6 loop."""
+    rows = []
+    for i in range(6):
+        terms = [f"{float(Minv[i, j])!r} * r[{j}]" for j in range(6) if abs(Minv[i, j]) > 1e-15]
+        rows.append(" + ".join(terms) or "0.0")
+    ns: dict = {}
+    exec("def solve(r):\n    return (" + ", ".join(rows) + ")", ns)
+    return ns["solve"]
 
 
 @dataclass
@@ -82,7 +94,7 @@ class Plant:
 
     def __post_init__(self):
         p = self.params
-        self._Minv = tuple(tuple(float(v) for v in row) for row in np.linalg.inv(p.M()))
+        self._solve = _sparse_solver(np.linalg.inv(p.M()))
         self._const = (p.m, p.r_g, p.r_b, p.inertia, p.added_mass, p.lin_damping, p.quad_damping,
                        p.W, p.B)
 
@@ -157,10 +169,7 @@ class Plant:
         f3 -= hy * dz - hz * dy; f4 -= hz * dx - hx * dz; f5 -= hx * dy - hy * dx
         rhs = (tau[0] - f0 + ma[0] * dcu, tau[1] - f1 + ma[1] * dcv, tau[2] - f2 + ma[2] * dcw,
                tau[3] - f3, tau[4] - f4, tau[5] - f5)
-        Mi = self._Minv
-        acc = [Mi[i][0] * rhs[0] + Mi[i][1] * rhs[1] + Mi[i][2] * rhs[2] + Mi[i][3] * rhs[3]
-               + Mi[i][4] * rhs[4] + Mi[i][5] * rhs[5] for i in range(6)]
-        return (*dp, *dq_, *acc)
+        return (*dp, *dq_, *self._solve(rhs))
 
     def advance(self, tau, duration: float):
         """Hold tau (in B) for `duration` seconds (zero-order hold), RK4 steps <= dt_max."""

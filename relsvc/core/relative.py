@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .so3 import skew
+from .so3 import cross, skew
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,7 @@ def relative(p_WB, R_WB, nu, obj: ObjectMotion, moving: bool = True) -> Relative
     v, w = nu[:3], nu[3:]
     if moving:
         wC = R_CW @ obj.w_WC
-        zeta = np.concatenate((-R_CW @ obj.v_WC - np.cross(wC, P), -wC))
+        zeta = np.concatenate((-R_CW @ obj.v_WC - cross(wC, P), -wC))
     else:
         wC = np.zeros(3)
         zeta = np.zeros(6)
@@ -79,7 +79,7 @@ def Jinv_Jdot_nu(nu, wC_B) -> np.ndarray:
     """
     v, w = nu[:3], nu[3:]
     d = w - wC_B
-    return np.concatenate((np.cross(d, v), np.cross(d, w)))
+    return np.concatenate((cross(d, v), cross(d, w)))
 
 
 def zeta_dot(obj: ObjectMotion, rel: Relative, v_B) -> np.ndarray:
@@ -87,8 +87,8 @@ def zeta_dot(obj: ObjectMotion, rel: Relative, v_B) -> np.ndarray:
     [ 2 wC x (R_CW vC_W) - R_CW aC_W - dwC x P + wC x (wC x P) - wC x (R_CB v) ; -dwC ]."""
     R_CW, P, wC = rel.R_CW, rel.P, rel.wC
     dwC = R_CW @ obj.dw_WC
-    lin = (2.0 * np.cross(wC, R_CW @ obj.v_WC) - R_CW @ obj.a_WC - np.cross(dwC, P)
-           + np.cross(wC, np.cross(wC, P)) - np.cross(wC, rel.R_CB @ v_B))
+    lin = (2.0 * cross(wC, R_CW @ obj.v_WC) - R_CW @ obj.a_WC - cross(dwC, P)
+           + cross(wC, cross(wC, P)) - cross(wC, rel.R_CB @ v_B))
     return np.concatenate((lin, -dwC))
 
 

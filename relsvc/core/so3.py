@@ -16,6 +16,13 @@ def skew(a) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
+def cross(a, b) -> np.ndarray:
+    """a x b for 3-vectors; np.cross costs ~15 us on 3-vectors, this ~0.5 us."""
+    a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
+    b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def vee(S) -> np.ndarray:
     """Inverse of skew; for a matrix that is not exactly skew, the skew part's vector."""
     return 0.5 * np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]])
