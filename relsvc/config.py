@@ -1,0 +1,480 @@
+"""The daemon's configuration: TOML (tomllib) into frozen dataclasses.
+
+Every field carries its own check in its metadata, so one generic loader validates every
+section the same way: an unknown key or a bad value is a ConfigError whose message starts with
+the dotted key (`controller.KD: expected 6 positive numbers, got [1, 2]`). A section missing
+from the file takes its defaults; so does a key missing from a section.
+
+Adding a field to a section is one line, e.g. in EstimatorConfig:
+
+    pose_noise_m: float = num(0.02, min=0.0)
+
+`to_dict()` gives a plain, JSON-able dict of the whole configuration (what the recorder stores in
+the log) and `from_dict()` reads it back through the same checks (what the replay uses).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from relsvc.core import trajectory
+from relsvc.core.so3 import is_rotation
+
+
+class ConfigError(ValueError):
+    """A configuration problem; str() starts with the dotted key it is about."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        self.message = message
+        super().__init__(f"{key}: {message}" if key else message)
+
+
+# -- value checks: each takes (key, raw value) and returns the converted value ------------------
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _fmt(v) -> str:
+    s = repr(v)
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+def _num_check(lo, hi, lo_open, integer):
+    def check(key, v):
+        if integer:
+            ok = isinstance(v, int) and not isinstance(v, bool)
+            what = "an integer"
+        else:
+            ok = _is_num(v) and math.isfinite(v)
+            what = "a number"
+        bounds = []
+        if lo is not None:
+            bounds.append(f"{'>' if lo_open else '>='} {lo}")
+        if hi is not None:
+            bounds.append(f"<= {hi}")
+        if ok and lo is not None:
+            ok = v > lo if lo_open else v >= lo
+        if ok and hi is not None:
+            ok = v <= hi
+        if not ok:
+            raise ConfigError(key, f"expected {what}{' ' + ' and '.join(bounds) if bounds else ''}, got {_fmt(v)}")
+        return v if integer else float(v)
+    return check
+
+
+def num(default: float, *, min=None, max=None, positive=False) -> Any:
+    """A finite number; `positive` means > 0, `min` means >= min."""
+    lo, lo_open = (0.0, True) if positive else (min, False)
+    return field(default=float(default), metadata={"check": _num_check(lo, max, lo_open, False)})
+
+
+def integer(default: int, *, min=None, max=None) -> Any:
+    return field(default=int(default), metadata={"check": _num_check(min, max, False, True)})
+
+
+def boolean(default: bool) -> Any:
+    def check(key, v):
+        if not isinstance(v, bool):
+            raise ConfigError(key, f"expected true or false, got {_fmt(v)}")
+        return v
+    return field(default=default, metadata={"check": check})
+
+
+def choice(default: str, options: tuple) -> Any:
+    def check(key, v):
+        if v not in options or not isinstance(v, str):
+            raise ConfigError(key, f"expected one of {', '.join(map(repr, options))}, got {_fmt(v)}")
+        return v
+    return field(default=default, metadata={"check": check})
+
+
+def string(default: str, *, nonempty=True) -> Any:
+    def check(key, v):
+        if not isinstance(v, str) or (nonempty and not v):
+            raise ConfigError(key, f"expected a {'non-empty ' if nonempty else ''}string, got {_fmt(v)}")
+        return v
+    return field(default=default, metadata={"check": check})
+
+
+def vector(default, n: int, *, positive=False, nonneg=False) -> Any:
+    """n finite numbers, stored as a tuple of floats."""
+    what = "positive " if positive else "non-negative " if nonneg else ""
+
+    def check(key, v):
+        ok = isinstance(v, (list, tuple)) and len(v) == n and all(_is_num(x) and math.isfinite(x) for x in v)
+        if ok and positive:
+            ok = all(x > 0 for x in v)
+        if ok and nonneg:
+            ok = all(x >= 0 for x in v)
+        if not ok:
+            raise ConfigError(key, f"expected {n} {what}numbers, got {_fmt(v)}")
+        return tuple(float(x) for x in v)
+    return field(default=tuple(float(x) for x in default), metadata={"check": check})
+
+
+def str_list(default, *, options: tuple | None = None, nonempty=False) -> Any:
+    def check(key, v):
+        if not isinstance(v, (list, tuple)) or not all(isinstance(s, str) and s for s in v):
+            raise ConfigError(key, f"expected a list of non-empty strings, got {_fmt(v)}")
+        if nonempty and not v:
+            raise ConfigError(key, "expected at least one entry, got []")
+        if options is not None:
+            bad = [s for s in v if s not in options]
+            if bad:
+                raise ConfigError(key, f"unknown {_fmt(bad[0])}; expected entries from {', '.join(options)}")
+        return tuple(v)
+    return field(default=tuple(default), metadata={"check": check})
+
+
+def str_map(default: dict, values: tuple) -> Any:
+    """A table of string -> one of `values`; stored as a tuple of (key, value) pairs (hashable)."""
+    def check(key, v):
+        if not isinstance(v, dict):
+            raise ConfigError(key, f"expected a table of name = {' | '.join(map(repr, values))}, got {_fmt(v)}")
+        for k, x in v.items():
+            if x not in values or not isinstance(x, str):
+                raise ConfigError(f"{key}.{k}", f"expected one of {', '.join(map(repr, values))}, got {_fmt(x)}")
+        return tuple(sorted(v.items()))
+    return field(default=tuple(sorted(default.items())), metadata={"check": check, "table": True})
+
+
+# -- sections -----------------------------------------------------------------------------------
+
+# ArduSub's flight modes (custom_mode names, AP ArduSub/mode.h).
+ARDUSUB_MODES = ("STABILIZE", "ACRO", "ALT_HOLD", "AUTO", "GUIDED", "CIRCLE", "SURFACE",
+                 "POSHOLD", "MANUAL", "MOTOR_DETECT", "SURFTRAK")
+
+# 4000 us (250 Hz) is the fastest interval ArduSub's 400 Hz loop accepts (reference, section 8).
+_MAX_MSG_HZ = 250.0
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    connection: str = string("tcp:127.0.0.1:5760")   # where ArduSub's SITL listens
+    # ArduSub takes pilot input only from its GCS system id (MAV_GCS_SYSID / SYSID_MYGCS,
+    # default 255); the component id is not checked, 191 is MAV_COMP_ID_ONBOARD_COMPUTER.
+    source_system: int = integer(255, min=1, max=255)
+    source_component: int = integer(191, min=0, max=255)
+    target_system: int = integer(1, min=1, max=255)
+    target_component: int = integer(1, min=0, max=255)
+    command: str = choice("manual_control", ("manual_control", "rc_override"))
+    attitude_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
+    attitude_quaternion_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
+    local_position_ned_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
+    servo_output_raw_hz: float = num(50.0, positive=True, max=_MAX_MSG_HZ)
+    # NAMED_VALUE_FLOAT (PilotGain) follows the extended-status stream; its interval cannot be set
+    extended_status_hz: float = num(10.0, positive=True, max=50.0)
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    mode: str = choice("peer", ("peer", "client"))
+    connect: tuple = str_list(())                 # e.g. ["tcp/192.168.2.1:7447"]
+    listen: tuple = str_list(())                  # e.g. ["tcp/0.0.0.0:7447"]
+    # Off by default: a vehicle's peers are known, and discovery by multicast on a shared
+    # tether network (or in CI) connects to whatever else is running.
+    multicast_scouting: bool = boolean(False)
+    pose_keys: tuple = str_list(("relsvc/object/pose",), nonempty=True)
+    status_key: str = string("relsvc/status")
+    cmd_key: str = string("relsvc/cmd")
+    liveliness_key: str = string("relsvc/alive/rov1")
+    status_hz: float = num(10.0, positive=True, max=100.0)
+    # How a PoseStamped's header.frame_id says whether the pose is of C in B or C in W.
+    frame_ids: tuple = str_map({"base_link": "body", "body": "body", "camera": "body",
+                                "map": "world", "world": "world", "odom": "world"},
+                               ("body", "world"))
+    # "sender": the message's stamp (wall clock, needs synced clocks) sets the sample time;
+    # "receive": the arrival time does (for senders whose clocks are not synchronised).
+    stamp: str = choice("sender", ("sender", "receive"))
+    max_future_s: float = num(0.05, min=0.0)      # clock skew tolerated before a stamp is "future"
+    max_age_s: float = num(1.0, positive=True)    # older on arrival: rejected as "stale"
+    quat_norm_tol: float = num(0.01, positive=True, max=0.5)
+    max_position_m: float = num(1000.0, positive=True)   # sanity bound on |p|
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    rate_hz: float = num(100.0, positive=True, max=1000.0)
+    variant: str = choice("proposed", ("proposed", "compared"))   # compared: Remark 3
+    # Section 4 of the paper: KD = 12 I, KP = 9 I, Mbar = diag(10, 10, 10, 0.3, 0.3, 0.3)
+    KD: tuple = vector((12.0,) * 6, 6, positive=True)
+    KP: tuple = vector((9.0,) * 6, 6, positive=True)
+    Mbar: tuple = vector((10.0, 10.0, 10.0, 0.3, 0.3, 0.3), 6, positive=True)
+    L_s: float = num(0.01, positive=True, max=1.0)
+
+
+def _reference_section(cls) -> Callable:
+    """A check for [reference.<kind>] built from the trajectory dataclass's own fields, so the
+    accepted keys always match relsvc/core/trajectory.py."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+
+    def check(key, v):
+        if not isinstance(v, dict):
+            raise ConfigError(key, f"expected a table, got {_fmt(v)}")
+        out = {}
+        for k, x in v.items():
+            if k not in fields:
+                raise ConfigError(f"{key}.{k}", f"unknown key; expected one of {', '.join(fields)}")
+            out[k] = _ref_value(f"{key}.{k}", fields[k].default, x)
+        obj = cls(**out)
+        if isinstance(obj, trajectory.Hold) and not is_rotation(np.array(obj.R_d, float)):
+            raise ConfigError(f"{key}.R_d", "expected a 3x3 rotation matrix (orthonormal, det +1)")
+        # every parameter, defaults included: the log then records what was really flown
+        return tuple((f, _ref_value(f"{key}.{f}", fields[f].default, getattr(obj, f))) for f in fields)
+    return check
+
+
+def _ref_value(key, default, x):
+    if isinstance(default, bool):
+        if not isinstance(x, bool):
+            raise ConfigError(key, f"expected true or false, got {_fmt(x)}")
+        return x
+    if isinstance(default, int):
+        if not isinstance(x, int) or isinstance(x, bool) or x < 1:
+            raise ConfigError(key, f"expected a positive integer, got {_fmt(x)}")
+        return x
+    if isinstance(default, float):
+        if not (_is_num(x) and math.isfinite(x)):
+            raise ConfigError(key, f"expected a number, got {_fmt(x)}")
+        if key.rsplit(".", 1)[-1] in ("period_s", "radius_m", "amplitude_m") and x <= 0:
+            raise ConfigError(key, f"expected a positive number, got {_fmt(x)}")
+        return float(x)
+    if isinstance(default, tuple) and default and isinstance(default[0], tuple):   # matrix
+        shape = (len(default), len(default[0]))
+        ok = (isinstance(x, (list, tuple)) and len(x) == shape[0]
+              and all(isinstance(r, (list, tuple)) and len(r) == shape[1]
+                      and all(_is_num(e) and math.isfinite(e) for e in r) for r in x))
+        if not ok:
+            raise ConfigError(key, f"expected a {shape[0]}x{shape[1]} matrix of numbers, got {_fmt(x)}")
+        return tuple(tuple(float(e) for e in r) for r in x)
+    if isinstance(default, tuple):
+        if not (isinstance(x, (list, tuple)) and len(x) == len(default)
+                and all(_is_num(e) and math.isfinite(e) for e in x)):
+            raise ConfigError(key, f"expected {len(default)} numbers, got {_fmt(x)}")
+        return tuple(float(e) for e in x)
+    raise ConfigError(key, "unsupported parameter type")    # a new trajectory field type
+
+
+def ref_params(kind: str) -> Any:
+    check = _reference_section(trajectory.REFERENCES[kind])
+    return field(default=check(f"reference.{kind}", {}), metadata={"check": check, "table": True})
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """`kind` is the reference flown after engage; the others can be selected by command.
+    Each [reference.<kind>] table overrides that reference's defaults in core/trajectory.py."""
+    kind: str = choice("petal", tuple(trajectory.REFERENCES))
+    petal: tuple = ref_params("petal")
+    hold: tuple = ref_params("hold")
+    circle: tuple = ref_params("circle")
+
+    def build(self, kind: str | None = None, overrides: dict | None = None):
+        """The trajectory object for `kind` (default: the configured one), with optional
+        overrides checked like the file's (ConfigError names `reference.<kind>.<key>`)."""
+        kind = self.kind if kind is None else kind
+        if kind not in trajectory.REFERENCES:
+            raise ConfigError("reference.kind", f"expected one of {', '.join(map(repr, trajectory.REFERENCES))}, got {_fmt(kind)}")
+        params = dict(getattr(self, kind))
+        if overrides:
+            if not isinstance(overrides, dict):
+                raise ConfigError(f"reference.{kind}", f"expected a table of parameters, got {_fmt(overrides)}")
+            check = _reference_section(trajectory.REFERENCES[kind])
+            params = dict(check(f"reference.{kind}", {**params, **overrides}))
+        return trajectory.REFERENCES[kind](**params)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    frame: str = choice("vectored", ("vectored", "vectored_6dof"))
+    battery_voltage_v: float = num(16.0, positive=True, max=30.0)
+    thrust_lag_s: float = num(0.05, min=0.0, max=1.0)
+    # "read": use the PilotGain ArduSub reports (NAMED_VALUE_FLOAT) and scale commands by it;
+    # "assume": trust pilot_gain below (JS_GAIN_DEFAULT applies only after a reboot, so a
+    # changed parameter is not proof of the gain in force).
+    pilot_gain_policy: str = choice("read", ("read", "assume"))
+    pilot_gain: float = num(0.5, min=0.1, max=1.0)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The vehicle's inertia M (rigid body plus added mass) for the Theorem 1 check; Wu (2018)
+    BlueROV2 Heavy diagonal by default (sim/vehicle.py: 11.5 kg + added mass; 0.16 + 0.12)."""
+    M: tuple = vector((17.0, 24.2, 26.07, 0.28, 0.28, 0.28), 6, positive=True)
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    telemetry_timeout_s: float = num(0.2, positive=True)
+    object_timeout_s: float = num(1.0, positive=True)
+    max_relative_distance_m: float = num(15.0, positive=True)
+    allowed_modes: tuple = str_list(("MANUAL",), options=ARDUSUB_MODES, nonempty=True)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Left to the estimator's author: add one line per parameter with its check, e.g.
+    `pose_noise_m: float = num(0.02, min=0.0)`; until then the table accepts no keys."""
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    enabled: bool = boolean(True)
+    directory: str = string("logs")
+    queue_size: int = integer(4096, min=16, max=1_000_000)
+    flush_interval_s: float = num(1.0, positive=True, max=60.0)
+    chunk_size: int = integer(1 << 20, min=1024, max=64 << 20)
+    compression: str = choice("zstd", ("zstd", "lz4", "none"))
+    fsync: bool = boolean(False)   # fsync on each flush: survives a power cut, costs disk writes
+
+
+@dataclass(frozen=True)
+class Config:
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+    def to_dict(self) -> dict:
+        """Plain TOML/JSON-shaped dict: lists for vectors, tables for maps."""
+        out = {}
+        for sec in dataclasses.fields(self):
+            obj = getattr(self, sec.name)
+            d = {}
+            for f in dataclasses.fields(obj):
+                d[f.name] = _plain(f, getattr(obj, f.name))
+            out[sec.name] = d
+        return out
+
+
+def _plain(f, v):
+    if f.metadata.get("table"):
+        return {k: _plain_value(x) for k, x in v}      # a table stored as (key, value) pairs
+    return _plain_value(v)
+
+
+def _plain_value(v):
+    if isinstance(v, tuple):
+        return [_plain_value(x) for x in v]
+    return v
+
+
+SECTIONS = {f.name: f.default_factory for f in dataclasses.fields(Config)}
+
+
+def _section(name: str, cls, raw) -> Any:
+    if not isinstance(raw, dict):
+        raise ConfigError(name, f"expected a table, got {_fmt(raw)}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kw = {}
+    for k, v in raw.items():
+        if k not in fields:
+            known = ", ".join(fields) if fields else "none yet"
+            raise ConfigError(f"{name}.{k}", f"unknown key (known keys: {known})")
+        kw[k] = fields[k].metadata["check"](f"{name}.{k}", v)
+    return cls(**kw)
+
+
+def from_dict(d: dict) -> Config:
+    """A Config from a TOML-shaped dict; every key and value is checked."""
+    if not isinstance(d, dict):
+        raise ConfigError("", "expected a table at the top level")
+    kw = {}
+    for name, raw in d.items():
+        if name not in SECTIONS:
+            raise ConfigError(name, f"unknown section (known sections: {', '.join(SECTIONS)})")
+        kw[name] = _section(name, SECTIONS[name], raw)
+    cfg = Config(**kw)
+    _cross_checks(cfg)
+    return cfg
+
+
+def _cross_checks(cfg: Config) -> None:
+    if cfg.zenoh.mode == "client" and not cfg.zenoh.connect and not cfg.zenoh.multicast_scouting:
+        raise ConfigError("zenoh.connect", "client mode needs at least one endpoint (or multicast_scouting = true)")
+    if cfg.failsafe.telemetry_timeout_s < 1.0 / cfg.controller.rate_hz:
+        raise ConfigError("failsafe.telemetry_timeout_s",
+                          f"expected at least one control period ({1.0 / cfg.controller.rate_hz} s)")
+
+
+def loads(text: str, source: str = "<string>") -> Config:
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("", f"{source}: not valid TOML: {e}") from None
+    return from_dict(d)
+
+
+def load(path: str | Path | None = None) -> Config:
+    """The configuration in `path` (None: all defaults)."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError("", f"{p}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError("", f"{p}: not UTF-8 text") from None
+    return loads(text, str(p))
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    path: str
+    ok: bool
+    error: str | None = None
+    config: Config | None = None
+    margin: float | None = None          # ||I - M^-1 Mbar||_2, eq. (38)
+    notes: tuple = ()
+
+    @property
+    def theorem1_holds(self) -> bool:
+        return self.margin is not None and self.margin < 1.0
+
+    def text(self) -> str:
+        if not self.ok:
+            return f"{self.path}: INVALID\n  {self.error}"
+        c = self.config
+        lines = [f"{self.path}: valid",
+                 f"  Theorem 1 (eq. 38): ||I - M^-1 Mbar||_2 = {self.margin:.4f} "
+                 f"{'< 1: holds' if self.theorem1_holds else '>= 1: DOES NOT HOLD'}",
+                 f"    M    = {list(c.model.M)}",
+                 f"    Mbar = {list(c.controller.Mbar)}"]
+        lines += [f"  note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def check(path: str | Path | None) -> CheckReport:
+    """Validate a file and evaluate Theorem 1's condition for the configured model
+    (`relsvc config check FILE`). Never raises for a bad file: the report says why."""
+    from relsvc.core.tdc import theorem1_margin
+    name = "<defaults>" if path is None else str(path)
+    try:
+        cfg = load(path)
+    except ConfigError as e:
+        return CheckReport(name, False, str(e))
+    margin = theorem1_margin(np.diag(cfg.model.M), np.array(cfg.controller.Mbar))
+    notes = []
+    period = 1.0 / cfg.controller.rate_hz
+    if not math.isclose(cfg.controller.L_s, period, rel_tol=1e-9):
+        notes.append(f"controller.L_s = {cfg.controller.L_s} s differs from the control period "
+                     f"1/rate_hz = {period} s; the paper sets L to the period")
+    if margin >= 1.0:
+        big = [i for i in range(6) if cfg.controller.Mbar[i] >= 2.0 * cfg.model.M[i]]
+        if big:
+            notes.append(f"Mbar exceeds 2 M on axes {big}: lower Mbar there")
+    return CheckReport(name, True, None, cfg, margin, tuple(notes))
