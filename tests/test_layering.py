@@ -1,0 +1,36 @@
+"""The pure core imports no I/O, clock or simulator; sim never imports relsvc.io."""
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CORE_FORBIDDEN = {"pymavlink", "zenoh", "mcap", "sim", "socket", "threading", "time", "logging",
+                  "asyncio", "os", "subprocess", "random", "datetime", "select", "signal"}
+
+
+def imported_modules(path: Path):
+    tree = ast.parse(path.read_text(), str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield a.name
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.module
+
+
+def test_core_is_pure():
+    files = sorted((ROOT / "relsvc" / "core").glob("*.py"))
+    assert len(files) >= 6
+    for f in files:
+        for mod in imported_modules(f):
+            top = mod.split(".")[0]
+            assert top not in CORE_FORBIDDEN, f"{f.name} imports {mod}"
+            assert not mod.startswith("relsvc.io"), f"{f.name} imports {mod}"
+            assert top in {"numpy", "math", "dataclasses", "typing", "__future__", "relsvc",
+                           "functools", "collections", "enum", "bisect", "itertools",
+                           "struct"}, f"{f.name} imports {mod}: not numpy or the standard library"
+
+
+def test_sim_does_not_import_the_daemon_io():
+    for f in sorted((ROOT / "sim").glob("*.py")):
+        for mod in imported_modules(f):
+            assert not mod.startswith("relsvc.io"), f"{f.name} imports {mod}"

@@ -1,0 +1,72 @@
+#!/usr/bin/env python3
+"""Speed figures: one controller tick (core.step) in microseconds, measured inside the paper's
+closed loop so the inputs are realistic, and the offline loop's real-time factor.
+
+Prints figures, asserts nothing: the targets (tick p99 <= 300 us, loop >= 50x real time) are
+read off the output, not enforced by a timed test that would flake on a loaded machine."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+import relsvc.core.step as core_step  # noqa: E402
+from relsvc.core.step import StepParams  # noqa: E402
+from sim import runner  # noqa: E402
+from sim.runner import Scenario, run  # noqa: E402
+
+
+def percentiles_us(samples_s) -> dict:
+    a = np.asarray(samples_s) * 1e6
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "n": int(a.size)}
+
+
+def time_ticks(duration_s: float) -> dict:
+    """Wrap core.step so every call of the closed loop is timed on its own."""
+    samples = []
+    real_step = core_step.step
+
+    def timed(params, state, inputs):
+        t0 = time.perf_counter()
+        r = real_step(params, state, inputs)
+        samples.append(time.perf_counter() - t0)
+        return r
+
+    runner.step = timed
+    try:
+        run(Scenario(duration_s=duration_s), StepParams())
+    finally:
+        runner.step = real_step
+    return percentiles_us(samples)
+
+
+def realtime_factor(duration_s: float, repeats: int = 3) -> float:
+    """Best of a few runs: the figure is the loop's speed, not the machine's other load."""
+    best = min(run(Scenario(duration_s=duration_s), StepParams()).wall_s for _ in range(repeats))
+    return duration_s / best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run")
+    a = ap.parse_args(argv)
+    res = {"tick_us": time_ticks(a.duration), "realtime_factor": realtime_factor(a.duration)}
+    if a.json:
+        print(json.dumps(res))
+    else:
+        t = res["tick_us"]
+        print(f"controller tick: p50 {t['p50']:.1f} us, p99 {t['p99']:.1f} us over {t['n']} ticks")
+        print(f"offline loop: {res['realtime_factor']:.0f}x real time")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
