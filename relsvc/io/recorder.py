@@ -1,0 +1,623 @@
+"""MCAP log of a run: a writer thread behind a bounded queue, and the readers tools/ use.
+
+Writing. `Recorder.record(topic, data)` puts the record on a bounded queue and returns at once:
+the control loop never waits on disk, JSON encoding or compression. When the queue is full the
+record is dropped and counted (per topic); drops are reported in `stats()`, logged, and written
+into the log itself on the `/relsvc/recorder` topic. The writer thread encodes each record as
+JSON (schema encoding `jsonschema`, message encoding `json`), compresses chunks with zstd and
+closes the open chunk every `flush_interval_s` (mcap's Writer.flush), so a process killed with
+SIGKILL leaves a file readable up to its last flush. `close()` drains the queue and writes the
+summary, which makes the file indexed and complete.
+
+Floats round-trip exactly: json encodes a float with repr(), the shortest string that reads
+back as the same double, so a replay fed from the log sees the controller's inputs bit for bit.
+Non-finite numbers (not JSON) are written as null and counted; the decoders upstream never let
+one into the controller's inputs.
+
+Frames for Foxglove's 3D panel: `frame_transform()` builds a foxglove.FrameTransform for the
+`/tf` topic (parent "world" = W, NED; children "body" = B, "object" = C, ...). The recorder also
+writes a fixed "enu" -> "world" transform so that the scene can be shown z-up by choosing "enu"
+as the display frame.
+
+The log carries a metadata record "relsvc" written before any message: the log schema version,
+the software version and the configuration of the run (JSON). Readers refuse a log without it
+or with a schema version they do not know.
+
+Reading. `LogReader(path)` reads sequentially (mcap's StreamReader, chunk CRCs checked), so a
+complete log and a torn one go through the same code: a torn log is read up to its last
+complete chunk, `reader.complete` is then False and `reader.error` says where it stopped.
+`recover(src, dst)` rewrites a torn log as a complete, indexed file.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1              # of the records and metadata below; bump on incompatible change
+MIN_SCHEMA_VERSION = 1          # oldest version this reader still reads
+METADATA_NAME = "relsvc"
+PROFILE = ""                    # not a ROS profile: JSON channels
+
+# Foxglove frame names for the paper's frames
+FRAME_W, FRAME_B, FRAME_C, FRAME_ENU = "world", "body", "object", "enu"
+
+TOPIC_TF = "/tf"
+TOPIC_EVENT = "/relsvc/event"
+TOPIC_RECORDER = "/relsvc/recorder"
+
+
+def _software_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("relsvc")
+    except Exception:           # running from a tree that is not installed
+        return "unknown"
+
+
+# -- schemas ------------------------------------------------------------------------------------
+
+def _vec(n: int | None = None, desc: str = "") -> dict:
+    d: dict = {"type": "array", "items": {"type": ["number", "null"]}}
+    if n is not None:
+        d["minItems"] = d["maxItems"] = n
+    if desc:
+        d["description"] = desc
+    return d
+
+
+FRAME_TRANSFORM_SCHEMA = {
+    "title": "foxglove.FrameTransform",
+    "description": "A transform between two reference frames in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "title": "time",
+                      "properties": {"sec": {"type": "integer", "minimum": 0},
+                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": {"title": "foxglove.Vector3", "type": "object",
+                        "properties": {k: {"type": "number"} for k in "xyz"},
+                        "required": ["x", "y", "z"]},
+        "rotation": {"title": "foxglove.Quaternion", "type": "object",
+                     "properties": {k: {"type": "number"} for k in "xyzw"},
+                     "required": ["x", "y", "z", "w"]},
+    },
+    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
+}
+
+# The tick record: the service decides its content; the schema names the parts every tick
+# has and leaves the rest open, so adding a field does not need a schema version change.
+TICK_SCHEMA = {
+    "title": "relsvc.Tick",
+    "description": "One control tick: inputs as received, estimates, reference, errors in C, "
+                   "wrench requested and applied, commands, timing, state. Times: integer ns.",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer", "minimum": 0},
+        "t_ns": {"type": "integer", "description": "tick start, daemon monotonic clock [ns]"},
+        "state": {"type": "string"},
+        "inputs": {"type": "object"},
+        "estimate": {"type": "object"},
+        "reference": {"type": "object"},
+        "error_C": {"type": "object"},
+        "tau_req": _vec(6, "requested wrench in B [N, N m]"),
+        "tau_applied": _vec(6, "wrench the actuation delivers [N, N m]"),
+        "commands": {"type": ["object", "null"]},
+        "timing": {"type": "object"},
+    },
+    "required": ["seq", "t_ns", "state"],
+}
+
+EVENT_SCHEMA = {
+    "title": "relsvc.Event",
+    "description": "Something that happened once: a state change, a failsafe and its cause, a "
+                   "command received and its outcome, a warning.",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer"},
+        "kind": {"type": "string"},
+        "message": {"type": "string"},
+        "detail": {"type": "object"},
+    },
+    "required": ["t_ns", "kind"],
+}
+
+RECORDER_SCHEMA = {
+    "title": "relsvc.RecorderStats",
+    "description": "The recorder's own counters, written when records were dropped and at close",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer"},
+        "written": {"type": "integer"},
+        "dropped": {"type": "integer"},
+        "dropped_by_topic": {"type": "object"},
+        "nonfinite": {"type": "integer"},
+        "unencodable": {"type": "integer"},
+        "queue_high_water": {"type": "integer"},
+        "final": {"type": "boolean"},
+    },
+    "required": ["t_ns", "written", "dropped"],
+}
+
+BUILTIN_TOPICS = {
+    TOPIC_TF: FRAME_TRANSFORM_SCHEMA,
+    TOPIC_EVENT: EVENT_SCHEMA,
+    TOPIC_RECORDER: RECORDER_SCHEMA,
+}
+
+# R_enu_ned = [[0,1,0],[1,0,0],[0,0,-1]]: 180 degrees about (1,1,0)/sqrt(2); (w, x, y, z)
+_Q_ENU_NED = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
+
+
+def frame_transform(t_ns: int, parent: str, child: str, p, q_wxyz) -> dict:
+    """foxglove.FrameTransform: the pose of `child` in `parent` (translation = child's origin in
+    parent, rotation = child's orientation in parent; our quaternions are (w, x, y, z)).
+    For W -> B pass p_WB and q_WB (R_WB maps B into W)."""
+    t_ns = int(t_ns)
+    w, x, y, z = (float(v) for v in q_wxyz)
+    px, py, pz = (float(v) for v in p)
+    return {"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
+            "parent_frame_id": parent, "child_frame_id": child,
+            "translation": {"x": px, "y": py, "z": pz},
+            "rotation": {"x": x, "y": y, "z": z, "w": w}}
+
+
+# -- encoding -----------------------------------------------------------------------------------
+
+def _default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, (tuple, set, frozenset)):
+        return list(o)
+    raise TypeError(f"cannot record a {type(o).__name__}")
+
+
+def _finite_or_none(o):
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite_or_none(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_or_none(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _finite_or_none(o.tolist())
+    if isinstance(o, np.generic):
+        return _finite_or_none(o.item())
+    return o
+
+
+def encode(data: Any) -> tuple[bytes, bool]:
+    """JSON bytes of a record, and whether non-finite numbers had to be replaced by null."""
+    try:
+        return json.dumps(data, separators=(",", ":"), allow_nan=False, default=_default).encode(), False
+    except ValueError:          # NaN or infinity somewhere: not JSON, Foxglove would reject it
+        return json.dumps(_finite_or_none(data), separators=(",", ":"), allow_nan=False,
+                          default=_default).encode(), True
+
+
+# -- writer -------------------------------------------------------------------------------------
+
+_STOP = object()
+
+
+class Recorder:
+    """MCAP writer on its own thread. `topics` maps a topic name to its JSON schema (a dict
+    with a "title", used as the schema name); /tf, /relsvc/event and /relsvc/recorder are
+    always there. `config` (a JSON-able dict, e.g. Config.to_dict()) is stored in the log."""
+
+    def __init__(self, path: str | Path, topics: dict[str, dict] | None = None, *,
+                 config: dict | None = None, metadata: dict[str, str] | None = None,
+                 queue_size: int = 4096, flush_interval_s: float = 1.0,
+                 chunk_size: int = 1 << 20, compression: str = "zstd", fsync: bool = False):
+        from mcap.writer import CompressionType, Writer
+        self.path = Path(path)
+        self._topics: dict[str, dict] = dict(BUILTIN_TOPICS)
+        for name, schema in (topics or {}).items():
+            self._check_topic(name, schema)
+            self._topics[name] = schema
+        self._flush_interval = float(flush_interval_s)
+        self._fsync = fsync
+        self._q: queue.Queue = queue.Queue(maxsize=int(queue_size))
+        self._dropped: dict[str, int] = {}      # incremented by the producer only
+        self._dropped_total = 0
+        self._written = 0
+        self._nonfinite = 0
+        self._unencodable = 0
+        self._high_water = 0
+        self._error: str | None = None
+        self._closed = False
+        self._lock = threading.Lock()           # close() from any thread, once
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}[compression]
+        # "xb": never overwrite a previous run's log
+        self._file = open(self.path, "xb")
+        try:
+            self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=comp)
+            self._writer.start(profile=PROFILE, library=f"relsvc {_software_version()}")
+            meta = {"schema_version": str(SCHEMA_VERSION),
+                    "software_version": _software_version(),
+                    "config": json.dumps(config if config is not None else {}, allow_nan=False),
+                    "started_utc_ns": str(time.time_ns())}
+            for k, v in (metadata or {}).items():
+                if k in meta:
+                    raise ValueError(f"metadata key {k!r} is reserved")
+                meta[str(k)] = str(v)
+            # before any message, so that a reader of a torn log finds it
+            self._writer.add_metadata(METADATA_NAME, meta)
+            self._writer.flush()
+        except BaseException:
+            self._file.close()
+            raise
+        self._channels: dict[str, int] = {}
+        self._thread = threading.Thread(target=self._run, name="relsvc-recorder", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def in_directory(cls, directory: str | Path, prefix: str = "relsvc", **kw) -> "Recorder":
+        """A new log named <prefix>-<UTC time>.mcap in `directory` (created if needed)."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        for i in range(1000):
+            p = d / (f"{prefix}-{stamp}.mcap" if i == 0 else f"{prefix}-{stamp}-{i}.mcap")
+            if not p.exists():
+                try:
+                    return cls(p, **kw)
+                except FileExistsError:
+                    continue
+        raise FileExistsError(f"no free log name in {d}")
+
+    @staticmethod
+    def _check_topic(name: str, schema: dict) -> None:
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"topic must be a non-empty string, got {name!r}")
+        if not isinstance(schema, dict) or not isinstance(schema.get("title"), str):
+            raise ValueError(f"topic {name!r}: schema must be a JSON schema dict with a 'title'")
+
+    def add_topic(self, name: str, schema: dict) -> None:
+        """Declare another topic (any thread, any time before close)."""
+        self._check_topic(name, schema)
+        self._topics[name] = schema
+
+    # -- producer side: never blocks --------------------------------------------------------
+    def record(self, topic: str, data: Any, log_time_ns: int | None = None) -> bool:
+        """Queue `data` for `topic`; False when dropped (queue full, closed or failed). The
+        recorder owns `data` from here on: do not change it afterwards. Time: wall clock ns
+        (what Foxglove shows) unless given."""
+        if topic not in self._topics:
+            raise KeyError(f"topic {topic!r} was not declared (known: {', '.join(self._topics)})")
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        if not self._closed and self._error is None:
+            try:
+                self._q.put_nowait((topic, t, data))
+                return True
+            except queue.Full:
+                pass
+        self._dropped[topic] = self._dropped.get(topic, 0) + 1
+        self._dropped_total += 1
+        return False
+
+    def record_tf(self, t_ns: int, parent: str, child: str, p, q_wxyz, log_time_ns: int | None = None) -> bool:
+        return self.record(TOPIC_TF, frame_transform(t_ns, parent, child, p, q_wxyz),
+                           t_ns if log_time_ns is None else log_time_ns)
+
+    def event(self, kind: str, message: str = "", detail: dict | None = None, t_ns: int | None = None) -> bool:
+        t = time.time_ns() if t_ns is None else int(t_ns)
+        d = {"t_ns": t, "kind": kind, "message": message}
+        if detail:
+            d["detail"] = detail
+        return self.record(TOPIC_EVENT, d, t)
+
+    def stats(self) -> dict:
+        return {"written": self._written, "dropped": self._dropped_total,
+                "dropped_by_topic": dict(self._dropped), "queued": self._q.qsize(),
+                "queue_high_water": self._high_water, "nonfinite": self._nonfinite,
+                "unencodable": self._unencodable, "error": self._error, "path": str(self.path)}
+
+    # -- writer thread ----------------------------------------------------------------------
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema = self._topics[topic]
+            sid = self._writer.register_schema(schema["title"], "jsonschema",
+                                               json.dumps(schema).encode())
+            cid = self._writer.register_channel(topic, "json", sid)
+            self._channels[topic] = cid
+        return cid
+
+    def _write(self, topic: str, t: int, data: Any) -> None:
+        try:
+            payload, replaced = encode(data)
+        except (TypeError, ValueError) as e:        # a bug in the caller: report, keep running
+            self._unencodable += 1
+            if self._unencodable <= 5:
+                log.error("recorder: cannot encode a %s record: %s", topic, e)
+            return
+        if replaced:
+            self._nonfinite += 1
+        self._writer.add_message(self._channel(topic), log_time=t, publish_time=t, data=payload,
+                                 sequence=self._written & 0xFFFFFFFF)
+        self._written += 1
+
+    def _flush(self) -> None:
+        self._writer.flush()                # closes the open chunk: readable after a SIGKILL
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    def _stats_record(self, final: bool) -> None:
+        d = {"t_ns": time.time_ns(), "written": self._written, "dropped": self._dropped_total,
+             "dropped_by_topic": dict(self._dropped), "nonfinite": self._nonfinite,
+             "unencodable": self._unencodable, "queue_high_water": self._high_water, "final": final}
+        self._write(TOPIC_RECORDER, d["t_ns"], d)
+
+    def _run(self) -> None:
+        interval = self._flush_interval
+        next_flush = time.monotonic() + interval
+        reported_drops = 0
+        q = self._q
+        try:
+            self._write(TOPIC_TF, time.time_ns(), frame_transform(time.time_ns(), FRAME_ENU, FRAME_W,
+                                                                  (0, 0, 0), _Q_ENU_NED))
+            while True:
+                try:
+                    item = q.get(timeout=max(0.0, next_flush - time.monotonic()))
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    break
+                if item is not None:
+                    n = q.qsize() + 1
+                    if n > self._high_water:
+                        self._high_water = n
+                    self._write(*item)
+                now = time.monotonic()
+                if now >= next_flush:
+                    if self._dropped_total != reported_drops:
+                        log.warning("recorder: %d records dropped so far (queue full): %s",
+                                    self._dropped_total, dict(self._dropped))
+                        reported_drops = self._dropped_total
+                        self._stats_record(final=False)
+                    self._flush()
+                    next_flush = max(next_flush + interval, now + 0.5 * interval)
+            while True:                     # drain what was queued before close()
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not _STOP:
+                    self._write(*item)
+            self._stats_record(final=True)
+        except Exception as e:              # disk full, I/O error: stop recording, not the loop
+            self._error = f"{type(e).__name__}: {e}"
+            log.error("recorder: writing %s failed, recording stopped: %s", self.path, self._error)
+
+    def close(self, timeout: float = 10.0) -> dict:
+        """Drain the queue, write the summary (the file becomes complete and indexed), close.
+        Returns the final stats. Safe to call twice."""
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                while True:                 # the queue may be full: wait for room for the sentinel
+                    try:
+                        self._q.put(_STOP, timeout=0.1)
+                        break
+                    except queue.Full:
+                        if not self._thread.is_alive():
+                            break
+                self._thread.join(timeout)
+                if self._thread.is_alive():
+                    self._error = self._error or "writer thread did not finish in time"
+                elif self._error is None:
+                    try:
+                        self._writer.finish()
+                        if self._fsync:
+                            os.fsync(self._file.fileno())
+                    except Exception as e:
+                        self._error = f"{type(e).__name__}: {e}"
+                self._file.close()
+        return self.stats()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# -- reading ------------------------------------------------------------------------------------
+
+class LogError(Exception):
+    """A log that cannot be read; the message says why and what to do."""
+
+
+@dataclass(frozen=True)
+class Record:
+    topic: str
+    log_time_ns: int
+    data: Any                   # the decoded JSON
+
+
+@dataclass
+class LogReader:
+    """A relsvc MCAP log. Construction checks that it is one, and of a schema version this
+    reader knows (else LogError). Messages come in file order, which is the order they were
+    recorded in."""
+    path: Path
+    schema_version: int = 0
+    software_version: str = ""
+    config: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)
+    complete: bool | None = None        # known after a full pass: False for a torn log
+    error: str | None = None            # where and why a torn log stopped
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.complete = None
+        self.error = None
+        meta = None
+        with self._open() as f:
+            try:
+                for rec in self._records(f):
+                    name = type(rec).__name__
+                    if name == "Metadata" and rec.name == METADATA_NAME:
+                        meta = dict(rec.metadata)
+                        break
+                    if name in ("Message", "Chunk", "Footer"):
+                        break
+            except _TornLog as e:
+                if meta is None:
+                    raise LogError(f"{self.path}: not readable as an MCAP log: {e}") from None
+        if meta is None:
+            raise LogError(f"{self.path}: not a relsvc log (no '{METADATA_NAME}' metadata record "
+                           f"before the first message)")
+        self.metadata = meta
+        v = meta.get("schema_version", "")
+        try:
+            ver = int(v)
+        except ValueError:
+            raise LogError(f"{self.path}: bad schema_version {v!r} in the log's metadata") from None
+        sw = meta.get("software_version", "unknown")
+        if ver > SCHEMA_VERSION:
+            raise LogError(f"{self.path}: written with log schema version {ver} (relsvc {sw}); this "
+                           f"relsvc ({_software_version()}) reads versions {MIN_SCHEMA_VERSION} to "
+                           f"{SCHEMA_VERSION}: read it with a newer relsvc")
+        if ver < MIN_SCHEMA_VERSION:
+            raise LogError(f"{self.path}: log schema version {ver} (relsvc {sw}) is no longer "
+                           f"supported (oldest readable: {MIN_SCHEMA_VERSION}): read it with relsvc {sw}")
+        self.schema_version = ver
+        self.software_version = sw
+        try:
+            self.config = json.loads(meta.get("config", "{}"))
+        except ValueError as e:
+            raise LogError(f"{self.path}: the configuration in the log's metadata is not JSON: {e}") from None
+
+    def _open(self):
+        try:
+            return open(self.path, "rb")
+        except OSError as e:
+            raise LogError(f"{self.path}: cannot open: {e.strerror or e}") from None
+
+    @staticmethod
+    def _records(f) -> Iterator:
+        """Every record in file order, chunks unpacked; a tear or corruption ends the stream
+        with _TornLog (all records before it were yielded)."""
+        from mcap.stream_reader import StreamReader
+        # chunk CRCs checked: a corrupted chunk ends the read instead of yielding garbage;
+        # the record size limit keeps a corrupted length from allocating gigabytes
+        it = StreamReader(f, validate_crcs=True, record_size_limit=1 << 28).records
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                return
+            except Exception as e:      # EndOfFile, InvalidMagic, CRC, zstd, struct errors...
+                raise _TornLog(f"{type(e).__name__} at byte {f.tell()}: {e}") from None
+            yield rec
+
+    def messages(self, topics: list[str] | tuple[str, ...] | str | None = None) -> Iterator[Record]:
+        """Decoded records (all topics, or those named), in file order. A torn log ends early:
+        then `complete` is False and `error` says where."""
+        if isinstance(topics, str):
+            topics = (topics,)
+        want = None if topics is None else set(topics)
+        channels: dict[int, tuple[str, str]] = {}
+        with self._open() as f:
+            try:
+                for rec in self._records(f):
+                    name = type(rec).__name__
+                    if name == "Channel":
+                        channels[rec.id] = (rec.topic, rec.message_encoding)
+                    elif name == "Message":
+                        topic, enc = channels.get(rec.channel_id, (None, None))
+                        if topic is None or (want is not None and topic not in want) or enc != "json":
+                            continue
+                        try:
+                            data = json.loads(rec.data)
+                        except ValueError:
+                            data = None     # cannot happen with our writer; keep the count honest
+                        yield Record(topic, rec.log_time, data)
+                    elif name == "Footer":
+                        self.complete = True
+                        self.error = None
+            except _TornLog as e:
+                self.complete = False
+                self.error = f"log ends early (killed writer or damaged file): {e}"
+
+    def read(self, topic: str) -> list:
+        """All records of one topic, as the decoded dicts."""
+        return [r.data for r in self.messages((topic,))]
+
+    def by_topic(self) -> dict[str, list]:
+        out: dict[str, list] = {}
+        for r in self.messages():
+            out.setdefault(r.topic, []).append(r.data)
+        return out
+
+    def topics(self) -> dict[str, str]:
+        """Topic -> schema name, for the channels present (one pass over the file's start)."""
+        out, schemas = {}, {}
+        with self._open() as f:
+            try:
+                for rec in self._records(f):
+                    name = type(rec).__name__
+                    if name == "Schema":
+                        schemas[rec.id] = rec.name
+                    elif name == "Channel":
+                        out[rec.topic] = schemas.get(rec.schema_id, "")
+            except _TornLog:
+                pass
+        return out
+
+
+class _TornLog(Exception):
+    pass
+
+
+def open_log(path: str | Path) -> LogReader:
+    return LogReader(path)
+
+
+def recover(src: str | Path, dst: str | Path) -> dict:
+    """Rewrite a (possibly torn) relsvc log as a complete, indexed MCAP file: everything up to
+    the last complete chunk. Refuses what LogReader refuses. Returns counts and the tear."""
+    from mcap.writer import CompressionType, Writer
+    reader = LogReader(src)             # refuses non-relsvc logs and unknown versions
+    n = 0
+    with open(src, "rb") as f, open(dst, "xb") as out:
+        w = Writer(out, compression=CompressionType.ZSTD)
+        w.start(profile=PROFILE, library=f"relsvc {_software_version()} (recovered)")
+        schemas, channels = {}, {}
+        error = None
+        try:
+            for rec in LogReader._records(f):
+                name = type(rec).__name__
+                if name == "Schema" and rec.id not in schemas:
+                    schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                elif name == "Channel" and rec.id not in channels:
+                    channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                          schemas.get(rec.schema_id, 0), rec.metadata)
+                elif name == "Metadata":
+                    w.add_metadata(rec.name, dict(rec.metadata))
+                elif name == "Message" and rec.channel_id in channels:
+                    w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time,
+                                  rec.sequence)
+                    n += 1
+        except _TornLog as e:
+            error = str(e)
+        w.finish()
+    return {"messages": n, "was_complete": error is None, "error": error,
+            "schema_version": reader.schema_version}
