@@ -1,0 +1,383 @@
+"""relsvc.io.mavlink against real pymavlink peers on 127.0.0.1 (no mocks).
+
+The peer plays the autopilot's side by hand so each test can send exactly what it needs
+(foreign ids, garbage, NaN, a reboot); the full ArduSub behaviour is tested in
+test_sim_wire.py against sim/ardusub.py.
+"""
+import math
+import os
+import pty
+import socket
+import time
+
+os.environ["MAVLINK20"] = "1"       # reference sec. 9: before pymavlink.mavutil is first imported
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from relsvc.io.mavlink import BootClock, LinkSettings, MavlinkLink, open_transport
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":     # imported earlier without MAVLINK20
+    mavutil.set_dialect("ardupilotmega")
+
+
+def free_port(kind=socket.SOCK_DGRAM) -> int:
+    s = socket.socket(socket.AF_INET, kind)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def wait_for(pred, timeout=3.0, step=0.005):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return bool(pred())
+
+
+class Peer:
+    """A pymavlink endpoint that speaks for (sysid, compid); `recv(type)` collects what the link sent."""
+
+    def __init__(self, url, sysid=1, compid=1):
+        self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+        self.got = []
+
+    def heartbeat(self, armed=False, mode=19, status=3, typ=12, autopilot=3):
+        self.conn.mav.heartbeat_send(typ, autopilot, 81 | (128 if armed else 0), mode, status)
+
+    def pump(self, dur=0.05):
+        end = time.monotonic() + dur
+        while time.monotonic() < end:
+            m = self.conn.recv_match(blocking=True, timeout=0.01)
+            if m is not None and m.get_type() != "BAD_DATA":
+                self.got.append(m)
+
+    def wait_msg(self, typ, pred=lambda m: True, timeout=3.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for m in self.got:
+                if m.get_type() == typ and pred(m):
+                    return m
+            self.pump(0.02)
+        return None
+
+    def close(self):
+        self.conn.close()
+
+
+@pytest.fixture
+def udp_pair():
+    """The link listens (udpin, as on BlueOS's GCS Server Link); the peer sends to it."""
+    port = free_port()
+    link = MavlinkLink(LinkSettings(connection=f"udpin:127.0.0.1:{port}", source_system=200,
+                                    heartbeat_period_s=0.2, ack_timeout_s=0.2)).start()
+    peer = Peer(f"udpout:127.0.0.1:{port}")
+    yield link, peer
+    link.close()
+    peer.close()
+
+
+def found(link):
+    return link.autopilot_found_t is not None
+
+
+def test_heartbeat_out_and_autopilot_found(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat(armed=True, mode=19, status=4)
+    assert wait_for(lambda: link.status is not None)
+    st = link.status
+    assert st.armed and st.mode == "MANUAL" and st.custom_mode == 19 and st.system_status == 4
+    hb = peer.wait_msg("HEARTBEAT")
+    assert hb is not None
+    assert hb.get_srcSystem() == 200 and hb.get_srcComponent() == 191
+    assert hb.type == mav2.MAV_TYPE_ONBOARD_CONTROLLER
+    # 1 Hz in production; 5 Hz here (heartbeat_period_s=0.2): count what arrives in 0.7 s
+    n0 = sum(1 for m in peer.got if m.get_type() == "HEARTBEAT")
+    peer.pump(0.7)
+    n1 = sum(1 for m in peer.got if m.get_type() == "HEARTBEAT")
+    assert 2 <= n1 - n0 <= 6
+
+
+def test_non_ardusub_heartbeat_is_not_an_autopilot(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat(typ=2, autopilot=3)          # a quadrotor with our configured ids
+    assert wait_for(lambda: link.rejected.get("not_ardusub", 0) >= 1)
+    assert not found(link) and link.status is None
+    assert any("not ArduSub" in t for _, t in link.diagnostics)
+    # telemetry before an ArduSub heartbeat is not accepted either
+    peer.conn.mav.attitude_quaternion_send(10, 1, 0, 0, 0, 0, 0, 0)
+    assert wait_for(lambda: link.rejected.get("before_heartbeat", 0) >= 1)
+    assert link.attitude is None
+
+
+def test_intervals_requested_and_acks_checked(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat()
+    seen = {}
+    stream = None
+    end = time.monotonic() + 5
+    while time.monotonic() < end and len(seen) < 4:
+        peer.pump(0.02)
+        for m in peer.got:
+            if m.get_type() == "REQUEST_DATA_STREAM":
+                stream = m
+            if m.get_type() == "COMMAND_LONG" and m.command == 511 and int(m.param1) not in seen:
+                mid = int(m.param1)
+                seen[mid] = m.param2
+                # answer as ArduSub does for a fast enough interval; SERVO_OUTPUT_RAW denied here
+                res = 2 if mid == mav2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW else 0
+                peer.conn.mav.command_ack_send(511, res, 0, 0, 200, 191)
+        peer.got = [m for m in peer.got if m.get_type() != "COMMAND_LONG"]
+    assert seen == {mav2.MAVLINK_MSG_ID_ATTITUDE: 10000.0, mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10000.0,
+                    mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10000.0,
+                    mav2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 20000.0}
+    assert stream is not None and stream.req_stream_id == 2 and stream.req_message_rate == 10 and stream.start_stop == 1
+    res = link.wait_intervals(3.0)
+    assert res == {"ATTITUDE": "ACCEPTED", "ATTITUDE_QUATERNION": "ACCEPTED",
+                   "LOCAL_POSITION_NED": "ACCEPTED", "SERVO_OUTPUT_RAW": "DENIED"}
+    assert any("SERVO_OUTPUT_RAW" in t and "DENIED" in t for _, t in link.diagnostics)
+
+
+def test_unanswered_interval_request_is_retried_then_reported(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat()
+    res = link.wait_intervals(5.0)
+    assert set(res.values()) == {"NO_ACK"}
+    peer.pump(0.1)
+    tries = [m for m in peer.got if m.get_type() == "COMMAND_LONG" and m.command == 511
+             and int(m.param1) == mav2.MAVLINK_MSG_ID_ATTITUDE]
+    assert len(tries) == link.settings.request_attempts
+    assert len({m.confirmation for m in tries}) == len(tries)
+
+
+def test_telemetry_only_from_the_configured_autopilot(udp_pair):
+    link, peer = udp_pair
+    port = int(link.settings.connection.rsplit(":", 1)[1])
+    other = Peer(f"udpout:127.0.0.1:{port}", sysid=2, compid=1)
+    camera = Peer(f"udpout:127.0.0.1:{port}", sysid=1, compid=100)
+    try:
+        peer.heartbeat()
+        other.heartbeat()
+        assert wait_for(lambda: found(link))
+        s45 = math.sqrt(0.5)
+        other.conn.mav.attitude_quaternion_send(1000, s45, s45, 0, 0, 0, 0, 0)
+        camera.conn.mav.attitude_quaternion_send(1000, s45, 0, s45, 0, 0, 0, 0)
+        other.conn.mav.local_position_ned_send(1000, 9, 9, 9, 0, 0, 0)
+        assert wait_for(lambda: link.rejected.get("foreign_source", 0) >= 4)
+        assert link.attitude is None and link.position is None
+        assert link.counters()["foreign_sources"] == {"2/1": 3, "1/100": 1}   # 2/1: heartbeat too
+        assert any("system 2 component 1" in t for _, t in link.diagnostics)
+        peer.conn.mav.attitude_quaternion_send(1000, s45, 0, 0, s45, 0.1, 0.2, 0.3)
+        peer.conn.mav.local_position_ned_send(1000, 1, 2, 3, 0.1, 0.2, 0.3)
+        assert wait_for(lambda: link.attitude is not None and link.position is not None)
+        a, p = link.attitude, link.position
+        np.testing.assert_allclose(a.q_WB, [s45, 0, 0, s45], atol=1e-6)
+        np.testing.assert_allclose(a.w_B, [0.1, 0.2, 0.3], atol=1e-6)
+        np.testing.assert_allclose(p.p_W, [1, 2, 3], atol=1e-6)
+        assert a.t <= a.t_rx and p.t <= p.t_rx
+    finally:
+        other.close()
+        camera.close()
+
+
+def test_bad_samples_are_counted_and_rejected(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat()
+    assert wait_for(lambda: found(link))
+    peer.conn.mav.attitude_quaternion_send(100, float("nan"), 0, 0, 0, 0, 0, 0)
+    peer.conn.mav.attitude_quaternion_send(100, 0.5, 0, 0, 0, 0, 0, 0)          # not unit
+    peer.conn.mav.attitude_send(100, 0.1, float("inf"), 0, 0, 0, 0)
+    peer.conn.mav.local_position_ned_send(100, 0, 0, float("nan"), 0, 0, 0)
+    peer.conn.mav.named_value_float_send(100, b"PilotGain", float("nan"))
+    assert wait_for(lambda: link.rejected.get("non_finite", 0) >= 3 and link.rejected.get("bad_quaternion", 0) >= 1
+                    and link.rejected.get("bad_pilot_gain", 0) >= 1)
+    assert link.attitude is None and link.position is None and link.pilot_gain is None
+    # in order: a later stamp is taken, an older one afterwards is refused
+    peer.conn.mav.attitude_send(300, 0.1, 0.2, 0.3, 0, 0, 0)
+    assert wait_for(lambda: link.attitude is not None)
+    peer.conn.mav.attitude_send(200, 0.0, 0.0, 0.0, 0, 0, 0)
+    assert wait_for(lambda: link.rejected.get("out_of_order", 0) >= 1)
+    peer.conn.mav.named_value_float_send(310, b"PilotGain", 0.5)
+    assert wait_for(lambda: link.pilot_gain is not None)
+    assert link.pilot_gain.value == 0.5
+
+
+def test_garbage_bytes_are_counted_and_the_link_keeps_running(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat()
+    assert wait_for(lambda: found(link))
+    rng = np.random.default_rng(5)
+    sock = peer.conn.port
+    good = 0
+    for k in range(50):
+        junk = rng.integers(0, 256, size=int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
+        sock.sendto(junk, peer.conn.destination_addr)
+        # a valid frame inside a datagram of junk, and one frame cut short
+        buf = peer.conn.mav.attitude_quaternion_encode(1000 + k, 1, 0, 0, 0, 0, 0, k * 0.01).pack(peer.conn.mav)
+        peer.conn.mav.seq = (peer.conn.mav.seq + 1) % 256
+        sock.sendto(junk[:7] + buf[:-3], peer.conn.destination_addr)
+        peer.conn.mav.attitude_quaternion_send(1000 + k, 1, 0, 0, 0, 0, 0, k * 0.01)
+        good += 1
+    assert wait_for(lambda: link.received.get("ATTITUDE_QUATERNION", 0) >= good - 2, timeout=3)
+    c = link.counters()
+    assert c["garbage_bytes"] > 1000 and c["rejected"].get("bad_data", 0) > 10
+    assert link._thread.is_alive()
+    assert abs(link.attitude.w_B[2] - 0.49) < 1e-6       # the last good sample is the newest
+    peer.heartbeat(armed=True)
+    assert wait_for(lambda: link.status.armed)
+
+
+def test_manual_control_and_rc_override_on_the_wire(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat()
+    assert wait_for(lambda: found(link))
+    t0 = time.monotonic()
+    t_sent = link.send_manual_control(100, -200, 700, 300, s=-50, t=60)
+    assert t_sent is not None and t0 <= t_sent <= time.monotonic()
+    m = peer.wait_msg("MANUAL_CONTROL")
+    assert m is not None and m.get_srcSystem() == 200
+    assert (m.target, m.x, m.y, m.z, m.r, m.s, m.t, m.buttons, m.buttons2) == (1, 100, -200, 700, 300, -50, 60, 0, 0)
+    assert link.last_command.values == (100, -200, 700, 300, -50, 60)
+    link.send_rc_override([1500, 1550, 1600, 1500, 1700, 1400, 0, 65535])
+    m = peer.wait_msg("RC_CHANNELS_OVERRIDE")
+    assert m is not None and (m.target_system, m.target_component) == (1, 1)
+    assert [getattr(m, f"chan{i}_raw") for i in range(1, 9)] == [1500, 1550, 1600, 1500, 1700, 1400, 0, 65535]
+    assert m.chan9_raw == 0          # ch9-18 "ignore"
+    assert link.sent["MANUAL_CONTROL"] == 1 and link.sent["RC_CHANNELS_OVERRIDE"] == 1
+    for bad in (dict(x=float("nan")), dict(x=1.5), dict(z=-1), dict(r=1001), dict(t=True)):
+        args = dict(x=0, y=0, z=500, r=0)
+        args.update(bad)
+        with pytest.raises(ValueError):
+            link.send_manual_control(**args)
+    for chans in ([1000], [1500] * 19, [1500, float("nan")], [1500] * 8 + [65534, 1950]):
+        with pytest.raises(ValueError):
+            link.send_rc_override(chans)
+    assert link.sent["MANUAL_CONTROL"] == 1        # nothing bad reached the wire
+
+
+def test_udpin_before_any_peer_drops_and_counts():
+    port = free_port()
+    with MavlinkLink(LinkSettings(connection=f"udpin:127.0.0.1:{port}")) as link:
+        assert link.send_manual_control(0, 0, 500, 0) is None
+        assert link.drop_reasons["no_peer"] >= 1 and link.dropped["MANUAL_CONTROL"] == 1
+
+
+def test_tcp_reconnects_and_never_blocks_on_a_stalled_peer():
+    port = free_port(socket.SOCK_STREAM)
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", port))
+    srv.listen(1)
+    srv.settimeout(3)
+    link = MavlinkLink(LinkSettings(connection=f"tcp:127.0.0.1:{port}", tcp_retry_s=0.05)).start()
+    try:
+        c1, _ = srv.accept()
+        c1.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        assert wait_for(lambda: link.connected)
+        # a peer that never reads: the kernel buffers fill, then sends are dropped, not waited for
+        dts = []
+        for _ in range(200000):
+            t0 = time.perf_counter()
+            link.send_manual_control(0, 0, 500, 0)
+            dts.append(time.perf_counter() - t0)
+            if link.drop_reasons.get("would_block", 0) > 10:
+                break
+        dts = np.array(dts) * 1e6
+        print(f"\nsend_manual_control into a stalled TCP peer: {len(dts)} calls, p50 {np.median(dts):.0f} us, "
+              f"p99 {np.percentile(dts, 99):.0f} us, max {dts.max():.0f} us")
+        assert link.drop_reasons.get("would_block", 0) > 10
+        # the stream stays framed: everything the peer reads parses as whole messages
+        dec = mav2.MAVLink(None)
+        dec.robust_parsing = True
+        c1.setblocking(False)
+        got, bad = 0, 0
+        end = time.monotonic() + 2
+        while time.monotonic() < end:
+            try:
+                data = c1.recv(65536)
+            except BlockingIOError:
+                if got and not link._transport.tail:
+                    break
+                time.sleep(0.005)
+                continue
+            for m in dec.parse_buffer(data) or []:
+                bad += m.get_type() == "BAD_DATA"
+                got += m.get_type() == "MANUAL_CONTROL"
+        assert bad == 0 and got > 10
+        c1.close()                                  # the peer goes away: the link reconnects
+        c2, _ = srv.accept()
+        dec2 = mav2.MAVLink(None)
+        c2.settimeout(3)
+        assert wait_for(lambda: link.send_manual_control(0, 0, 500, 0) is not None, timeout=3)
+        msgs = []
+        end = time.monotonic() + 3
+        while time.monotonic() < end and not any(m.get_type() == "MANUAL_CONTROL" for m in msgs):
+            msgs += dec2.parse_buffer(c2.recv(4096)) or []
+            link.send_manual_control(0, 0, 500, 0)
+        assert any(m.get_type() == "MANUAL_CONTROL" for m in msgs)
+        assert link.counters()["tcp_connects"] == 2
+        c2.close()
+    finally:
+        link.close()
+        srv.close()
+
+
+def test_serial_device_through_a_pty():
+    master, slave = pty.openpty()
+    try:
+        link = MavlinkLink(LinkSettings(connection=f"{os.ttyname(slave)},115200")).start()
+        try:
+            enc = mav2.MAVLink(None, 1, 1)
+            os.write(master, enc.heartbeat_encode(12, 3, 209, 19, 4).pack(enc))
+            assert wait_for(lambda: link.status is not None and link.status.armed)
+            link.send_manual_control(10, 20, 530, 40)
+            dec = mav2.MAVLink(None)
+            os.set_blocking(master, False)
+            got = []
+            end = time.monotonic() + 3
+            while time.monotonic() < end and not any(m.get_type() == "MANUAL_CONTROL" for m in got):
+                try:
+                    got += dec.parse_buffer(os.read(master, 4096)) or []
+                except BlockingIOError:
+                    time.sleep(0.01)
+            mc = [m for m in got if m.get_type() == "MANUAL_CONTROL"]
+            assert mc and (mc[0].x, mc[0].y, mc[0].z, mc[0].r) == (10, 20, 530, 40)
+        finally:
+            link.close()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+@pytest.mark.parametrize("bad", ["", "tcp:localhost", "udpin:1.2.3.4:99999", "bogus:1:2", "ws://x",
+                                 "/dev/ttyFAKE0,12x", "/dev/null,115200"])
+def test_bad_connection_strings_are_clear_errors(bad):
+    with pytest.raises((ValueError, OSError)) as e:
+        open_transport(bad)
+    assert str(e.value)
+
+
+def test_boot_clock_rule():
+    bc = BootClock(drift_ppm=200)
+    # constant offset 100 s with transport delays 5, 1, 3 ms: the minimum wins
+    assert bc.to_local(1000, 101.005) == pytest.approx(101.005)
+    assert bc.to_local(1010, 101.011) == pytest.approx(101.011)
+    assert bc.to_local(1020, 101.023) == pytest.approx(101.021)
+    assert bc.offset == pytest.approx(100.001)
+    # an autopilot clock 100 ppm slow: the upward creep follows it, stamps stay <= arrival
+    off, t = 100.001, 101.0
+    for k in range(1, 2001):
+        t_rx = 101.021 + k * 1.0
+        boot_ms = int((t_rx - 100.002 - k * 100e-6) * 1e3)
+        tt = bc.to_local(boot_ms, t_rx)
+        assert tt <= t_rx + 1e-9
+    assert abs((t_rx - tt) - 0.001) < 0.003
+    # a reboot restarts the estimate
+    r = bc.reboots
+    assert bc.to_local(5, 3000.0) == pytest.approx(3000.0)
+    assert bc.reboots == r + 1
