@@ -5,14 +5,18 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from relsvc.core.metrics import orientation_errors, table1_metrics
+from relsvc.core.estimator import rejections
+from relsvc.core.relative import relative
 from relsvc.core.step import StepInputs, StepParams, VehicleState, initial_state, step
 from relsvc.core.so3 import euler_to_R
 
 from .ocean import DriftingObject, current_toward
+from .sensors import Sensors
 from .vehicle import Plant, VehicleParams
 
 
@@ -27,6 +31,7 @@ class Scenario:
     current_W_m_s: tuple = current_toward(0.2, 45.0)
     obj: DriftingObject = field(default_factory=DriftingObject)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
+    sensing: Any = None     # None: the controller sees the truth; sensors.SensingConfig: it sees samples
 
 
 @dataclass
@@ -42,6 +47,7 @@ class RunLog:
     p_WC: np.ndarray
     P_d: np.ndarray
     wall_s: float
+    estimator: dict | None = None   # estimator error statistics (sensing chain), see _est_stats
 
     def metrics(self, dt: float) -> dict:
         eul, ang = orientation_errors(self.R_CB, self.R_d)
@@ -56,15 +62,31 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
     dt = sc.control_dt_s
     state = initial_state(params)
     out = {k: [] for k in ("pos_err", "R_CB", "R_d", "tau_req", "tau_body", "p_WB", "p_WC", "P_d")}
+    sensors = None if sc.sensing is None else Sensors(sc.sensing)
+    if sensors is not None and params.estimator is None:
+        raise ValueError("a sensing scenario needs StepParams.estimator")
+    est_rows = []
+    nu_last = None
     t0 = time.perf_counter()
     for k in range(n):
         t = k * dt
         obj = sc.obj.motion(t)
         veh = VehicleState(plant.p_WB, plant.R_WB, plant.nu)
-        state, o = step(params, state, StepInputs(t, veh, obj))
-        # errors always against the true object (here the controller sees the truth too)
-        out["pos_err"].append(o.rel.P - o.ref.P_d)
-        out["R_CB"].append(o.rel.R_CB)
+        if sensors is None:
+            state, o = step(params, state, StepInputs(t, veh, obj))
+            P, R_CB = o.rel.P, o.rel.R_CB
+        else:
+            att, pos, poses = sensors.step(t, veh.p_WB, veh.R_WB, veh.nu, obj.p_WC, obj.R_WC)
+            state, o = step(params, state, StepInputs(t, t=t, attitude=att, position=pos, poses=poses))
+            # errors always against the TRUE object and vehicle, never the estimate
+            R_CW = obj.R_WC.T
+            P, R_CB = R_CW @ (veh.p_WB - obj.p_WC), R_CW @ veh.R_WB
+            e = o.estimate
+            if e.ready:
+                est_rows.append(_est_row(t, e, veh, obj, nu_last, dt))
+            nu_last = veh.nu
+        out["pos_err"].append(P - o.ref.P_d)
+        out["R_CB"].append(R_CB)
         out["R_d"].append(o.ref.R_d)
         out["tau_req"].append(o.tau_req)
         out["tau_body"].append(o.tau_applied)
@@ -74,5 +96,43 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
         plant.advance(o.tau_applied, dt)
     wall = time.perf_counter() - t0
     a = {k: np.array(v) for k, v in out.items()}
+    stats = None
+    if sensors is not None:
+        stats = _est_stats(est_rows)
+        stats["pose_dropped"] = sensors.pose.dropped
+        stats["rejections"] = {k: v for k, v in rejections(state.estimator).items() if v}
     return RunLog(np.arange(n) * dt, a["pos_err"], a["R_CB"], a["R_d"], a["tau_req"], a["tau_body"],
-                  a["p_WB"], a["p_WC"], a["P_d"], wall)
+                  a["p_WB"], a["p_WC"], a["P_d"], wall, stats)
+
+
+def _est_row(t, e, veh, obj, nu_last, dt):
+    """One tick's estimation errors, all against the truth: the object's v, w, a in W, the
+    relative velocity dP/dt in C (what the law's KD term sees, eq. 5), the vehicle's twist and
+    its acceleration over the last period, the pose age."""
+    o = e.obj
+    rel_hat = relative(e.p_WB, e.R_WB, e.nu, o)
+    rel_true = relative(veh.p_WB, veh.R_WB, veh.nu, obj)
+    acc_true = (veh.nu - nu_last) / dt if nu_last is not None else None
+    nd = e.nu_dot
+    return (np.linalg.norm(o.v_WC - obj.v_WC), np.linalg.norm(o.w_WC - obj.w_WC),
+            np.linalg.norm(o.a_WC - obj.a_WC), e.pose_age_s,
+            np.linalg.norm(rel_hat.Cnu[:3] - rel_true.Cnu[:3]), np.linalg.norm(rel_hat.P - rel_true.P),
+            np.linalg.norm(e.nu[:3] - veh.nu[:3]), np.linalg.norm(e.nu[3:] - veh.nu[3:]),
+            np.nan if nd is None or acc_true is None else np.linalg.norm(nd[:3] - acc_true[:3]))
+
+
+def _est_stats(rows) -> dict:
+    """RMS of the per-tick error norms over the ticks with an estimate; p99 of the pose age."""
+    if not rows:
+        return {"ticks": 0}
+    A = np.array(rows, dtype=float)
+
+    def rms(col):
+        x = A[:, col]
+        x = x[np.isfinite(x)]
+        return float(np.sqrt(np.mean(x ** 2))) if len(x) else None
+
+    return {"vel_rmse_m_s": rms(0), "angvel_rmse_rad_s": rms(1), "acc_rmse_m_s2": rms(2),
+            "pose_age_p99_ms": float(np.percentile(A[:, 3], 99) * 1e3),
+            "rel_vel_rmse_m_s": rms(4), "rel_pos_rmse_m": rms(5), "vehicle_vel_rmse_m_s": rms(6),
+            "vehicle_rate_rmse_rad_s": rms(7), "vehicle_acc_rmse_m_s2": rms(8), "ticks": len(rows)}

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .so3 import R_to_quat, euler_to_R
+
 
 @dataclass(frozen=True)
 class AttitudeSample:
@@ -38,3 +40,12 @@ class PoseSample:
     frame: str              # "body" | "world"
     p: np.ndarray           # position of C's origin in that frame [m]
     q: np.ndarray           # (w, x, y, z), rotation of C into that frame
+
+
+def attitude_from_euler(t: float, t_rx: float, roll: float, pitch: float, yaw: float,
+                        rollspeed: float, pitchspeed: float, yawspeed: float) -> AttitudeSample:
+    """ATTITUDE (msg 30: ZYX Euler angles of B in W, body rates) in the quaternion form the
+    estimator consumes. The angles follow Fossen's R = Rz(yaw) Ry(pitch) Rx(roll), which is
+    ArduPilot's convention for NED/FRD."""
+    q = R_to_quat(euler_to_R(float(roll), float(pitch), float(yaw)))
+    return AttitudeSample(t, t_rx, q, np.array([float(rollspeed), float(pitchspeed), float(yawspeed)]))

@@ -7,11 +7,13 @@ whose tau(t-L) is the wrench the actuation really produces, not the one requeste
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from .estimator import initial_state as estimator_initial_state
+from .estimator import update as estimator_update
 from .relative import ObjectMotion, Relative, coupling, relative
 from .tdc import TdcGains, TdcState, TdcTerms, tdc_law
 from .trajectory import Petal, RefSample
@@ -31,46 +33,78 @@ class StepParams:
     moving_object: bool = True      # False: the paper's compared controller (Remark 3)
     reference: Any = field(default_factory=Petal)
     actuation: Any = None           # None: ideal, the wrench reaches the body as computed
+    estimator: Any = None           # None: inputs carry the truth; else estimator.EstimatorParams
 
 
 @dataclass(frozen=True)
 class StepState:
     tdc: TdcState = field(default_factory=TdcState)
     actuation: Any = None
+    estimator: Any = None           # estimator.EstimatorState when params.estimator is set
 
 
 @dataclass(frozen=True)
 class StepInputs:
     t_ref: float                # seconds since the reference started
-    vehicle: VehicleState
-    obj: ObjectMotion
+    vehicle: VehicleState | None = None     # the truth path (params.estimator None)
+    obj: ObjectMotion | None = None
+    # the sensing path: controller-clock time of the tick (None: t_ref) and the samples
+    # (relsvc.core.samples) that arrived since the last tick
+    t: float | None = None
+    attitude: tuple = ()
+    position: tuple = ()
+    poses: tuple = ()
 
 
 @dataclass(frozen=True)
 class StepOutputs:
     tau_req: np.ndarray         # eq. (26), in B
     tau_applied: np.ndarray     # what the actuation delivers over the next period (= tau(t-L) next tick)
-    terms: TdcTerms
-    rel: Relative
+    terms: TdcTerms | None      # None while the estimator is not ready (no wrench is computed)
+    rel: Relative | None
     ref: RefSample
     commands: Any = None        # actuation commands (None when ideal)
+    estimate: Any = None        # estimator.Estimate on the sensing path
 
 
 def initial_state(params: StepParams) -> StepState:
     act = None if params.actuation is None else params.actuation.initial_state()
-    return StepState(TdcState(), act)
+    est = None if params.estimator is None else estimator_initial_state(params.estimator)
+    return StepState(TdcState(), act, est)
 
 
 def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[StepState, StepOutputs]:
-    veh, obj = inputs.vehicle, inputs.obj
     ref = params.reference.sample(inputs.t_ref)
+    tdc_state, est_state, est = state.tdc, state.estimator, None
+    if params.estimator is None:
+        veh, obj = inputs.vehicle, inputs.obj
+    else:
+        t_now = inputs.t_ref if inputs.t is None else inputs.t
+        est_state, est = estimator_update(params.estimator, state.estimator, t_now, inputs.attitude,
+                                          inputs.position, inputs.poses, state.tdc.tau_prev,
+                                          params.gains.Mbar)
+        if not est.ready:
+            # no vehicle or object estimate yet: command nothing and keep the TDE unprimed
+            zero = np.zeros(6)
+            if params.actuation is None:
+                act_state, commands, applied = None, None, zero
+            else:
+                act_state, commands, applied = params.actuation.allocate(state.actuation, zero)
+            return (StepState(TdcState(applied), act_state, est_state),
+                    StepOutputs(zero, applied, None, None, ref, commands, est))
+        veh, obj = VehicleState(est.p_WB, est.R_WB, est.nu), est.obj
+        if est.nu_dot is not None and tdc_state.primed:
+            # eq. (25) with the estimator's acceleration over the last period instead of the
+            # backward difference of a noisy twist: nu(t-L) re-estimated as nu(t) - L nu_dot
+            # (see estimator.py for why and for the numbers)
+            tdc_state = replace(tdc_state, nu_prev=est.nu - params.gains.L * est.nu_dot)
     moving = params.moving_object
     rel = relative(veh.p_WB, veh.R_WB, veh.nu, obj, moving)
     coup = coupling(rel, veh.nu, obj, moving)
-    terms = tdc_law(params.gains, state.tdc, rel, veh.nu, ref, coup)
+    terms = tdc_law(params.gains, tdc_state, rel, veh.nu, ref, coup)
     if params.actuation is None:
         act_state, commands, applied = None, None, terms.tau
     else:
         act_state, commands, applied = params.actuation.allocate(state.actuation, terms.tau)
-    new_state = StepState(TdcState(applied, veh.nu, coup, True), act_state)
-    return new_state, StepOutputs(terms.tau, applied, terms, rel, ref, commands)
+    new_state = StepState(TdcState(applied, veh.nu, coup, True), act_state, est_state)
+    return new_state, StepOutputs(terms.tau, applied, terms, rel, ref, commands, est)
