@@ -1056,7 +1056,8 @@ class MavlinkLink:
     def _housekeeping(self, now: float) -> None:
         if now >= self._next_hb:
             self._next_hb = now + self.settings.heartbeat_period_s
-            self.send_heartbeat()
+            if self.send_heartbeat() is None and not self.connected:
+                self._next_hb = now + 0.05      # the first one goes out as soon as TCP is up
         self._next_request(now)
         self._check_input_ignored(now)
 

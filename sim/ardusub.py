@@ -1,0 +1,795 @@
+"""A simulated ArduSub vehicle on the wire: the plant, the actuation chain and the sensing
+models behind a MAVLink 2 endpoint that behaves like ArduSub SITL as observed
+(../shared/reference/ardusub.md, section 8 above all; sections 1-5 where 8 is silent).
+
+What it does, and where each behaviour comes from:
+- Listens where SITL's SERIAL0 does, tcp:127.0.0.1:5760 (sec. 4), so one daemon configuration
+  works for both; also `udp:HOST:PORT` (answer whoever sends) and `udpout:HOST:PORT` (send to a
+  fixed address, as SITL's MAVProxy --out). Each client is its own "port" with its own message
+  intervals and stream rates, as ArduPilot keeps them per channel.
+- HEARTBEAT at 1 Hz: type 12, autopilot 3, component 1, base_mode 81 / 209 (+8 in AUTO, GUIDED,
+  CIRCLE, POSHOLD), custom_mode = mode number, system_status 3 standby / 4 armed / 5 while a
+  failsafe holds (sec. 5, 8). Boots in MANUAL.
+- COMMAND_LONG with COMMAND_ACK: ARM_DISARM (400) from any sender (sec. 5: arming is not
+  sysid-checked), DO_SET_MODE (176), SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512); others
+  UNSUPPORTED. SET_MODE (11) is ACKed with command 11, as ArduPilot does.
+- SET_MESSAGE_INTERVAL as observed (sec. 8): 4000 us is the fastest accepted; faster (1000 us
+  was observed) is DENIED with a STATUSTEXT (the text here is ours); NAMED_VALUE_FLOAT, and any
+  message the vehicle cannot schedule, DENIED; 0 = back to the stream rate, -1 = stop; above
+  60 s clamped to 60 s (sec. 5).
+- REQUEST_DATA_STREAM sets a stream's rate and, as in ArduPilot, resets the intervals of the
+  messages in that stream to it. Defaults with nothing requested (sec. 8): ATTITUDE, AHRS2,
+  VFR_HUD 10 Hz; GLOBAL_POSITION_INT, LOCAL_POSITION_NED 3 Hz; SYS_STATUS, RC_CHANNELS,
+  SERVO_OUTPUT_RAW 2 Hz; NAMED_VALUE_FLOAT (9 names incl. PilotGain) 2 Hz each.
+  ATTITUDE_QUATERNION is in no stream: only sent when requested.
+- Pilot input (MANUAL_CONTROL, RC_CHANNELS_OVERRIDE): accepted only from the GCS sysid with the
+  right target, turned into RC channels read at 50 Hz, mixed into servo PWMs, by sim/pilot.py
+  and sim/thrusters.py unchanged (sec. 1-3, 8). The sim only moves bytes.
+- The pilot-input failsafe of a vehicle without an RC receiver (sec. 8, SIM_RC_FAIL=1): no GCS
+  pilot input for FS_PILOT_TIMEOUT (3 s) -> STATUSTEXT "Lost manual control" (severity 2),
+  neutral, "Disarming motors" (FS_PILOT_INPUT=2), system_status 5 until input resumes.
+- Paced in real time on absolute deadlines (400 Hz, ArduSub's main loop); the plant
+  (sim/vehicle.py) and the thrusters' lag step once per loop. Telemetry optionally through
+  sim/sensors.py's noise models (`noise=True`).
+- Not modelled: the attitude/depth controllers of STABILIZE, ALT_HOLD, POSHOLD (every mode mixes
+  the channels as MANUAL does; the daemon only flies MANUAL), the ALT_HOLD->MANUAL throttle
+  filter, the GCS heartbeat failsafe, parameters (no PARAM_* protocol), the EKF's 40 s wait
+  before LOCAL_POSITION_NED, the sensors of RAW_SENS / EXTRA3.
+- The drifting object (sim/ocean.py) is measured at 15 Hz (sim/sensors.py PoseSensor with
+  noise, the truth otherwise) and handed to `pose_sink(t_ns, frame, p, q)` at its delivery
+  time; sim never imports relsvc.io, so the caller (relsvc.cli) passes a zenoh publisher in.
+
+Entry point: main(argv, pose_sink=None) -> exit code; SIGINT/SIGTERM stop it cleanly.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import select
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil import after this one
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+
+from relsvc.core.so3 import R_to_euler, R_to_quat, euler_to_R  # noqa: E402
+
+from . import thrusters as thr  # noqa: E402
+from .pilot import Pilot, PilotParams  # noqa: E402
+from .ocean import DriftingObject, current_toward  # noqa: E402
+from .vehicle import Plant, VehicleParams  # noqa: E402
+
+MAV_TYPE_SUBMARINE = 12
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+SUB_MODES = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "CIRCLE": 7,
+             "SURFACE": 9, "POSHOLD": 16, "MANUAL": 19, "MOTOR_DETECT": 20, "SURFTRAK": 21}
+_GUIDED_FLAG_MODES = {3, 4, 7, 16}          # base_mode gets MAV_MODE_FLAG_GUIDED_ENABLED (sec. 5)
+
+# MAV_DATA_STREAM ids and what each carries here (sec. 5 table, the modelled subset)
+STREAM_EXT_STAT, STREAM_RC_CHAN, STREAM_POSITION = 2, 3, 6
+STREAM_EXTRA1, STREAM_EXTRA2, STREAM_EXTRA3 = 10, 11, 12
+M = mavlink2
+STREAM_OF = {M.MAVLINK_MSG_ID_SYS_STATUS: STREAM_EXT_STAT,
+             M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: STREAM_EXT_STAT,
+             M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: STREAM_RC_CHAN,
+             M.MAVLINK_MSG_ID_RC_CHANNELS: STREAM_RC_CHAN,
+             M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: STREAM_POSITION,
+             M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: STREAM_POSITION,
+             M.MAVLINK_MSG_ID_ATTITUDE: STREAM_EXTRA1,
+             M.MAVLINK_MSG_ID_AHRS2: STREAM_EXTRA1,
+             M.MAVLINK_MSG_ID_VFR_HUD: STREAM_EXTRA2,
+             M.MAVLINK_MSG_ID_SYSTEM_TIME: STREAM_EXTRA3}
+DEFAULT_STREAM_HZ = {STREAM_EXT_STAT: 2.0, STREAM_RC_CHAN: 2.0, STREAM_POSITION: 3.0,
+                     STREAM_EXTRA1: 10.0, STREAM_EXTRA2: 10.0, STREAM_EXTRA3: 3.0}
+# messages the vehicle can schedule by interval (NAMED_VALUE_FLOAT is not one of them, sec. 8)
+SCHEDULABLE = (set(STREAM_OF) - {M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT}) | {M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
+NAMED_VALUES = ("CamTilt", "CamPan", "TetherTrn", "Lights1", "Lights2", "PilotGain", "InputHold",
+                "RollPitch", "RFTarget")
+MIN_INTERVAL_US = 4000      # fastest accepted on the 400 Hz loop (sec. 8)
+MAX_INTERVAL_US = 60_000_000
+HOME = (-27.563, -48.459, 0.0)   # BlueOS SITL's --home (sec. 4)
+EARTH_R = 6378137.0
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    listen: tuple = ("tcp:127.0.0.1:5760",)
+    sysid: int = 1                  # SYSID_THISMAV / MAV_SYSID
+    compid: int = 1
+    gcs_sysid: int = 255            # SYSID_MYGCS / MAV_GCS_SYSID
+    frame: str = "vectored_6dof"    # SITL --model: "vectored" (BlueROV2) | "vectored_6dof" (Heavy)
+    js_gain_default: float = 0.5    # JS_GAIN_DEFAULT: the PilotGain at boot
+    js_thr_gain: float = 1.0        # JS_THR_GAIN
+    fs_pilot_input: int = 2         # FS_PILOT_INPUT: 0 off, 1 warn, 2 disarm
+    fs_pilot_timeout_s: float = 3.0  # FS_PILOT_TIMEOUT
+    rc_override_time_s: float = 3.0  # RC_OVERRIDE_TIME
+    loop_hz: float = 400.0
+    thrust_lag_s: float = 0.08
+    battery_v: float = 16.0
+    noise: bool = False             # telemetry and object pose through sim/sensors.py
+    seed: int = 1
+    pose_hz: float = 15.0
+    pose_frame: str = "body"
+    vehicle_p0_m: tuple = (5.0, 0.0, 1.0)        # the paper's start (sim/runner.py Scenario)
+    vehicle_euler0_rad: tuple = (0.0, 0.0, math.pi / 2)
+    current_W_m_s: tuple = current_toward(0.2, 45.0)
+    obj: DriftingObject = field(default_factory=DriftingObject)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+
+    def __post_init__(self):
+        if self.frame not in ("vectored", "vectored_6dof"):
+            raise ValueError(f"frame {self.frame!r}: expected 'vectored' or 'vectored_6dof'")
+        for k in ("sysid", "gcs_sysid"):
+            if not 1 <= getattr(self, k) <= 255:
+                raise ValueError(f"{k}: expected 1..255, got {getattr(self, k)!r}")
+        if not 50.0 <= self.loop_hz <= 2000.0:
+            raise ValueError(f"loop_hz: expected 50..2000, got {self.loop_hz!r}")
+        if self.pose_frame not in ("body", "world"):
+            raise ValueError(f"pose_frame {self.pose_frame!r}: expected 'body' or 'world'")
+        if not 0.1 <= self.fs_pilot_timeout_s <= 3.0:
+            raise ValueError(f"fs_pilot_timeout_s: FS_PILOT_TIMEOUT range is 0.1..3.0, got {self.fs_pilot_timeout_s!r}")
+        if isinstance(self.listen, str):
+            object.__setattr__(self, "listen", (self.listen,))
+
+
+# -- clients (one per TCP connection or UDP peer) -------------------------------------------------
+
+class _Client:
+    TAIL_MAX = 1 << 16
+
+    def __init__(self, sim: "SimArduSub", sock: socket.socket, addr, stream: bool, name: str):
+        self.sim, self.sock, self.addr, self.stream, self.name = sim, sock, addr, stream, name
+        self.enc = mavlink2.MAVLink(None, srcSystem=sim.cfg.sysid, srcComponent=sim.cfg.compid)
+        self.dec = mavlink2.MAVLink(None)
+        self.dec.robust_parsing = True
+        self.tail = b""
+        self.stream_hz = dict(DEFAULT_STREAM_HZ)
+        self.interval_s: dict = {}      # msg id -> seconds (> 0) or -1 (stopped); absent: stream
+        self.next_due: dict = {}
+        self.dropped = 0
+        self.closed = False
+
+    def period_of(self, msg_id: int) -> float | None:
+        iv = self.interval_s.get(msg_id)
+        if iv is not None:
+            return None if iv < 0 else iv
+        st = STREAM_OF.get(msg_id)
+        hz = self.stream_hz.get(st, 0.0) if st is not None else 0.0
+        return 1.0 / hz if hz > 0 else None
+
+    def send(self, msg) -> None:
+        buf = msg.pack(self.enc)
+        self.enc.seq = (self.enc.seq + 1) % 256
+        self.send_bytes(buf)
+
+    def send_bytes(self, buf: bytes) -> None:
+        """Never blocks: a full socket drops the message (as ArduPilot skips a message when the
+        UART has no room), a partly written one keeps its tail so the stream stays framed."""
+        if self.closed:
+            return
+        try:
+            if self.stream:
+                if self.tail:
+                    n = self.sock.send(self.tail)
+                    self.tail = self.tail[n:]
+                    if self.tail:
+                        self.dropped += 1
+                        return
+                n = self.sock.send(buf)
+                if n < len(buf):
+                    self.tail = buf[n:]
+            else:
+                self.sock.sendto(buf, self.addr)
+        except (BlockingIOError, InterruptedError):
+            self.dropped += 1
+        except OSError:
+            if self.stream:
+                self.sim._drop_client(self)
+            else:
+                self.dropped += 1
+
+
+# -- the vehicle ----------------------------------------------------------------------------------
+
+class SimArduSub:
+    """The simulated vehicle. `start()` runs it on a thread (tests), `run()` in the caller's
+    thread (main). `ports` are the bound ports (listen on port 0 to get a free one)."""
+
+    def __init__(self, cfg: SimConfig = SimConfig(), pose_sink=None, clock=time.monotonic):
+        self.cfg = cfg
+        self.clock = clock
+        self.pose_sink = pose_sink
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_w, False)
+        self._servers: list = []        # (kind, socket) listening
+        self._udp_socks: dict = {}      # fileno -> (socket, fixed_addr or None)
+        self.clients: list[_Client] = []
+        self.ports: list[int] = []
+        self.custom_mode = SUB_MODES["MANUAL"]
+        self.statustexts: list = []     # (t, severity, text): everything it said
+        self.stats = {"overruns": 0, "steps": 0, "rx_msgs": 0, "rx_bad": 0, "pilot_accepted": 0,
+                      "pilot_ignored": 0, "max_step_us": 0.0}
+        self._build_vehicle()
+        self._open()
+
+    # -- construction -----------------------------------------------------------------------------
+    def _build_vehicle(self):
+        c = self.cfg
+        frame = thr.FRAME_VECTORED_6DOF if c.frame == "vectored_6dof" else thr.FRAME_VECTORED
+        self.motors = thr.Motors6DOF(frame=frame)
+        pos, dirs = thr.thruster_layout(frame)
+        self.bank = thr.ThrusterBank(thr.T200.at_voltage(c.battery_v), pos, dirs, lag_s=c.thrust_lag_s)
+        self.plant = Plant(c.vehicle, current_W=c.current_W_m_s, dt_max=1.0 / c.loop_hz + 1e-9)
+        self.plant.set_state(c.vehicle_p0_m, euler_to_R(*c.vehicle_euler0_rad), np.zeros(6))
+        self.servo_pwm = self.motors.neutral_pwm()
+        self._servo_armed = False
+        # ArduSub's pilot-input rules, RC channels and failsafe (sim/pilot.py); no RC receiver,
+        # as on a tethered ROV (sec. 8, SIM_RC_FAIL=1)
+        self.pilot = Pilot(PilotParams(sysid_thismav=c.sysid, gcs_sysid=c.gcs_sysid,
+                                       js_gain_default=c.js_gain_default, js_thr_gain=c.js_thr_gain,
+                                       fs_pilot_input=c.fs_pilot_input, fs_pilot_timeout_s=c.fs_pilot_timeout_s,
+                                       rc_override_time_s=c.rc_override_time_s, rc_receiver=False))
+        self.telemetry = self.pose_sensor = None
+        if c.noise:
+            from . import sensors
+            # every call yields a sample: the wire decides the rates, the model only adds noise
+            self.telemetry = sensors.VehicleTelemetry(sensors.TelemetryConfig(rate_hz=1e6, latency_s=0.0), seed=c.seed)
+            self.pose_sensor = sensors.PoseSensor(sensors.PoseSensorConfig(frame=c.pose_frame, rate_hz=c.pose_hz),
+                                                  seed=c.seed + 1)
+        self._meas = None               # (t, p, q, v_W, w_B) measured this loop
+        self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
+        self._next_pose = 0.0
+
+    def _open(self):
+        for spec in self.cfg.listen:
+            kind, _, rest = spec.partition(":")
+            host, _, port = rest.rpartition(":")
+            if kind not in ("tcp", "udp", "udpout") or not host or not port.isdigit():
+                raise ValueError(f"listen {spec!r}: expected tcp:HOST:PORT, udp:HOST:PORT or udpout:HOST:PORT")
+            port = int(port)
+            if kind == "tcp":
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                s.bind((host, port))
+                s.listen(4)
+                s.setblocking(False)
+                self._servers.append(s)
+                self.ports.append(s.getsockname()[1])
+            elif kind == "udp":
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind((host, port))
+                s.setblocking(False)
+                self._udp_socks[s.fileno()] = (s, None)
+                self.ports.append(s.getsockname()[1])
+            else:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind(("0.0.0.0", 0))
+                s.setblocking(False)
+                self._udp_socks[s.fileno()] = (s, (host, port))
+                self.clients.append(_Client(self, s, (host, port), False, spec))
+                self.ports.append(s.getsockname()[1])
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self) -> "SimArduSub":
+        self._thread = threading.Thread(target=self.run, name="sim-ardusub", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop_soon(self) -> None:
+        """Ask the loop to end (safe from a signal handler)."""
+        self._stop.set()
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    def stop(self, timeout: float = 3.0) -> None:
+        self.stop_soon()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        for cl in list(self.clients):
+            if cl.stream:
+                cl.sock.close()
+        self.clients.clear()
+        for s in self._servers:
+            s.close()
+        for s, _ in self._udp_socks.values():
+            s.close()
+        self._servers, self._udp_socks = [], {}
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- time --------------------------------------------------------------------------------------
+    def boot_ms(self, now: float | None = None) -> int:
+        return int(((self.clock() if now is None else now) - self.t_boot) * 1000.0) & 0xFFFFFFFF
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def run(self, duration: float | None = None) -> None:
+        c = self.cfg
+        period = 1.0 / c.loop_hz
+        self.t_boot = t0 = self.clock()
+        self._wall_minus_mono = time.time() - t0
+        self._next_hb = t0
+        k = 0
+        end = None if duration is None else t0 + duration
+        while not self._stop.is_set():
+            deadline = t0 + (k + 1) * period
+            self._service_io(deadline)
+            now = self.clock()
+            if end is not None and now >= end:
+                break
+            # catch up on missed deadlines with extra plant steps, but never more than 50 ms'
+            # worth: beyond that the sim declares an overrun and resynchronises
+            k_now = int((now - t0) / period)
+            n = k_now - k
+            if n > int(0.05 / period):
+                self.stats["overruns"] += 1
+                k = k_now - 1
+                n = 1
+            ts = time.perf_counter()
+            for _ in range(max(n, 1)):
+                k += 1
+                self._step(k * period, period, t0 + k * period)
+            dt_us = (time.perf_counter() - ts) * 1e6
+            if dt_us > self.stats["max_step_us"]:
+                self.stats["max_step_us"] = dt_us
+            self._telemetry(self.clock())
+
+    def _service_io(self, deadline: float) -> None:
+        while True:
+            rem = deadline - self.clock()
+            if rem <= 0:
+                return
+            fds = [self._wake_r] + self._servers + [s for s, _ in self._udp_socks.values()] + \
+                [cl.sock for cl in self.clients if cl.stream]
+            try:
+                r, _, _ = select.select(fds, [], [], rem)
+            except (OSError, ValueError):
+                r = []
+                self._prune()
+            if not r:
+                return
+            now = self.clock()
+            for s in r:
+                if s is self._wake_r:
+                    try:
+                        os.read(self._wake_r, 64)
+                    except OSError:
+                        pass
+                    if self._stop.is_set():
+                        return
+                elif s in self._servers:
+                    self._accept(s)
+                elif isinstance(s, socket.socket) and s.fileno() in self._udp_socks and s.type == socket.SOCK_DGRAM:
+                    self._read_udp(s, now)
+                else:
+                    cl = next((c for c in self.clients if c.sock is s), None)
+                    if cl is not None:
+                        self._read_tcp(cl, now)
+
+    def _prune(self):
+        for cl in list(self.clients):
+            if cl.stream and cl.sock.fileno() < 0:
+                self._drop_client(cl)
+
+    def _accept(self, srv):
+        try:
+            s, addr = srv.accept()
+        except OSError:
+            return
+        s.setblocking(False)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.clients.append(_Client(self, s, addr, True, f"tcp:{addr[0]}:{addr[1]}"))
+
+    def _drop_client(self, cl: _Client):
+        cl.closed = True
+        try:
+            cl.sock.close()
+        except OSError:
+            pass
+        if cl in self.clients:
+            self.clients.remove(cl)
+
+    def _read_tcp(self, cl: _Client, now: float):
+        try:
+            data = cl.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._drop_client(cl)
+            return
+        self._parse(cl, data, now)
+
+    def _read_udp(self, s, now: float):
+        _, fixed = self._udp_socks[s.fileno()]
+        for _ in range(64):
+            try:
+                data, addr = s.recvfrom(65535)
+            except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+                return
+            except OSError:
+                return
+            cl = next((c for c in self.clients if not c.stream and c.sock is s and
+                       (fixed is not None or c.addr == addr)), None)
+            if cl is None:
+                cl = _Client(self, s, addr, False, f"udp:{addr[0]}:{addr[1]}")
+                self.clients.append(cl)
+            self._parse(cl, data, now)
+            if cl.dec.buf_len():            # one datagram = whole frames: drop a cut one
+                self.stats["rx_bad"] += 1
+                cl.dec = mavlink2.MAVLink(None)
+                cl.dec.robust_parsing = True
+
+    def _parse(self, cl: _Client, data: bytes, now: float):
+        try:
+            msgs = cl.dec.parse_buffer(data) or []
+        except Exception:
+            self.stats["rx_bad"] += 1
+            cl.dec = mavlink2.MAVLink(None)
+            cl.dec.robust_parsing = True
+            return
+        for m in msgs:
+            if m.get_type() in ("BAD_DATA", "UNKNOWN"):
+                self.stats["rx_bad"] += 1
+                continue
+            self.stats["rx_msgs"] += 1
+            try:
+                self._handle(cl, m, now)
+            except Exception as e:     # a bad message never stops the vehicle
+                self.stats["rx_bad"] += 1
+                self._text(6, f"sim: error handling {m.get_type()}: {e}"[:50])
+
+    # -- messages in -------------------------------------------------------------------------------
+    def _for_us(self, target_system: int, target_component: int | None = None) -> bool:
+        if target_system not in (0, self.cfg.sysid):
+            return False
+        return target_component is None or target_component in (0, self.cfg.compid)
+
+    @property
+    def armed(self) -> bool:
+        return self.pilot.armed
+
+    def _handle(self, cl: _Client, m, now: float):
+        typ = m.get_type()
+        if typ == "MANUAL_CONTROL":
+            buttons = int(m.buttons) | (int(getattr(m, "buttons2", 0)) << 16)
+            self._pilot_input(self.pilot.manual_control(now - self.t_boot, m.get_srcSystem(), m.target, m.x, m.y,
+                                                        m.z, m.r, m.s, m.t, buttons))
+            self._flush_events()
+        elif typ == "RC_CHANNELS_OVERRIDE":
+            ch = [getattr(m, f"chan{i}_raw") for i in range(1, 19)]
+            self._pilot_input(self.pilot.rc_channels_override(now - self.t_boot, m.get_srcSystem(),
+                                                              m.target_system, ch))
+        elif typ == "COMMAND_LONG":
+            if self._for_us(m.target_system, m.target_component):
+                self._command(cl, m, now)
+        elif typ == "SET_MODE":
+            if self._for_us(m.target_system):
+                res = self._set_mode(m.custom_mode) if m.base_mode & 1 else M.MAV_RESULT_UNSUPPORTED
+                cl.send(M.MAVLink_command_ack_message(M.MAVLINK_MSG_ID_SET_MODE, res, 0, 0,
+                                                      m.get_srcSystem(), m.get_srcComponent()))
+        elif typ == "REQUEST_DATA_STREAM":
+            if self._for_us(m.target_system, m.target_component):
+                self._request_stream(cl, m.req_stream_id, m.req_message_rate if m.start_stop else 0)
+
+    def _pilot_input(self, accepted: bool):
+        self.stats["pilot_accepted" if accepted else "pilot_ignored"] += 1
+
+    def _command(self, cl: _Client, m, now: float):
+        cmd = m.command
+        res = M.MAV_RESULT_UNSUPPORTED
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            if m.param1 == 1.0:
+                res = self._arm(now)
+            elif m.param1 == 0.0:
+                res = self._disarm(now)
+            else:
+                res = M.MAV_RESULT_DENIED
+        elif cmd == M.MAV_CMD_DO_SET_MODE:
+            res = self._set_mode(int(m.param2)) if int(m.param1) & 1 else M.MAV_RESULT_UNSUPPORTED
+        elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            res = self._set_interval(cl, int(m.param1), m.param2)
+        elif cmd == M.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(m.param1)
+            if mid in SCHEDULABLE or mid in (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT):
+                res = M.MAV_RESULT_ACCEPTED
+        cl.send(M.MAVLink_command_ack_message(cmd, res, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+        if cmd == M.MAV_CMD_REQUEST_MESSAGE and res == M.MAV_RESULT_ACCEPTED:
+            self._send_msg(cl, int(m.param1), now)
+
+    def _arm(self, now: float) -> int:
+        if not self.armed:          # ArduSub arms in every mode (sec. 5)
+            self.pilot.arm(now - self.t_boot)
+            self._flush_events()
+        return M.MAV_RESULT_ACCEPTED
+
+    def _disarm(self, now: float) -> int:
+        self.pilot.disarm(now - self.t_boot)
+        self._flush_events()
+        return M.MAV_RESULT_ACCEPTED
+
+    def _flush_events(self):
+        """The pilot model's STATUSTEXTs ("Arming motors", "Lost manual control", ...)."""
+        ev = self.pilot.events
+        while ev:
+            _, sev, text = ev.pop(0)
+            self._text(sev, text)
+
+    def _set_mode(self, mode: int) -> int:
+        if mode not in SUB_MODES.values():
+            return M.MAV_RESULT_FAILED
+        self.custom_mode = mode
+        return M.MAV_RESULT_ACCEPTED
+
+    def _set_interval(self, cl: _Client, mid: int, interval_us: float) -> int:
+        if mid not in SCHEDULABLE:
+            return M.MAV_RESULT_DENIED          # NAMED_VALUE_FLOAT and unknown ids (sec. 8)
+        if interval_us == 0:
+            cl.interval_s.pop(mid, None)         # back to the stream's rate
+        elif interval_us < 0:
+            cl.interval_s[mid] = -1.0
+        else:
+            if interval_us < MIN_INTERVAL_US:
+                self._text(4, f"Interval {int(interval_us)} us too fast for msg {mid}", only=cl)
+                return M.MAV_RESULT_DENIED
+            cl.interval_s[mid] = min(interval_us, MAX_INTERVAL_US) * 1e-6
+        cl.next_due.pop(mid, None)
+        return M.MAV_RESULT_ACCEPTED
+
+    def _request_stream(self, cl: _Client, stream_id: int, rate_hz: int):
+        ids = list(DEFAULT_STREAM_HZ) if stream_id == 0 else [stream_id]
+        for sid in ids:
+            if sid in cl.stream_hz or sid in DEFAULT_STREAM_HZ:
+                cl.stream_hz[sid] = float(max(0, min(rate_hz, 50)))
+                # ArduPilot resets its messages' intervals to the stream's
+                for mid, st in STREAM_OF.items():
+                    if st == sid:
+                        cl.interval_s.pop(mid, None)
+                        cl.next_due.pop(mid, None)
+
+    def _text(self, severity: int, text: str, only: _Client | None = None):
+        t = self.clock()
+        self.statustexts.append((t, severity, text))
+        msg = M.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+        for cl in ([only] if only is not None else list(self.clients)):
+            cl.send(msg)
+
+    # -- physics -----------------------------------------------------------------------------------
+    def _step(self, t: float, h: float, now: float):
+        """One ArduSub loop at sim time t (seconds since boot): 50 Hz channel read and failsafe
+        check, mixing, thrusters, plant; the object's pose measurement."""
+        p = self.pilot
+        changed = p.update(t)
+        if p.events:
+            self._flush_events()
+        if p.armed != self._servo_armed or (changed and p.armed):
+            # the mixer runs on what the 50 Hz read left in the channels (sec. 1 timing)
+            self._servo_armed = p.armed
+            self.servo_pwm = (self.motors.pwm(self.motors.mix(*p.motor_inputs())) if p.armed
+                              else self.motors.neutral_pwm())
+            self.bank.set_pwm(self.servo_pwm)
+        F = self.bank.advance(h)
+        tau = self.bank.wrench(F)
+        self.plant.advance(tau, h)
+        self.stats["steps"] += 1
+        self._meas = None
+        self._object(t, now)
+
+    def failsafe(self) -> bool:
+        return bool(self.pilot.failsafe_pilot_input) and self.cfg.fs_pilot_input != 0
+
+    # -- what the sensors see ----------------------------------------------------------------------
+    def _measure(self, now: float):
+        """Vehicle state as telemetry reports it at `now` (one draw per loop)."""
+        if self._meas is not None:
+            return self._meas
+        pl = self.plant
+        R = pl.R_WB
+        nu = pl.nu
+        p, v_W, w_B = pl.p_WB, R @ nu[:3], nu[3:]
+        if self.telemetry is not None:
+            att, pos = self.telemetry.observe(now - self.t_boot, p, R, v_W, w_B)
+            q, w_B, p, v_W = att.q_WB, att.w_B, pos.p_W, pos.v_W
+        else:
+            q = R_to_quat(R)
+        self._meas = (q, np.asarray(w_B, float), np.asarray(p, float), np.asarray(v_W, float))
+        return self._meas
+
+    def _object(self, t: float, now: float):
+        if self.pose_sink is None:
+            return
+        if t >= self._next_pose:
+            self._next_pose = max(self._next_pose + 1.0 / self.cfg.pose_hz, t)
+            om = self.cfg.obj.motion(t)
+            pl = self.plant
+            if self.pose_sensor is not None:
+                for s in self.pose_sensor.observe(t, pl.p_WB, pl.R_WB, om.p_WC, om.R_WC):
+                    self._pose_queue.append((s.t_rx, s.t, s.frame, s.p, s.q))
+            else:
+                R = pl.R_WB
+                if self.cfg.pose_frame == "body":
+                    p, Rc = R.T @ (om.p_WC - pl.p_WB), R.T @ om.R_WC
+                else:
+                    p, Rc = om.p_WC, om.R_WC
+                self._pose_queue.append((t, t, self.cfg.pose_frame, p, R_to_quat(Rc)))
+        while self._pose_queue and self._pose_queue[0][0] <= t + 1e-9:
+            _, t_meas, frame, p, q = self._pose_queue.pop(0)
+            t_ns = int((self.t_boot + t_meas + self._wall_minus_mono) * 1e9)
+            try:
+                self.pose_sink(t_ns, frame, [float(v) for v in p], [float(v) for v in q])
+            except Exception as e:      # a failing publisher must not stop the vehicle
+                self.stats["pose_sink_errors"] = self.stats.get("pose_sink_errors", 0) + 1
+                if self.stats["pose_sink_errors"] == 1:
+                    print(f"sim: pose publisher failed: {e!r}", file=sys.stderr)
+
+    # -- messages out ------------------------------------------------------------------------------
+    def _telemetry(self, now: float):
+        if now >= self._next_hb:
+            self._next_hb += 1.0
+            if now - self._next_hb > 1.0:
+                self._next_hb = now + 1.0
+            for cl in list(self.clients):
+                self._send_msg(cl, M.MAVLINK_MSG_ID_HEARTBEAT, now)
+        for cl in list(self.clients):
+            for mid in SCHEDULABLE | {M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT}:
+                per = cl.period_of(mid)
+                if per is None:
+                    continue
+                due = cl.next_due.get(mid)
+                if due is None:
+                    cl.next_due[mid] = now + per
+                    continue
+                if now + 1e-4 >= due:
+                    self._send_msg(cl, mid, now)
+                    due += per
+                    cl.next_due[mid] = due if due > now - per else now + per
+
+    def system_status(self) -> int:
+        if self.failsafe():
+            return M.MAV_STATE_CRITICAL
+        return M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
+
+    def _send_msg(self, cl: _Client, mid: int, now: float):
+        bms = self.boot_ms(now)
+        if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
+            base = 81 | (8 if self.custom_mode in _GUIDED_FLAG_MODES else 0) | (128 if self.armed else 0)
+            cl.send(M.MAVLink_heartbeat_message(MAV_TYPE_SUBMARINE, MAV_AUTOPILOT_ARDUPILOTMEGA, base,
+                                                self.custom_mode, self.system_status(), 3))
+            return
+        if mid == M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+            for name in NAMED_VALUES:
+                val = self.pilot.gain if name == "PilotGain" else 0.0
+                cl.send(M.MAVLink_named_value_float_message(bms, name.encode(), val))
+            return
+        if mid == M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            pw = list(self.servo_pwm) + [0] * (16 - len(self.servo_pwm))
+            us = int((now - self.t_boot) * 1e6) & 0xFFFFFFFF
+            cl.send(M.MAVLink_servo_output_raw_message(us, 0, *pw))
+            return
+        if mid == M.MAVLINK_MSG_ID_RC_CHANNELS:
+            ch = list(self.pilot.radio_in)[:18]
+            n = len(ch)
+            ch += [0] * (18 - n)
+            cl.send(M.MAVLink_rc_channels_message(bms, n, *ch, 255))
+            return
+        if mid == M.MAVLINK_MSG_ID_SYS_STATUS:
+            cl.send(M.MAVLink_sys_status_message(0, 0, 0, 100, int(self.cfg.battery_v * 1000), -1, -1,
+                                                 0, 0, 0, 0, 0, 0))
+            return
+        if mid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
+            cl.send(M.MAVLink_system_time_message(int((now + self._wall_minus_mono) * 1e6), bms))
+            return
+        q, w, p, v = self._measure(now)
+        if mid == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            cl.send(M.MAVLink_attitude_quaternion_message(bms, *(float(x) for x in q), *(float(x) for x in w),
+                                                          (0, 0, 0, 0)))
+        elif mid in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_AHRS2, M.MAVLINK_MSG_ID_VFR_HUD,
+                     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+            from relsvc.core.so3 import quat_to_R
+            rpy = R_to_euler(quat_to_R(q))
+            lat = HOME[0] + math.degrees(p[0] / EARTH_R)
+            lon = HOME[1] + math.degrees(p[1] / (EARTH_R * math.cos(math.radians(HOME[0]))))
+            alt = HOME[2] - p[2]
+            hdg = math.degrees(rpy[2]) % 360.0
+            if mid == M.MAVLINK_MSG_ID_ATTITUDE:
+                cl.send(M.MAVLink_attitude_message(bms, *(float(x) for x in rpy), *(float(x) for x in w)))
+            elif mid == M.MAVLINK_MSG_ID_AHRS2:
+                cl.send(M.MAVLink_ahrs2_message(*(float(x) for x in rpy), float(alt), int(lat * 1e7), int(lon * 1e7)))
+            elif mid == M.MAVLINK_MSG_ID_VFR_HUD:
+                gs = float(math.hypot(v[0], v[1]))
+                thr_pct = int(round(50 + 50 * float(self.pilot.motor_inputs()[3]))) if self.armed else 50
+                cl.send(M.MAVLink_vfr_hud_message(gs, gs, int(hdg) % 360, thr_pct, float(alt), float(-v[2])))
+            else:
+                cl.send(M.MAVLink_global_position_int_message(
+                    bms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-p[2] * 1000),
+                    int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), int(hdg * 100) % 36000))
+        elif mid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            cl.send(M.MAVLink_local_position_ned_message(bms, *(float(x) for x in p), *(float(x) for x in v)))
+
+
+# -- command line --------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="relsvc sim", description=(
+        "A simulated ArduSub vehicle (BlueROV2 / Heavy) on MAVLink, paced in real time, "
+        "behaving on the wire like ArduSub SITL; the drifting object is published on zenoh."))
+    d = SimConfig()
+    ap.add_argument("--listen", action="append", metavar="tcp:HOST:PORT|udp:HOST:PORT|udpout:HOST:PORT",
+                    help=f"where to speak MAVLink (repeatable; default {d.listen[0]}, as SITL's SERIAL0)")
+    ap.add_argument("--sysid", type=int, default=d.sysid, help="SYSID_THISMAV / MAV_SYSID (default 1)")
+    ap.add_argument("--gcs-sysid", type=int, default=d.gcs_sysid,
+                    help="SYSID_MYGCS / MAV_GCS_SYSID: the only sender whose pilot input counts (default 255)")
+    ap.add_argument("--frame", choices=("vectored", "vectored_6dof"), default=d.frame)
+    ap.add_argument("--gain", type=float, default=d.js_gain_default, help="JS_GAIN_DEFAULT (PilotGain at boot)")
+    ap.add_argument("--fs-pilot-input", type=int, choices=(0, 1, 2), default=d.fs_pilot_input)
+    ap.add_argument("--fs-pilot-timeout", type=float, default=d.fs_pilot_timeout_s)
+    ap.add_argument("--noise", action="store_true", help="telemetry and object pose through sim/sensors.py")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--pose-hz", type=float, default=d.pose_hz)
+    ap.add_argument("--pose-frame", choices=("body", "world"), default=d.pose_frame)
+    ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    ap.add_argument("--loop-hz", type=float, default=d.loop_hz)
+    return ap
+
+
+def config_from_args(args) -> SimConfig:
+    return SimConfig(listen=tuple(args.listen) if args.listen else SimConfig().listen, sysid=args.sysid,
+                     gcs_sysid=args.gcs_sysid, frame=args.frame, js_gain_default=args.gain,
+                     fs_pilot_input=args.fs_pilot_input, fs_pilot_timeout_s=args.fs_pilot_timeout,
+                     noise=args.noise, seed=args.seed, pose_hz=args.pose_hz, pose_frame=args.pose_frame,
+                     loop_hz=args.loop_hz)
+
+
+def main(argv=None, pose_sink=None) -> int:
+    """`relsvc sim`. pose_sink(t_ns, frame, p, q) publishes the object's pose (the caller builds
+    it from relsvc.io.zenoh); without one the object is not published."""
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        sim = SimArduSub(cfg, pose_sink=pose_sink)
+    except (ValueError, OSError) as e:
+        print(f"relsvc sim: {e}", file=sys.stderr)
+        return 2
+    stop = lambda *_: sim.stop_soon()   # noqa: E731
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    print(f"relsvc sim: ArduSub ({cfg.frame}) sysid {cfg.sysid}, GCS sysid {cfg.gcs_sysid}, on "
+          f"{', '.join(cfg.listen)}; object pose {'published' if pose_sink else 'not published'}",
+          file=sys.stderr, flush=True)
+    try:
+        sim.run(duration=args.duration)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        sim.close()
+    st = sim.stats
+    print(f"relsvc sim: stopped after {st['steps']} steps, {st['overruns']} overruns, "
+          f"pilot input accepted {st['pilot_accepted']} / ignored {st['pilot_ignored']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
