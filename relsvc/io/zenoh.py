@@ -1,0 +1,543 @@
+"""Zenoh adapter: the object's pose in, the daemon's status, liveliness and commands out.
+
+Decode only, no control math, and nothing slow on zenoh's threads: the pose subscriber's
+callback decodes and stores the newest sample; the command queryable's callback checks and
+enqueues the command and replies; the control loop takes both when it wants (`latest_pose()`,
+`take_commands()`). A payload that cannot be used is counted under the reason it failed and
+dropped; nothing a peer sends can raise into zenoh's threads or the loop.
+
+Pose formats (detected from the sample's encoding, else from the first bytes):
+- JSON `{"t_ns": int, "frame": "body"|"world", "p": [x, y, z], "q": [w, x, y, z]}`: `t_ns` is
+  when the pose was measured, wall clock (ns since the Unix epoch); "body": C in B, "world": C in
+  W; extra keys are ignored.
+- ROS 2 geometry_msgs/msg/PoseStamped in CDR (XCDR1, with its 4-byte encapsulation header), as
+  zenoh-bridge-ros2dds forwards it (key `diver/pose` for topic /diver/pose) and rmw_zenoh
+  publishes it (key `<domain>/diver/pose/geometry_msgs::msg::dds_::PoseStamped_/<type hash>`).
+  header.frame_id says body or world through `zenoh.frame_ids`; orientation is (x, y, z, w) on
+  the wire and becomes (w, x, y, z).
+
+Time rule. The message's stamp is wall-clock time; the controller's clock is the daemon's
+monotonic clock. On arrival both clocks are read together (t_rx, wall_rx) and the sample's age
+on the wall clock is carried over: t = t_rx - (wall_rx - stamp). This needs the sender's clock
+synchronised with ours (same computer, or NTP/chrony on the tether); a stamp more than
+`max_future_s` ahead is rejected as "future", one older than `max_age_s` as "stale", and one
+slightly ahead (skew within the tolerance) is taken as measured on arrival (t = t_rx). With
+`stamp = "receive"` the arrival time is the measurement time (senders without a synced clock).
+A sample whose stamp is not newer than the newest accepted one's, or whose t would not grow, is
+rejected as "out_of_order".
+"""
+from __future__ import annotations
+
+import json
+import math
+import queue
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from relsvc.config import ConfigError, ZenohConfig
+from relsvc.core.samples import PoseSample
+
+import zenoh
+
+MAX_PAYLOAD = 4096              # a pose is < 200 bytes; bigger is not a pose, don't parse it
+MAX_FRAME_ID = 255
+POSE_STAMPED_TYPE = "geometry_msgs::msg::dds_::PoseStamped_"
+# RIHS01 type hash of geometry_msgs/msg/PoseStamped (rosidl type description, SHA-256)
+POSE_STAMPED_HASH = "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
+CDR_LE, CDR_BE = b"\x00\x01", b"\x00\x00"
+
+REASONS = ("empty", "too_large", "unknown_format", "malformed", "bad_encapsulation",
+           "missing_field", "wrong_type", "wrong_size", "non_finite", "out_of_range",
+           "non_unit_quaternion", "bad_frame", "unknown_frame_id", "future", "stale",
+           "out_of_order", "internal")
+
+
+class Reject(Exception):
+    """A payload that is not a usable pose; `reason` is one of REASONS."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+@dataclass(frozen=True)
+class PoseMessage:
+    """A pose as it came off the wire, before the time rule."""
+    stamp_ns: int               # wall clock, ns since the epoch
+    frame: str                  # "body" | "world"
+    p: tuple                    # 3 floats
+    q: tuple                    # (w, x, y, z), as sent (not normalised)
+    fmt: str                    # "json" | "cdr"
+    frame_id: str | None = None
+
+
+# -- key expressions ----------------------------------------------------------------------------
+
+def ros2_bridge_key(topic: str, namespace: str = "") -> str:
+    """zenoh-bridge-ros2dds: the ROS 2 name without its leading '/', under the bridge namespace."""
+    name = topic.strip("/")
+    ns = namespace.strip("/")
+    return f"{ns}/{name}" if ns else name
+
+
+def rmw_zenoh_key(topic: str, domain: int | str = 0, type_hash: str = POSE_STAMPED_HASH) -> str:
+    """rmw_zenoh: <domain>/<name>/<dds type>/<type hash>; '*' as domain or hash subscribes to any."""
+    return f"{domain}/{topic.strip('/')}/{POSE_STAMPED_TYPE}/{type_hash}"
+
+
+# -- encoders (the example publisher, the simulator, tests) ------------------------------------
+
+def encode_pose_json(t_ns: int, frame: str, p, q_wxyz) -> bytes:
+    return json.dumps({"t_ns": int(t_ns), "frame": frame, "p": [float(v) for v in p],
+                       "q": [float(v) for v in q_wxyz]}, allow_nan=False).encode()
+
+
+def encode_pose_stamped(t_ns: int, frame_id: str, p, q_wxyz) -> bytes:
+    """geometry_msgs/msg/PoseStamped, XCDR1 little endian with its encapsulation header."""
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    fid = frame_id.encode() + b"\0"
+    body = struct.pack("<iII", sec, nanosec, len(fid)) + fid
+    body += b"\0" * (-len(body) % 8)            # float64 alignment, counted after the header
+    w, x, y, z = (float(v) for v in q_wxyz)
+    return CDR_LE + b"\x00\x00" + body + struct.pack("<7d", *(float(v) for v in p), x, y, z, w)
+
+
+# -- decoders: bytes -> PoseMessage or Reject ---------------------------------------------------
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def decode_pose_json(buf: bytes) -> PoseMessage:
+    try:
+        d = json.loads(buf)
+    except (ValueError, RecursionError) as e:       # includes invalid UTF-8
+        raise Reject("malformed", f"not JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise Reject("malformed", f"expected a JSON object, got {type(d).__name__}")
+    for k in ("t_ns", "frame", "p", "q"):
+        if k not in d:
+            raise Reject("missing_field", k)
+    t, frame, p, q = d["t_ns"], d["frame"], d["p"], d["q"]
+    if not isinstance(t, int) or isinstance(t, bool):
+        raise Reject("wrong_type", f"t_ns must be an integer (ns), got {type(t).__name__}")
+    if not isinstance(frame, str):
+        raise Reject("wrong_type", "frame must be a string")
+    if frame not in ("body", "world"):
+        raise Reject("bad_frame", f"frame must be 'body' or 'world', got {frame[:20]!r}")
+    for name, v, n in (("p", p, 3), ("q", q, 4)):
+        if not isinstance(v, list) or not all(_is_num(x) for x in v):
+            raise Reject("wrong_type", f"{name} must be a list of numbers")
+        if len(v) != n:
+            raise Reject("wrong_size", f"{name} must have {n} numbers, got {len(v)}")
+    try:
+        pf = tuple(float(x) for x in p)
+        qf = tuple(float(x) for x in q)
+    except OverflowError:                           # a huge JSON integer
+        raise Reject("non_finite", "number out of float range") from None
+    return PoseMessage(t, frame, pf, qf, "json")
+
+
+def decode_pose_stamped(buf: bytes) -> tuple[int, int, str, tuple, tuple]:
+    """(sec, nanosec, frame_id, position xyz, orientation xyzw) of a CDR PoseStamped."""
+    if len(buf) < 4:
+        raise Reject("wrong_size", f"{len(buf)} bytes")
+    head = bytes(buf[:2])
+    if head == CDR_LE:
+        e = "<"
+    elif head == CDR_BE:
+        e = ">"
+    else:   # XCDR2 (0x0006..0x000b) and anything else: not what ROS 2 PoseStamped travels as
+        raise Reject("bad_encapsulation", f"encapsulation {head.hex()}")
+    b = memoryview(buf)[4:]
+    if len(b) < 12:
+        raise Reject("wrong_size", f"{len(buf)} bytes: header truncated")
+    sec, nanosec, n = struct.unpack_from(e + "iII", b, 0)
+    if n < 1 or n > MAX_FRAME_ID + 1:
+        raise Reject("malformed", f"frame_id length {n}")
+    if len(b) < 12 + n:
+        raise Reject("wrong_size", f"{len(buf)} bytes: frame_id truncated")
+    raw = bytes(b[12:12 + n])
+    if raw[-1:] != b"\0":
+        raise Reject("malformed", "frame_id not NUL-terminated")
+    try:
+        frame_id = raw[:-1].decode("utf-8")
+    except UnicodeDecodeError:
+        raise Reject("malformed", "frame_id not UTF-8") from None
+    off = 12 + n
+    off += -off % 8
+    need = off + 56
+    # DDS may pad a sample to a multiple of 4; anything more is not this type
+    if len(b) < need or len(b) - need > 7:
+        raise Reject("wrong_size", f"{len(buf)} bytes, expected {need + 4}")
+    vals = struct.unpack_from(e + "7d", b, off)
+    if nanosec >= 1_000_000_000:
+        raise Reject("out_of_range", f"nanosec {nanosec}")
+    return sec, nanosec, frame_id, vals[:3], vals[3:]
+
+
+def decode_pose(buf: bytes, encoding: str | None, frame_ids: dict) -> PoseMessage:
+    """Either format, chosen by the zenoh encoding when it says, else by the first bytes."""
+    if not buf:
+        raise Reject("empty")
+    if len(buf) > MAX_PAYLOAD:
+        raise Reject("too_large", f"{len(buf)} bytes")
+    enc = (encoding or "").lower()
+    if "json" in enc:
+        fmt = "json"
+    elif "cdr" in enc:
+        fmt = "cdr"
+    elif buf.lstrip()[:1] == b"{":
+        fmt = "json"
+    elif buf[:1] == b"\x00":
+        fmt = "cdr"
+    else:
+        raise Reject("unknown_format", f"encoding {encoding!r}, first byte {buf[:1].hex()}")
+    if fmt == "json":
+        return decode_pose_json(buf)
+    sec, nanosec, frame_id, pos, quat = decode_pose_stamped(buf)
+    frame = frame_ids.get(frame_id)
+    if frame is None:
+        raise Reject("unknown_frame_id", f"{frame_id[:40]!r} (map it in zenoh.frame_ids)")
+    x, y, z, w = quat
+    return PoseMessage(sec * 1_000_000_000 + nanosec, frame, tuple(pos), (w, x, y, z), "cdr", frame_id)
+
+
+class PoseDecoder:
+    """Validation and the time rule; keeps the newest accepted sample and the counters.
+    Thread-safe; `on_payload` is what the zenoh callback calls."""
+
+    def __init__(self, cfg: ZenohConfig, mono: Callable[[], float] = time.monotonic,
+                 wall_ns: Callable[[], int] = time.time_ns):
+        self.cfg = cfg
+        self._frame_ids = dict(cfg.frame_ids)
+        self._mono = mono
+        self._wall_ns = wall_ns
+        self._lock = threading.Lock()
+        self._latest: PoseSample | None = None
+        self._latest_stamp = None
+        self._accepted = 0
+        self._by_format = {"json": 0, "cdr": 0}
+        self._rejected = {r: 0 for r in REASONS}
+        self._last_reject: str | None = None
+
+    def on_payload(self, buf: bytes, encoding: str | None = None) -> PoseSample | None:
+        t_rx = self._mono()
+        wall_rx = self._wall_ns()
+        try:
+            msg = decode_pose(buf, encoding, self._frame_ids)
+            sample = self._check(msg, t_rx, wall_rx)
+        except Reject as r:
+            self._count(r.reason, str(r))
+            return None
+        except Exception as e:          # a decoder bug must not reach zenoh's thread
+            self._count("internal", f"{type(e).__name__}: {e}")
+            return None
+        with self._lock:
+            # newest by the sender's stamp; and t must grow too (an estimator divides by it)
+            if self._latest is not None and (sample.t <= self._latest.t or (
+                    self.cfg.stamp == "sender" and msg.stamp_ns <= self._latest_stamp)):
+                self._rejected["out_of_order"] += 1
+                self._last_reject = "out_of_order: not newer than the newest accepted sample"
+                return None
+            self._latest = sample
+            self._latest_stamp = msg.stamp_ns
+            self._accepted += 1
+            self._by_format[msg.fmt] += 1
+        return sample
+
+    def _count(self, reason: str, text: str) -> None:
+        with self._lock:
+            self._rejected[reason] += 1
+            self._last_reject = text[:200]
+
+    def _check(self, m: PoseMessage, t_rx: float, wall_rx: int) -> PoseSample:
+        cfg = self.cfg
+        if not all(math.isfinite(v) for v in m.p + m.q):
+            raise Reject("non_finite", "p or q")
+        if math.sqrt(sum(v * v for v in m.p)) > cfg.max_position_m:
+            raise Reject("out_of_range", f"|p| beyond {cfg.max_position_m} m")
+        nq = math.sqrt(sum(v * v for v in m.q))
+        if abs(nq - 1.0) > cfg.quat_norm_tol:
+            raise Reject("non_unit_quaternion", f"|q| = {nq:.6g}")
+        if cfg.stamp == "receive":
+            t = t_rx
+        else:
+            age_ns = wall_rx - m.stamp_ns
+            if age_ns < -cfg.max_future_s * 1e9:
+                raise Reject("future", f"stamp {-age_ns / 1e9:.3f} s ahead of our clock")
+            if age_ns > cfg.max_age_s * 1e9:
+                raise Reject("stale", f"stamp {age_ns / 1e9:.3f} s old on arrival")
+            t = t_rx - max(age_ns, 0) * 1e-9
+        q = np.array(m.q) / nq          # renormalised within the tolerance
+        return PoseSample(t=t, t_rx=t_rx, frame=m.frame, p=np.array(m.p), q=q)
+
+    def latest(self) -> PoseSample | None:
+        return self._latest             # one reference read: atomic
+
+    def counters(self) -> dict:
+        with self._lock:
+            return {"accepted": self._accepted, "by_format": dict(self._by_format),
+                    "rejected": {k: v for k, v in self._rejected.items() if v},
+                    "rejected_total": sum(self._rejected.values()),
+                    "last_reject": self._last_reject}
+
+
+# -- commands -----------------------------------------------------------------------------------
+
+COMMANDS = ("engage", "disengage", "reference")
+
+
+@dataclass(frozen=True)
+class Command:
+    id: int
+    cmd: str                    # "engage" | "disengage" | "reference"
+    t_rx: float                 # daemon monotonic clock [s]
+    kind: str | None = None     # reference kind (cmd "reference")
+    params: dict = field(default_factory=dict)
+    reference: Any = None       # the trajectory object built from kind + params (checked)
+
+
+# -- sessions -----------------------------------------------------------------------------------
+
+class ZenohError(RuntimeError):
+    pass
+
+
+def session_config(cfg: ZenohConfig) -> "zenoh.Config":
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(cfg.mode))
+    c.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    c.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
+    return c
+
+
+_log_init = False
+
+
+def open_session(cfg: ZenohConfig) -> "zenoh.Session":
+    global _log_init
+    if not _log_init:
+        zenoh.init_log_from_env_or("error")
+        _log_init = True
+    try:
+        return zenoh.open(session_config(cfg))
+    except Exception as e:
+        raise ZenohError(f"zenoh: cannot open a {cfg.mode} session (listen {list(cfg.listen)}, "
+                         f"connect {list(cfg.connect)}): {e}") from None
+
+
+def _status_json(d: dict) -> bytes:
+    from relsvc.io.recorder import encode      # the same JSON rules as the log (NaN -> null)
+    return encode(d)[0]
+
+
+class ZenohLink:
+    """The daemon's zenoh side. open() declares: a subscriber per pose key, a publisher on the
+    status key fed by a thread at status_hz, a liveliness token, and the command queryable.
+    `reference` (a config.ReferenceConfig) lets the queryable check reference selections."""
+
+    def __init__(self, cfg: ZenohConfig, reference=None, *, mono: Callable[[], float] = time.monotonic,
+                 command_queue: int = 32):
+        self.cfg = cfg
+        self._reference = reference
+        self._mono = mono
+        self.poses = PoseDecoder(cfg, mono=mono)
+        self._cmds: queue.Queue = queue.Queue(maxsize=command_queue)
+        self._cmd_lock = threading.Lock()
+        self._cmd_id = 0
+        self._cmd_counts = {"accepted": 0, "refused": 0}
+        self._status: dict | None = None
+        self._status_sent = 0
+        self._stop = threading.Event()
+        self._session = None
+        self._entities: list = []
+        self._thread: threading.Thread | None = None
+
+    # lifecycle
+    def open(self) -> "ZenohLink":
+        s = open_session(self.cfg)
+        self._session = s
+        try:
+            for key in self.cfg.pose_keys:
+                self._entities.append(s.declare_subscriber(key, self._on_pose))
+            self._pub = s.declare_publisher(self.cfg.status_key, encoding=zenoh.Encoding.APPLICATION_JSON)
+            self._entities.append(self._pub)
+            self._entities.append(s.liveliness().declare_token(self.cfg.liveliness_key))
+            self._entities.append(s.declare_queryable(self.cfg.cmd_key, self._on_query))
+        except Exception as e:
+            s.close()
+            self._session = None
+            raise ZenohError(f"zenoh: cannot declare the daemon's keys: {e}") from None
+        self._thread = threading.Thread(target=self._status_loop, name="relsvc-zenoh-status", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+        if self._session is not None:
+            for e in reversed(self._entities):
+                try:
+                    e.undeclare()
+                except Exception:
+                    pass
+            self._entities.clear()
+            self._session.close()
+            self._session = None
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def session(self):
+        return self._session
+
+    # pose in (zenoh thread)
+    def _on_pose(self, sample) -> None:
+        try:
+            buf = sample.payload.to_bytes()
+            enc = str(sample.encoding)
+        except Exception as e:
+            self.poses._count("internal", f"{type(e).__name__}: {e}")
+            return
+        self.poses.on_payload(buf, enc)
+
+    def latest_pose(self) -> PoseSample | None:
+        return self.poses.latest()
+
+    # status out
+    def set_status(self, status: dict) -> None:
+        """The loop hands the newest status; the status thread publishes it at status_hz.
+        Do not change the dict afterwards (hand a new one each time)."""
+        self._status = status
+
+    def _status_loop(self) -> None:
+        period = 1.0 / self.cfg.status_hz
+        nxt = time.monotonic()
+        while not self._stop.is_set():
+            st = self._status
+            if st is not None:
+                try:
+                    self._pub.put(_status_json(st))
+                    self._status_sent += 1
+                except Exception:
+                    pass                # a closed session at shutdown, or an unencodable dict
+            nxt += period
+            self._stop.wait(max(0.0, nxt - time.monotonic()))
+
+    # commands (zenoh thread): check, enqueue, reply
+    def _on_query(self, query) -> None:
+        try:
+            reply = self._command(query)
+        except Exception as e:          # never let a peer's request raise into zenoh
+            reply = {"accepted": False, "error": f"internal error: {type(e).__name__}: {e}"}
+        with self._cmd_lock:
+            self._cmd_counts["accepted" if reply.get("accepted") else "refused"] += 1
+        try:
+            query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception:
+            pass
+
+    def _command(self, query) -> dict:
+        t_rx = self._mono()
+        req: dict = {}
+        payload = query.payload
+        if payload is not None and len(payload.to_bytes()) > 0:
+            raw = payload.to_bytes()
+            if len(raw) > MAX_PAYLOAD:
+                return {"accepted": False, "error": f"request too large ({len(raw)} bytes)"}
+            try:
+                req = json.loads(raw)
+            except ValueError as e:
+                return {"accepted": False, "error": f"request is not JSON: {e}"}
+            if not isinstance(req, dict):
+                return {"accepted": False, "error": "request must be a JSON object like {\"cmd\": \"engage\"}"}
+        else:       # selector parameters: relsvc/cmd?cmd=reference;kind=hold
+            params = query.parameters
+            for k in ("cmd", "kind"):
+                v = params.get(k)
+                if v is not None:
+                    req[k] = v
+        cmd = req.get("cmd")
+        if cmd not in COMMANDS:
+            return {"accepted": False,
+                    "error": f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}"}
+        kind, params, ref = None, {}, None
+        if cmd == "reference":
+            kind = req.get("kind")
+            params = req.get("params", {})
+            if not isinstance(kind, str):
+                return {"accepted": False, "error": "reference: 'kind' is required (petal, hold, circle)"}
+            if not isinstance(params, dict):
+                return {"accepted": False, "error": "reference: 'params' must be an object"}
+            if self._reference is not None:
+                try:
+                    ref = self._reference.build(kind, params)
+                except ConfigError as e:
+                    return {"accepted": False, "error": str(e)}
+        with self._cmd_lock:
+            self._cmd_id += 1
+            c = Command(self._cmd_id, cmd, t_rx, kind, params, ref)
+            try:
+                self._cmds.put_nowait(c)
+            except queue.Full:
+                return {"accepted": False, "error": f"busy: {self._cmds.qsize()} commands waiting for the loop"}
+        out = {"accepted": True, "id": c.id, "cmd": cmd,
+               "note": "queued for the control loop; its outcome shows in the status"}
+        if kind is not None:
+            out["kind"] = kind
+        return out
+
+    def take_commands(self) -> list[Command]:
+        """Every command queued since the last call, oldest first (never blocks)."""
+        out = []
+        while True:
+            try:
+                out.append(self._cmds.get_nowait())
+            except queue.Empty:
+                return out
+
+    def counters(self) -> dict:
+        with self._cmd_lock:
+            cmds = dict(self._cmd_counts)
+        return {"pose": self.poses.counters(), "commands": cmds, "status_sent": self._status_sent}
+
+
+class PosePublisher:
+    """Publishes object poses the way the recognition module does: JSON on relsvc/object/pose,
+    or a ROS 2 PoseStamped in CDR (then the key decides: a bridge or rmw_zenoh key)."""
+
+    def __init__(self, session, key: str = "relsvc/object/pose", fmt: str = "json",
+                 frame_ids: dict | None = None):
+        if fmt not in ("json", "cdr"):
+            raise ValueError(f"fmt must be 'json' or 'cdr', got {fmt!r}")
+        self.fmt = fmt
+        self.key = key
+        self._frame_ids = frame_ids or {"body": "base_link", "world": "map"}
+        enc = zenoh.Encoding.APPLICATION_JSON if fmt == "json" else \
+            zenoh.Encoding.APPLICATION_CDR.with_schema("geometry_msgs/msg/PoseStamped")
+        self._pub = session.declare_publisher(key, encoding=enc, express=True)
+
+    def put(self, t_ns: int, frame: str, p, q_wxyz) -> None:
+        if frame not in ("body", "world"):
+            raise ValueError(f"frame must be 'body' or 'world', got {frame!r}")
+        if self.fmt == "json":
+            data = encode_pose_json(t_ns, frame, p, q_wxyz)
+        else:
+            data = encode_pose_stamped(t_ns, self._frame_ids[frame], p, q_wxyz)
+        self._pub.put(data)
+
+    def close(self) -> None:
+        self._pub.undeclare()
