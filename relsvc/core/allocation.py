@@ -1,0 +1,763 @@
+"""The controller's side of actuation on an ArduSub vehicle in MANUAL mode: desired wrench in
+{B} -> MANUAL_CONTROL (x, y, z, r, s, t) integers (and the equivalent RC override PWMs), and the
+forward model of what those commands really produce, which the TDC uses as tau(t-L)
+(equations.md: "tau(t-L) must be the wrench the thrusters really produced").
+
+The chain modelled (../shared/reference/ardusub.md sections 1-3 and 8, bluerov2.md section 2):
+  MANUAL_CONTROL -> RC channel = trunc(x * 0.4 gain + 1500) (float32), clamped 1100..1900
+  -> read at 50 Hz -> norm = (pwm - 1500) / 400 -> AP_Motors6DOF mixing (factor tables,
+  6DOF normalisation or vectored clipping with the forward/vertical coupling limit,
+  MOT_n_DIRECTION) -> motor PWM = trunc(1500 + 400 out) -> T200 static thrust (table, with its
+  dead band and weaker reverse) -> first-order thrust lag -> tau = T F.
+
+The inverse works group by group. Each motor belongs to one mixing group that ArduSub drives
+with three (or two) pilot axes: the horizontal thrusters with yaw/forward/lateral for X, Y, N,
+the vertical thrusters with roll/pitch/throttle for Z, K, M (roll/throttle for Z, K on the
+6-thruster frame, whose pitch is unactuated). In a group of k = p + 1 motors driven by p inputs
+the motor outputs y must lie in the mixer's range (m . y = 0 for the unit normal m) and the
+thrusts must give the wanted wrench (F = F0 + lambda n, n spanning null(T_g)). With the
+monotone inverse thrust curve G, m . G(F0 + lambda n) is monotone in lambda: one scalar root
+gives the exact thrusts, dead band and nonlinearity included. Saturation scales each group's
+request along its own ray (direction kept within the group, never a sign flipped).
+
+Pure: numpy and the standard library only; no clock, no I/O. Per-tick code is plain floats
+(faster than numpy at this size); matrices are precomputed at construction.
+"""
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import dataclass, field
+
+import numpy as np
+
+AXES = ("X", "Y", "Z", "K", "M", "N")
+X, Y, Z, K, M, N = range(6)
+# pilot inputs of the motor library, in this order everywhere here
+ROLL, PITCH, YAW, THR, FWD, LAT = range(6)
+PILOT_AXES = ("roll", "pitch", "yaw", "throttle", "forward", "lateral")
+# RC channel (1-based) of each pilot input (ArduSub radio.cpp; ardusub.md section 2)
+CHANNEL_OF = (2, 1, 4, 3, 5, 6)
+
+FRAME_VECTORED = 1          # FRAME_CONFIG 1, SUB_FRAME_VECTORED: BlueROV2, 6 thrusters
+FRAME_VECTORED_6DOF = 2     # FRAME_CONFIG 2, SUB_FRAME_VECTORED_6DOF: BlueROV2 Heavy, 8 thrusters
+
+# AP_Motors6DOF factor tables (roll, pitch, yaw, throttle, forward, lateral), ardusub.md s. 3
+_HZ = ((0, 0, 1, 0, -1, 1), (0, 0, -1, 0, -1, -1), (0, 0, -1, 0, 1, 1), (0, 0, 1, 0, 1, -1))
+MIX_FACTORS = {
+    FRAME_VECTORED: _HZ + ((1, 0, 0, -1, 0, 0), (-1, 0, 0, -1, 0, 0)),
+    FRAME_VECTORED_6DOF: _HZ + ((1, -1, 0, -1, 0, 0), (-1, -1, 0, -1, 0, 0),
+                                (1, 1, 0, -1, 0, 0), (-1, 1, 0, -1, 0, 0)),
+}
+_FWD_COUPLING_DIRECTION = (-1, -1, 1, 1, 0, 0, 0, 0)
+
+# (motors, pilot inputs, wrench axes) of each mixing group, in solve order
+_GROUPS = {
+    FRAME_VECTORED_6DOF: (((0, 1, 2, 3), (YAW, FWD, LAT), (X, Y, N)),
+                          ((4, 5, 6, 7), (ROLL, PITCH, THR), (Z, K, M))),
+    FRAME_VECTORED: (((0, 1, 2, 3), (YAW, FWD, LAT), (X, Y, N)),
+                     ((4, 5), (ROLL, THR), (Z, K))),
+}
+
+_F32 = np.float32
+
+
+def _f32_channel(x, scale, base):
+    """ArduSub's trunc(float32(x * scale) + base) for arrays of integers x (int16 cast)."""
+    v = np.asarray(x, dtype=np.float32) * np.float32(scale) + np.float32(base)
+    return np.trunc(v).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class _Group:
+    motors: tuple
+    inputs: tuple
+    axes: tuple
+    P: tuple          # k x p: F0 = P tau_g (least-norm thrusts)
+    n: tuple          # k: null vector of T_g (empty if k == p)
+    m: tuple          # k: normal of the mixer's range (empty if k == p)
+    Apinv: tuple      # p x k: u = Apinv y
+    dirs: tuple       # MOT_n_DIRECTION of the motors
+
+
+@dataclass(frozen=True)
+class ManualTables:
+    """For one pilot gain: per target RC channel value 1100..1900, the MANUAL_CONTROL value that
+    makes ArduSub produce it (or the nearest it can) and the channel it really produces."""
+    gain: float
+    rpy_cmd: tuple
+    rpy_chan: tuple
+    thr_cmd: tuple
+    thr_chan: tuple
+    lo: tuple         # per pilot input: lowest channel offset from 1500 reachable
+    hi: tuple
+
+
+@dataclass(frozen=True)
+class AllocState:
+    k: int = 0                          # ticks since start; the tick's time is k * period_s
+    F: tuple = ()                       # modelled thrust of each thruster at t_k [N]
+    in_force: tuple = ()                # channel offsets (pwm - 1500) the vehicle is using
+    sp: tuple = ()                      # static thrust of in_force [N]
+    inflight: tuple = ()                # ((arrival_s, offsets, setpoints), ...) not yet read
+    lam: tuple = (0.0, 0.0)             # warm starts of the group roots
+    tables: ManualTables | None = None
+    announced: bool = False
+
+
+@dataclass(frozen=True)
+class ActuationCommands:
+    manual: tuple           # MANUAL_CONTROL (x, y, z, r, s, t)
+    rc_pwm: tuple           # RC_CHANNELS_OVERRIDE ch1..ch8 with the same effect (65535: untouched)
+    channels: tuple         # ch1..ch6 as ArduSub will compute them [us]
+    motor_pwm: tuple        # per motor, as AP_Motors6DOF will output them [us]
+    tau_target: np.ndarray  # the wrench aimed at after saturation (the request where feasible)
+    saturated: tuple        # per wrench axis X..N: True if its request was reduced
+    scale: tuple            # per mixing group: the factor its request was scaled by
+    notice: str | None = None   # set once (first tick): unactuated axes
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """ArduSub MANUAL-mode allocation with its forward model; implements the StepParams.actuation
+    protocol: initial_state(), allocate(state, tau_req[, pilot_gain]) -> (state, commands,
+    tau_applied), tau_applied being the mean wrench the chain delivers over the next period."""
+    frame: int
+    T: tuple                        # 6 x n allocation matrix: wrench of 1 N along each motor's
+                                    # positive-mixer-output direction (MOT_n_DIRECTION applied)
+    curve_pwm_us: tuple             # T200 static curve at the working voltage (increasing PWM)
+    curve_thrust_N: tuple
+    directions: tuple = ()          # MOT_n_DIRECTION, default all +1
+    pilot_gain: float = 0.5         # PilotGain in force (JS_GAIN_DEFAULT 0.5 at boot)
+    thr_gain: float = 1.0           # JS_THR_GAIN
+    fv_cplng_k: float = 1.0         # MOT_FV_CPLNG_K (vectored frame only)
+    command_mode: str = "manual_control"    # or "rc_override" (full range, no pilot gain)
+    period_s: float = 0.01          # control period L
+    lag_s: float = 0.08             # modelled first-order thrust lag (0: none)
+    read_period_s: float | None = 0.02  # ArduSub's RC read (None: commands act on arrival)
+    read_phase_s: float = 0.0       # time of one RC read on the allocation's clock
+    latency_s: float = 0.0          # transport delay of a command
+    quantize: bool = True           # False: continuous channels and PWMs (ablation)
+    limits: bool = True             # False: no channel, mixer or PWM limits (ablation)
+    _c: dict = field(default=None, repr=False, compare=False)
+
+    # -- construction ------------------------------------------------------------------------
+    @staticmethod
+    def from_layout(frame: int, positions, push_directions, curve_pwm_us, curve_thrust_N,
+                    **kw) -> "Allocation":
+        """T from thruster positions and the directions each motor pushes for a PWM above 1500
+        (column i = [d_i; r_i x d_i]); with MOT_n_DIRECTION = -1 that motor's mixer output is
+        reversed, so its positive-output direction is -d_i."""
+        dirs = kw.get("directions") or (1,) * len(positions)
+        cols = []
+        for r, d, s in zip(positions, push_directions, dirs):
+            d = np.asarray(d, float) * s
+            cols.append(np.concatenate((d, np.cross(np.asarray(r, float), d))))
+        T = np.array(cols).T
+        return Allocation(frame, tuple(tuple(float(v) for v in row) for row in T),
+                          tuple(float(p) for p in curve_pwm_us),
+                          tuple(float(f) for f in curve_thrust_N), **kw)
+
+    def __post_init__(self):
+        if self.frame not in MIX_FACTORS:
+            raise ValueError(f"unsupported FRAME_CONFIG {self.frame!r}: use {FRAME_VECTORED} or "
+                             f"{FRAME_VECTORED_6DOF}")
+        fac = MIX_FACTORS[self.frame]
+        nm = len(fac)
+        T = np.array(self.T, float)
+        if T.shape != (6, nm):
+            raise ValueError(f"T must be 6 x {nm} for FRAME_CONFIG {self.frame}, got {T.shape}")
+        dirs = tuple(self.directions) or (1,) * nm
+        if len(dirs) != nm or any(d not in (1, -1) for d in dirs):
+            raise ValueError(f"directions (MOT_n_DIRECTION) must be {nm} values of +1/-1")
+        object.__setattr__(self, "directions", tuple(int(d) for d in dirs))
+        if self.command_mode not in ("manual_control", "rc_override"):
+            raise ValueError(f"command_mode must be 'manual_control' or 'rc_override', got {self.command_mode!r}")
+        if not 0.1 <= self.pilot_gain <= 1.0:
+            raise ValueError(f"pilot_gain must be within 0.1..1.0, got {self.pilot_gain}")
+        for name in ("period_s",):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive")
+        if self.lag_s < 0 or self.latency_s < 0:
+            raise ValueError("lag_s and latency_s must be >= 0")
+        if self.read_period_s is not None and self.read_period_s <= 0:
+            raise ValueError("read_period_s must be positive or None")
+        c = {}
+        c["fac"] = fac
+        c["Trows"] = tuple(tuple(float(v) for v in row) for row in T)
+        c.update(self._build_curves())
+        groups = []
+        used_axes = set()
+        for motors, inputs, axes in _GROUPS[self.frame]:
+            groups.append(self._build_group(T, fac, motors, inputs, axes))
+            used_axes.update(axes)
+        # the groups must not feed back: later groups may not push on earlier groups' axes
+        for gi, g in enumerate(groups):
+            for h in groups[gi + 1:]:
+                if np.max(np.abs(T[np.ix_(g.axes, h.motors)])) > 1e-9:
+                    raise ValueError("the thruster geometry does not decouple into ArduSub's "
+                                     "mixing groups (a vertical thruster pushes horizontally)")
+        c["groups"] = tuple(groups)
+        c["unactuated"] = tuple(a for a in range(6) if a not in used_axes)
+        # coupling of each group's thrusts into later groups' axes
+        c["coupling"] = tuple(
+            tuple(tuple(tuple(T[a, i] for i in g.motors) for a in h.axes) for h in groups[gi + 1:])
+            for gi, g in enumerate(groups))
+        object.__setattr__(self, "_c", c)
+
+    def _build_curves(self) -> dict:
+        pwm = np.asarray(self.curve_pwm_us, float)
+        F = np.asarray(self.curve_thrust_N, float)
+        if pwm.ndim != 1 or pwm.shape != F.shape or len(pwm) < 4 or np.any(np.diff(pwm) <= 0):
+            raise ValueError("thrust curve: PWM must increase and match the thrust column")
+        if not (pwm[0] <= 1100 and pwm[-1] >= 1900 and pwm[0] < 1500 < pwm[-1]):
+            raise ValueError("thrust curve must cover 1100..1900 us")
+        zero = np.nonzero(F == 0.0)[0]
+        if len(zero) == 0:
+            # no published dead band: treat the 1500 point (interpolated) as the zero
+            F0 = float(np.interp(1500.0, pwm, F))
+            if abs(F0) > 1e-6:
+                raise ValueError("thrust curve has no zero near 1500 us")
+            lo_db = hi_db = 1500.0
+        else:
+            lo_db, hi_db = float(pwm[zero[0]]), float(pwm[zero[-1]])
+            if not lo_db <= 1500.0 <= hi_db:
+                raise ValueError("the thrust curve's dead band must contain 1500 us")
+        # forward: thrust at every integer PWM (the vehicle's outputs are integers)
+        ip = np.arange(1100, 1901)
+        fwd = np.interp(ip, pwm, F)
+        # inverse: a strictly increasing version of each side (the published data at some
+        # voltages wobbles by 0.01 kgf), the dead band as a 2e-4 N wide steep step
+        eps = 1e-4
+        neg = pwm < lo_db
+        pos = pwm > hi_db
+        Fn = F[neg].copy()
+        for j in range(len(Fn) - 2, -1, -1):
+            Fn[j] = min(Fn[j], Fn[j + 1] - 1e-6)
+        Fp = F[pos].copy()
+        for j in range(1, len(Fp)):
+            Fp[j] = max(Fp[j], Fp[j - 1] + 1e-6)
+        Ft = np.concatenate((Fn, [min(-eps, Fn[-1] * 0.5) if len(Fn) and Fn[-1] > -eps else -eps,
+                                  eps], Fp))
+        Pt = np.concatenate((pwm[neg], [lo_db, hi_db], pwm[pos]))
+        if len(zero) == 0:
+            Ft = np.concatenate((Fn, [0.0], Fp))
+            Pt = np.concatenate((pwm[neg], [1500.0], pwm[pos]))
+        if np.any(np.diff(Ft) <= 0):
+            raise ValueError("thrust curve is not monotone enough to invert")
+        Yt = (Pt - 1500.0) / 400.0
+        slopes = np.diff(Yt) / np.diff(Ft)
+        return {
+            "fwd_int": tuple(float(v) for v in fwd),
+            "curve_p": tuple(float(v) for v in pwm), "curve_F": tuple(float(v) for v in F),
+            "inv_F": tuple(float(v) for v in Ft), "inv_Y": tuple(float(v) for v in Yt),
+            "inv_S": tuple(float(v) for v in slopes),
+            "F_max": float(F[-1]), "F_min": float(F[0]),
+        }
+
+    def _build_group(self, T, fac, motors, inputs, axes) -> _Group:
+        Tg = T[np.ix_(axes, motors)]
+        A = np.array([[fac[i][j] for j in inputs] for i in motors], float)
+        k, p = len(motors), len(inputs)
+        dirs = tuple(self.directions[i] for i in motors)
+        if np.linalg.matrix_rank(Tg) < p or np.linalg.matrix_rank(A) < p:
+            raise ValueError(f"motors {tuple(i + 1 for i in motors)} cannot produce axes "
+                             f"{tuple(AXES[a] for a in axes)}")
+        if k == p:
+            return _Group(motors, inputs, axes, tuple(map(tuple, np.linalg.inv(Tg))), (), (),
+                          tuple(map(tuple, np.linalg.inv(A))), dirs)
+        if k != p + 1:
+            raise ValueError("a mixing group must have as many motors as inputs, or one more")
+        n = np.linalg.svd(Tg)[2][-1]
+        mvec = np.linalg.svd(A.T)[2][-1]
+        if mvec @ n < 0:
+            mvec = -mvec
+        if np.any(mvec * n <= 1e-9):
+            raise ValueError(f"motors {tuple(i + 1 for i in motors)}: geometry and mixing disagree "
+                             "(the scalar root would not be monotone)")
+        return _Group(motors, inputs, axes, tuple(map(tuple, np.linalg.pinv(Tg))),
+                      tuple(float(v) for v in n), tuple(float(v) for v in mvec),
+                      tuple(map(tuple, np.linalg.pinv(A))), dirs)
+
+    # -- what the controller should know -----------------------------------------------------
+    @property
+    def unactuated_axes(self) -> tuple:
+        """Wrench axes no pilot input can command (pitch M on SUB_FRAME_VECTORED)."""
+        return tuple(AXES[a] for a in self._c["unactuated"])
+
+    @property
+    def allocation_matrix(self) -> np.ndarray:
+        return np.array(self.T)
+
+    def manual_tables(self, gain: float) -> ManualTables:
+        """The MANUAL_CONTROL values that produce each channel value at this pilot gain,
+        computed the way ArduSub computes them (float32, truncation; ardusub.md s. 1 and 8)."""
+        if not 0.1 <= gain <= 1.0:
+            raise ValueError(f"pilot gain must be within 0.1..1.0, got {gain}")
+        g32 = float(_F32(gain))
+        rpy_scale = float(_F32(0.4 * g32))
+        thr_scale = float(_F32(0.8 * g32 * float(_F32(self.thr_gain))))
+        thr_base = int(_F32(1500) - _F32(500) * _F32(thr_scale))
+        xs = np.arange(-1000, 1001)
+        zs = np.arange(0, 1001)
+        rc = np.clip(_f32_channel(xs, rpy_scale, 1500), 1100, 1900)
+        tc = np.clip(_f32_channel(zs, thr_scale, thr_base), 1100, 1900)
+        targets = np.arange(1100, 1901)
+
+        def table(cmds, chans, neutral):
+            idx = np.clip(np.searchsorted(chans, targets, "left"), 0, len(chans) - 1)
+            prev = np.clip(idx - 1, 0, len(chans) - 1)
+            pick = np.where(np.abs(chans[prev] - targets) < np.abs(chans[idx] - targets), prev, idx)
+            cmd = cmds[pick].copy()
+            got = chans[pick].copy()
+            # at the neutral channel send the neutral command itself
+            j = 1500 - 1100
+            if got[j] == 1500:
+                cmd[j] = neutral
+            return tuple(int(v) for v in cmd), tuple(int(v) for v in got)
+
+        rpy_cmd, rpy_chan = table(xs, rc, 0)
+        thr_cmd, thr_chan = table(zs, tc, 500)
+        lo = [-400] * 6
+        hi = [400] * 6
+        for u in (YAW, FWD, LAT):
+            lo[u], hi[u] = int(rc[0]) - 1500, int(rc[-1]) - 1500
+        lo[THR], hi[THR] = int(tc[0]) - 1500, int(tc[-1]) - 1500
+        return ManualTables(gain, rpy_cmd, rpy_chan, thr_cmd, thr_chan, tuple(lo), tuple(hi))
+
+    def initial_state(self) -> AllocState:
+        nmot = len(self.directions)
+        tables = self.manual_tables(self.pilot_gain) if self.command_mode == "manual_control" else None
+        return AllocState(0, (0.0,) * nmot, (0,) * 6, (0.0,) * nmot, (), (0.0,) * len(self._c["groups"]),
+                          tables, False)
+
+    # -- the inverse, one group ----------------------------------------------------------------
+    def _inv_thrust(self, F: float, d: int):
+        """Motor output y (pre-direction, -1..1 = 1100..1900 us) giving thrust F along the
+        motor's positive-output direction, and dy/dF. Linear beyond the table."""
+        c = self._c
+        Ft, Yt, S = c["inv_F"], c["inv_Y"], c["inv_S"]
+        x = F * d
+        j = bisect_right(Ft, x) - 1
+        if j < 0:
+            j = 0
+        elif j > len(S) - 1:
+            j = len(S) - 1
+        s = S[j]
+        return d * (Yt[j] + (x - Ft[j]) * s), s
+
+    def _solve_group(self, g: _Group, tau_g, lam0: float):
+        """Exact thrusts F, motor outputs y, pilot inputs u for the group wrench tau_g."""
+        P = g.P
+        kk = len(g.motors)
+        F0 = [sum(P[i][a] * tau_g[a] for a in range(len(tau_g))) for i in range(kk)]
+        inv = self._inv_thrust
+        dirs = g.dirs
+        if not g.n:
+            F = F0
+            y = [inv(F[i], dirs[i])[0] for i in range(kk)]
+            lam = 0.0
+        else:
+            n, m = g.n, g.m
+            lam, lo, hi = lam0, -math.inf, math.inf
+            for _ in range(60):
+                ph = dph = 0.0
+                for i in range(kk):
+                    yi, si = inv(F0[i] + lam * n[i], dirs[i])
+                    ph += m[i] * yi
+                    dph += m[i] * n[i] * si
+                if abs(ph) < 1e-10:
+                    break
+                if ph < 0.0:
+                    lo = lam
+                else:
+                    hi = lam
+                new = lam - ph / dph
+                if not lo < new < hi:
+                    new = 0.5 * (lo + hi) if (lo > -math.inf and hi < math.inf) else new
+                if new == lam:
+                    break
+                lam = new
+            F = [F0[i] + lam * n[i] for i in range(kk)]
+            y = [inv(F[i], dirs[i])[0] for i in range(kk)]
+        A = g.Apinv
+        u = [sum(A[j][i] * y[i] for i in range(kk)) for j in range(len(g.inputs))]
+        return F, y, u, lam
+
+    def _excess(self, g: _Group, y, u, lo, hi) -> float:
+        """How far the group's solution is outside its limits (<= 1 inside): motor outputs
+        within +-1 (no clipping, no 6DOF normalisation), pilot inputs within their range."""
+        if not self.limits:
+            return 0.0
+        r = max(abs(v) for v in y)
+        for j, a in enumerate(g.inputs):
+            v = u[j] * 400.0
+            if v > 0.0:
+                r = max(r, v / hi[a]) if hi[a] > 0 else math.inf
+            elif v < 0.0:
+                r = max(r, v / lo[a]) if lo[a] < 0 else math.inf
+        return r
+
+    def _scaled_solve(self, g, base, offset, lam0, lo, hi, extra=None):
+        """Largest s in [0, 1] with the group request s * base - offset within limits (extra:
+        an additional limit function of u, returning an excess ratio). Returns
+        (s, F, y, u, lam) or None if even s = 0 is outside."""
+        def at(s):
+            tg = [s * b - o for b, o in zip(base, offset)]
+            F, y, u, lam = self._solve_group(g, tg, lam0)
+            e = self._excess(g, y, u, lo, hi)
+            if extra is not None:
+                e = max(e, extra(u))
+            return e, (F, y, u, lam)
+
+        e1, sol1 = at(1.0)
+        if e1 <= 1.0:
+            return 1.0, sol1
+        e0, sol0 = at(0.0)
+        if e0 > 1.0:
+            return None
+        # regula falsi (Illinois) on e(s) - 1 between a feasible s_lo and an infeasible s_hi
+        s_lo, f_lo, best = 0.0, e0 - 1.0, sol0
+        s_hi, f_hi = 1.0, e1 - 1.0
+        side = 0
+        for _ in range(30):
+            s = s_lo - f_lo * (s_hi - s_lo) / (f_hi - f_lo)
+            if not s_lo < s < s_hi:
+                s = 0.5 * (s_lo + s_hi)
+            e, sol = at(s)
+            f = e - 1.0
+            if f <= 0.0:
+                s_lo, f_lo, best = s, f, sol
+                if side == -1:
+                    f_hi *= 0.5
+                side = -1
+                if f > -1e-4:
+                    break
+            else:
+                s_hi, f_hi = s, f
+                if side == 1:
+                    f_lo *= 0.5
+                side = 1
+            if s_hi - s_lo < 1e-7:
+                break
+        return s_lo, best
+
+    def inverse(self, tau_req, state: AllocState):
+        """Pilot inputs u (6, in units of 400 us of channel), the target wrench after
+        saturation, the scale of each group, and the new warm starts."""
+        c = self._c
+        groups = c["groups"]
+        tables = state.tables
+        if self.command_mode == "manual_control":
+            lo, hi = tables.lo, tables.hi
+        else:
+            lo, hi = (-400,) * 6, (400,) * 6
+        tau = [float(v) for v in tau_req]
+        for v in tau:
+            if not math.isfinite(v):
+                raise ValueError(f"requested wrench is not finite: {tau}")
+        u = [0.0] * 6
+        target = [0.0] * 6
+        scales = []
+        lams = []
+        offsets = [[0.0] * len(g.axes) for g in groups]   # wrench earlier groups put on later ones
+        sol_u = {}
+        for gi, g in enumerate(groups):
+            base = [tau[a] for a in g.axes]
+            extra = None
+            if self.frame == FRAME_VECTORED and gi == 0 and self.limits:
+                # forward/vertical coupling limit: keep |forward| <= 1 - K |throttle| so that no
+                # motor's forward share gets clamped (throttle from the previous tick's command)
+                gv = groups[1]
+                _, _, uv, _ = self._solve_group(gv, [tau[a] for a in gv.axes], state.lam[1])
+                thr_est = uv[gv.inputs.index(THR)]
+                lim = max(0.0, 1.0 - self.fv_cplng_k * abs(thr_est))
+                fj = g.inputs.index(FWD)
+                extra = (lambda uu, lim=lim, fj=fj: abs(uu[fj]) / lim if lim > 0 else
+                         (math.inf if abs(uu[fj]) > 1e-12 else 0.0))
+            res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, extra)
+            if res is None:
+                # even the coupling from earlier groups alone is out of reach: scale everything
+                return self._inverse_uniform(tau, state, lo, hi)
+            s, (F, y, ug, lam) = res
+            scales.append(s)
+            lams.append(lam)
+            for j, a in enumerate(g.inputs):
+                u[a] = ug[j]
+            for j, a in enumerate(g.axes):
+                target[a] = s * base[j]
+            for hj, cpl in enumerate(c["coupling"][gi]):
+                h = groups[gi + 1 + hj]
+                for ai in range(len(h.axes)):
+                    offsets[gi + 1 + hj][ai] += sum(cc * f for cc, f in zip(cpl[ai], F))
+            sol_u[gi] = F
+        # unactuated axes get whatever the actuated ones produce
+        for a in c["unactuated"]:
+            target[a] = sum(c["Trows"][a][i] * f for gi, F in sol_u.items()
+                            for i, f in zip(groups[gi].motors, F))
+        return u, target, tuple(scales), tuple(lams)
+
+    def _inverse_uniform(self, tau, state, lo, hi):
+        """Fallback: one factor on the whole (actuated) request, by bisection (zero is always
+        feasible)."""
+        groups = self._c["groups"]
+
+        def at(s):
+            u = [0.0] * 6
+            offsets = [[0.0] * len(g.axes) for g in groups]
+            Fs = {}
+            for gi, g in enumerate(groups):
+                tg = [s * tau[a] - o for a, o in zip(g.axes, offsets[gi])]
+                F, y, ug, lam = self._solve_group(g, tg, state.lam[gi])
+                if self._excess(g, y, ug, lo, hi) > 1.0:
+                    return None
+                Fs[gi] = (F, lam)
+                for j, a in enumerate(g.inputs):
+                    u[a] = ug[j]
+                for hj, cpl in enumerate(self._c["coupling"][gi]):
+                    h = groups[gi + 1 + hj]
+                    for ai in range(len(h.axes)):
+                        offsets[gi + 1 + hj][ai] += sum(cc * f for cc, f in zip(cpl[ai], F))
+            return u, Fs
+
+        s_lo, s_hi = 0.0, 1.0
+        best = at(0.0)
+        for _ in range(30):
+            s = 0.5 * (s_lo + s_hi)
+            r = at(s)
+            if r is None:
+                s_hi = s
+            else:
+                s_lo, best = s, r
+            if s_hi - s_lo < 1e-6:
+                break
+        u, Fs = best
+        target = [s_lo * v for v in tau]
+        for a in self._c["unactuated"]:
+            target[a] = sum(self._c["Trows"][a][i] * f for gi, (F, _) in Fs.items()
+                            for i, f in zip(groups[gi].motors, F))
+        return u, target, tuple(s_lo for _ in groups), tuple(Fs[gi][1] for gi in range(len(groups)))
+
+    # -- commands ------------------------------------------------------------------------------
+    def commands_for(self, u, tables: ManualTables | None):
+        """Pilot inputs -> (channel offsets the vehicle will use, MANUAL_CONTROL, RC override)."""
+        offs = [0] * 6
+        manual = [0, 0, 500, 0, 0, 0]
+        for a in range(6):
+            want = u[a] * 400.0
+            if not self.quantize:
+                offs[a] = want if not self.limits else min(max(want, -400.0), 400.0)
+                continue
+            cval = int(math.floor(want + 0.5)) + 1500
+            if self.limits or self.command_mode == "manual_control":
+                cval = min(max(cval, 1100), 1900)
+            if self.command_mode == "manual_control":
+                j = cval - 1100
+                if a in (YAW, FWD, LAT):
+                    cmd, got = tables.rpy_cmd[j], tables.rpy_chan[j]
+                elif a == THR:
+                    cmd, got = tables.thr_cmd[j], tables.thr_chan[j]
+                else:
+                    cmd, got = cval - 1500, cval
+                offs[a] = got - 1500
+                manual[(FWD, LAT, THR, YAW, PITCH, ROLL).index(a)] = cmd
+            else:
+                offs[a] = cval - 1500
+        if not self.quantize:
+            manual = [v for v in manual]
+        rc = [1500] * 8
+        for a in range(6):
+            rc[CHANNEL_OF[a] - 1] = 1500 + offs[a]
+        rc[6] = rc[7] = 65535
+        return tuple(offs), tuple(manual), tuple(rc)
+
+    # -- the forward model -------------------------------------------------------------------
+    def motor_pwms(self, offs) -> tuple:
+        """Channel offsets (pwm - 1500, roll..lateral) -> motor PWMs, as AP_Motors6DOF in
+        MANUAL mode. Exact integer arithmetic while nothing clips (outputs are then sums of
+        +-1 times channel offsets); the float32 formulas when it does."""
+        fac = self._c["fac"]
+        dirs = self.directions
+        if self.quantize and self.limits:
+            ys = [sum(f * o for f, o in zip(row, offs)) for row in fac]
+            clip = any(abs(v) > 400 for v in ys)
+            if self.frame == FRAME_VECTORED:
+                lim = 400.0 - self.fv_cplng_k * abs(offs[THR])
+                clip = clip or abs(offs[FWD]) > lim
+            if not clip:
+                return tuple(1500 + d * v for d, v in zip(dirs, ys))
+            return self._motor_pwms_f32(offs)
+        # ablations: continuous / unlimited, in float64
+        norm = [o / 400.0 for o in offs]
+        out = self._mix_float(norm)
+        return tuple((1500.0 + 400.0 * o) if not self.quantize else int(1500.0 + 400.0 * o)
+                     for o in out)
+
+    def _mix_float(self, nrm):
+        fac = self._c["fac"]
+        dirs = self.directions
+        lim_on = self.limits
+        if self.frame == FRAME_VECTORED_6DOF:
+            rpt = [nrm[ROLL] * f[0] + nrm[PITCH] * f[1] + nrm[THR] * f[3] for f in fac]
+            yfl = [nrm[YAW] * f[2] + nrm[FWD] * f[4] + nrm[LAT] * f[5] for f in fac]
+            rm = max(1.0, max(abs(v) for v in rpt)) if lim_on else 1.0
+            ym = max(1.0, max(abs(v) for v in yfl)) if lim_on else 1.0
+            out = [d * (a / rm + b / ym) for d, a, b in zip(dirs, rpt, yfl)]
+        else:
+            lim = max(0.0, 1.0 - self.fv_cplng_k * abs(nrm[THR]))
+            out = []
+            for i, f in enumerate(fac):
+                fw = nrm[FWD]
+                cd = _FWD_COUPLING_DIRECTION[i]
+                if lim_on and fw != 0 and cd != 0 and (fw < 0) == (cd < 0):
+                    fw = min(max(fw, -lim), lim)
+                v = (nrm[ROLL] * f[0] + nrm[PITCH] * f[1] + nrm[YAW] * f[2]
+                     + nrm[THR] * f[3] + fw * f[4] + nrm[LAT] * f[5])
+                out.append(dirs[i] * v)
+        if lim_on:
+            out = [min(max(o, -1.0), 1.0) for o in out]
+        return out
+
+    def _motor_pwms_f32(self, offs) -> tuple:
+        """The clipped / normalised cases in float32, following AP_Motors6DOF's expressions."""
+        f = np.array(self._c["fac"], dtype=np.float32)
+        nrm = [_F32(o) / _F32(400) for o in offs]
+        thr = _F32(2.0) * ((nrm[THR] + _F32(1.0)) / _F32(2.0) - _F32(0.5))
+        r, p, y, fw, lt = nrm[ROLL], nrm[PITCH], nrm[YAW], nrm[FWD], nrm[LAT]
+        rev = np.array(self.directions, dtype=np.float32)
+        one = _F32(1.0)
+        if self.frame == FRAME_VECTORED_6DOF:
+            rpt = r * f[:, 0] + p * f[:, 1] + thr * f[:, 3]
+            yfl = y * f[:, 2] + fw * f[:, 4] + lt * f[:, 5]
+            rm = max(one, _F32(np.max(np.abs(rpt))))
+            ym = max(one, _F32(np.max(np.abs(yfl))))
+            out = np.clip(rev * (rpt / rm + yfl / ym), -one, one)
+        else:
+            rpy = r * f[:, 0] + p * f[:, 1] + y * f[:, 2]
+            lim = one - _F32(self.fv_cplng_k) * _F32(abs(thr))
+            lim = max(lim, _F32(0.0))
+            fwi = np.full(len(rpy), fw, dtype=np.float32)
+            if fw != 0:
+                for i in range(len(rpy)):
+                    cd = _FWD_COUPLING_DIRECTION[i]
+                    if cd != 0 and (fw < 0) == (cd < 0):
+                        fwi[i] = min(max(fw, -lim), lim)
+            out = np.clip(rev * (rpy + (thr * f[:, 3] + fwi * f[:, 4] + lt * f[:, 5])), -one, one)
+        return tuple(int(_F32(1500) + o * _F32(400)) for o in out)
+
+    def static_thrust(self, pwms) -> tuple:
+        """T200 thrust [N] of each motor along its positive-output direction."""
+        c = self._c
+        dirs = self.directions
+        if self.quantize and self.limits:
+            tab = c["fwd_int"]
+            return tuple(d * tab[int(p) - 1100] for d, p in zip(dirs, pwms))
+        cp, cF = c["curve_p"], c["curve_F"]
+        res = []
+        for d, p in zip(dirs, pwms):
+            if cp[0] <= p <= cp[-1] or self.limits:
+                v = float(np.interp(p, cp, cF))
+            else:   # linear extrapolation (ablation without limits)
+                i = 0 if p < cp[0] else len(cp) - 2
+                v = cF[i] + (cF[i + 1] - cF[i]) * (p - cp[i]) / (cp[i + 1] - cp[i])
+            res.append(d * v)
+        return tuple(res)
+
+    def static_wrench(self, pwms) -> np.ndarray:
+        """The steady-state wrench of a set of motor PWMs (no lag)."""
+        Fs = self.static_thrust(pwms)
+        return np.array([sum(a * f for a, f in zip(row, Fs)) for row in self._c["Trows"]])
+
+    def forward_static(self, commands: ActuationCommands) -> np.ndarray:
+        """The wrench commands produce once the thrusters have settled."""
+        return self.static_wrench(self.motor_pwms(tuple(o - 1500 for o in _offsets_of(commands))))
+
+    # -- the protocol --------------------------------------------------------------------------
+    def allocate(self, state: AllocState, tau_req, pilot_gain: float | None = None):
+        """One control tick: invert tau_req into commands and predict the mean wrench they
+        deliver over [t_k, t_k + period_s] (50 Hz read, lag, everything)."""
+        if pilot_gain is not None and self.command_mode == "manual_control" and \
+                (state.tables is None or pilot_gain != state.tables.gain):
+            state = _replace(state, tables=self.manual_tables(float(pilot_gain)))
+        u, target, scales, lams = self.inverse(tau_req, state)
+        offs, manual, rc = self.commands_for(u, state.tables)
+        pwms = self.motor_pwms(offs)
+        sp_new = self.static_thrust(pwms)
+        # when do commands take effect: reads at read_phase_s + n read_period_s
+        L = self.period_s
+        t0 = state.k * L
+        t1 = t0 + L
+        queue = list(state.inflight) + [(t0 + self.latency_s, offs, sp_new)]
+        F = list(state.F)
+        in_force, sp = state.in_force, state.sp
+        acc = [0.0] * len(F)
+        events = []
+        rp = self.read_period_s
+        if rp is None:
+            events = [q[0] for q in queue if q[0] < t1 - 1e-12]
+        else:
+            n0 = math.ceil((t0 - self.read_phase_s) / rp - 1e-9)
+            tr = self.read_phase_s + n0 * rp
+            while tr < t1 - 1e-12:
+                events.append(tr)
+                n0 += 1
+                tr = self.read_phase_s + n0 * rp
+        tcur = t0
+        lag = self.lag_s
+        for te in events:
+            te = max(te, t0)
+            if te > tcur:
+                _lag_segment(F, sp, te - tcur, lag, acc)
+                tcur = te
+            newest = None
+            while queue and queue[0][0] <= te + 1e-12:
+                newest = queue.pop(0)
+            if newest is not None:
+                in_force, sp = newest[1], newest[2]
+        if t1 > tcur:
+            _lag_segment(F, sp, t1 - tcur, lag, acc)
+        Fm = [a / L for a in acc]
+        Tr = self._c["Trows"]
+        tau_applied = np.array([sum(a * f for a, f in zip(row, Fm)) for row in Tr])
+        sat = [False] * 6
+        for gi, g in enumerate(self._c["groups"]):
+            if scales[gi] < 1.0:
+                for a in g.axes:
+                    sat[a] = tau_req[a] != 0.0
+        sat = tuple(sat)
+        notice = None
+        if not state.announced and self._c["unactuated"]:
+            notice = (f"FRAME_CONFIG {self.frame}: axis {', '.join(self.unactuated_axes)} is not "
+                      "actuated; requests on it are ignored and it takes what the other axes produce")
+        cmds = ActuationCommands(manual, rc, tuple(1500 + offs[CHANNEL_OF.index(ch)] for ch in range(1, 7)),
+                                 pwms, np.array(target), sat, scales, notice)
+        new_state = AllocState(state.k + 1, tuple(F), in_force, sp, tuple(queue), lams,
+                               state.tables, True)
+        return new_state, cmds, tau_applied
+
+
+def _lag_segment(F, sp, h, lag, acc):
+    """First-order lag over h with constant setpoints: F <- sp + (F - sp) e^{-h/lag};
+    acc += integral of F over the segment (exact)."""
+    if lag <= 0.0:
+        for i in range(len(F)):
+            F[i] = sp[i]
+            acc[i] += sp[i] * h
+        return
+    e = math.exp(-h / lag)
+    g = lag * (1.0 - e)
+    for i in range(len(F)):
+        d = F[i] - sp[i]
+        acc[i] += sp[i] * h + d * g
+        F[i] = sp[i] + d * e
+
+
+def _replace(state: AllocState, **kw) -> AllocState:
+    d = {f: getattr(state, f) for f in state.__dataclass_fields__}
+    d.update(kw)
+    return AllocState(**d)
+
+
+def _offsets_of(commands: ActuationCommands):
+    """Channel values in pilot-input order (roll, pitch, yaw, throttle, forward, lateral)."""
+    return tuple(commands.channels[CHANNEL_OF[a] - 1] for a in range(6))

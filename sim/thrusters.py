@@ -1,0 +1,425 @@
+"""The vehicle's side of actuation: ArduSub's AP_Motors6DOF MANUAL-mode mixing, the Blue Robotics
+T200 thruster (published thrust table, dead band, weaker reverse, first-order lag) and the
+thruster layout of the BlueROV2 (FRAME_CONFIG 1, SUB_FRAME_VECTORED, 6 thrusters) and the
+BlueROV2 Heavy (FRAME_CONFIG 2, SUB_FRAME_VECTORED_6DOF, 8 thrusters).
+
+Facts: ../shared/reference/ardusub.md sections 3 and 8 (8 was observed on a real SITL and wins),
+../shared/reference/bluerov2.md section 2, relsvc/data/t200_thrust_kgf.csv (the published table).
+
+The mixer computes in 32-bit floats and truncates PWMs toward zero, as ArduSub does (section 8:
+"a saturated 6DOF output gives 1366, not 1367"). This module is written independently of
+relsvc.core.allocation (the controller's model of the same chain), so that comparing the two in
+tests means something. Wire-agnostic: no sockets, no clock; time steps are passed in.
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FRAME_VECTORED = 1          # FRAME_CONFIG 1: SUB_FRAME_VECTORED, BlueROV2 (6 thrusters)
+FRAME_VECTORED_6DOF = 2     # FRAME_CONFIG 2: SUB_FRAME_VECTORED_6DOF, BlueROV2 Heavy (8 thrusters)
+
+# AP_Motors6DOF::setup_motors factor tables (roll, pitch, yaw, throttle, forward, lateral),
+# ardusub.md section 3; motor n is row n-1.
+_H = ((0.0, 0.0, 1.0, 0.0, -1.0, 1.0),
+      (0.0, 0.0, -1.0, 0.0, -1.0, -1.0),
+      (0.0, 0.0, -1.0, 0.0, 1.0, 1.0),
+      (0.0, 0.0, 1.0, 0.0, 1.0, -1.0))
+FACTORS = {
+    FRAME_VECTORED: _H + ((1.0, 0.0, 0.0, -1.0, 0.0, 0.0),
+                          (-1.0, 0.0, 0.0, -1.0, 0.0, 0.0)),
+    FRAME_VECTORED_6DOF: _H + ((1.0, -1.0, 0.0, -1.0, 0.0, 0.0),
+                               (-1.0, -1.0, 0.0, -1.0, 0.0, 0.0),
+                               (1.0, 1.0, 0.0, -1.0, 0.0, 0.0),
+                               (-1.0, 1.0, 0.0, -1.0, 0.0, 0.0)),
+}
+# output_armed_stabilizing_vectored: the "rear" thruster for the direction of travel
+_FWD_COUPLING_DIRECTION = (-1, -1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0)
+
+_S2 = 1.0 / math.sqrt(2.0)
+
+
+def thruster_layout(frame: int) -> tuple[tuple, tuple]:
+    """(positions, directions) in {B} (FRD, metres from the CO = CB of the plant) per motor.
+
+    `directions[i]` is the way motor i+1 pushes when its PWM is above 1500 (MOT_n_DIRECTION = 1).
+    Numbered and signed so that ArduSub's factors do what their names say: forward pushes +x,
+    lateral +y, throttle up (-z), roll starboard-down (+K), pitch nose-up (+M), yaw nose-right
+    (+N). From the factor signs (section 3): M1..M4 are front-right, front-left, rear-right,
+    rear-left; M1 pushes (-1, 1)/sqrt2 (so it helps forward when reversed), M2 (-1, -1),
+    M3 (1, 1), M4 (1, -1); verticals push down (+z) so that throttle factor -1 lifts; on the Heavy
+    M5..M8 are front-starboard, front-port, rear-starboard, rear-port (roll factor +1 to starboard,
+    pitch factor -1 in front). Positions: Heavy from von Benzon's geometry (bluerov2.md 2a) made
+    exactly symmetric (the 1 mm asymmetries there come from rounding the angles); the standard
+    frame from the uuv_simulator TAM origins converted to FRD (bluerov2.md 2b).
+    """
+    h_dirs = ((-_S2, _S2, 0.0), (-_S2, -_S2, 0.0), (_S2, _S2, 0.0), (_S2, -_S2, 0.0))
+    down = (0.0, 0.0, 1.0)
+    if frame == FRAME_VECTORED_6DOF:
+        pos = ((0.156, 0.111, 0.085), (0.156, -0.111, 0.085), (-0.156, 0.111, 0.085),
+               (-0.156, -0.111, 0.085),
+               (0.12, 0.218, 0.0), (0.12, -0.218, 0.0), (-0.12, 0.218, 0.0), (-0.12, -0.218, 0.0))
+        return pos, h_dirs + (down,) * 4
+    if frame == FRAME_VECTORED:
+        pos = ((0.1355, 0.1, 0.0725), (0.1355, -0.1, 0.0725), (-0.1475, 0.1, 0.0725),
+               (-0.1475, -0.1, 0.0725), (0.0025, 0.1105, 0.005), (0.0025, -0.1105, 0.005))
+        return pos, h_dirs + (down,) * 2
+    raise ValueError(f"unsupported FRAME_CONFIG {frame!r}: use {FRAME_VECTORED} (vectored) or "
+                     f"{FRAME_VECTORED_6DOF} (vectored_6dof)")
+
+
+def allocation_matrix(positions, directions) -> np.ndarray:
+    """T (6 x n): column i = [d_i; r_i x d_i], the body wrench of 1 N of thrust on motor i."""
+    cols = []
+    for r, d in zip(positions, directions):
+        r = np.asarray(r, float)
+        d = np.asarray(d, float)
+        cols.append(np.concatenate((d, np.cross(r, d))))
+    return np.array(cols).T
+
+
+# ------------------------------------------------------------------------------------------
+# T200 thrust table
+# ------------------------------------------------------------------------------------------
+KGF_TO_N = 9.80665
+T200_CSV = Path(__file__).resolve().parent.parent / "relsvc" / "data" / "t200_thrust_kgf.csv"
+
+
+def load_t200_table(path=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pwm_us (m,), voltages (k,), thrust_kgf (m, k)) from the Blue Robotics CSV."""
+    path = Path(path) if path is not None else T200_CSV
+    rows, header = [], None
+    with open(path, newline="") as fh:
+        for row in csv.reader(fh):
+            if not row or row[0].startswith("#"):
+                continue
+            if header is None:
+                header = row
+                continue
+            rows.append([float(v) for v in row])
+    if header is None or not rows:
+        raise ValueError(f"{path}: no T200 table found")
+    volts = [float(h.split("_")[1].rstrip("v")) for h in header[1:]]
+    a = np.array(rows)
+    if np.any(np.diff(a[:, 0]) <= 0):
+        raise ValueError(f"{path}: PWM column must increase")
+    return a[:, 0], np.array(volts), a[:, 1:]
+
+
+def t200_curve_at(voltage: float, table=None) -> tuple[np.ndarray, np.ndarray]:
+    """(pwm_us, thrust_N) at `voltage`, linear between the published voltage columns."""
+    pwm, volts, kgf = table if table is not None else load_t200_table()
+    if not volts[0] <= voltage <= volts[-1]:
+        raise ValueError(f"T200 voltage {voltage} V outside the published {volts[0]:g}-{volts[-1]:g} V")
+    j = int(np.searchsorted(volts, voltage))
+    if volts[min(j, len(volts) - 1)] == voltage:
+        col = kgf[:, min(j, len(volts) - 1)]
+    else:
+        w = (voltage - volts[j - 1]) / (volts[j] - volts[j - 1])
+        col = (1.0 - w) * kgf[:, j - 1] + w * kgf[:, j]
+    return pwm.copy(), col * KGF_TO_N
+
+
+def close_dead_band(pwm_us, thrust_N) -> tuple[np.ndarray, np.ndarray]:
+    """The same curve with the zero-thrust band removed (an ablation, not a real thruster):
+    each side is shifted toward 1500 by the band's half-width and held at its end value."""
+    pwm = np.asarray(pwm_us, float)
+    F = np.asarray(thrust_N, float)
+    zero = np.nonzero(F == 0.0)[0]
+    lo, hi = pwm[zero[0]], pwm[zero[-1]]
+    neg = pwm < lo
+    pos = pwm > hi
+    new_pwm = np.concatenate((pwm[neg] + (1500.0 - lo), [1500.0], pwm[pos] - (hi - 1500.0)))
+    new_F = np.concatenate((F[neg], [0.0], F[pos]))
+    # hold the extremes out to the original range
+    new_pwm = np.concatenate(([pwm[0]], new_pwm, [pwm[-1]]))
+    new_F = np.concatenate(([F[0]], new_F, [F[-1]]))
+    keep = np.concatenate(([True], np.diff(new_pwm) > 0))
+    return new_pwm[keep], new_F[keep]
+
+
+@dataclass(frozen=True)
+class T200:
+    """Static thrust of one T200 [N] against ESC PWM [us], by linear interpolation in the
+    published table (dead band and weaker reverse included). With `limits` False the curve is
+    extrapolated linearly beyond 1100/1900 us (an ablation switch)."""
+    pwm_us: tuple
+    thrust_N: tuple
+    limits: bool = True
+
+    @staticmethod
+    def at_voltage(voltage: float = 16.0, *, dead_band: bool = True, limits: bool = True) -> "T200":
+        pwm, F = t200_curve_at(voltage)
+        if not dead_band:
+            pwm, F = close_dead_band(pwm, F)
+        return T200(tuple(float(p) for p in pwm), tuple(float(f) for f in F), limits)
+
+    def thrust(self, pwm: float) -> float:
+        p, F = self.pwm_us, self.thrust_N
+        if pwm <= p[0] or pwm >= p[-1]:
+            if self.limits:
+                return F[0] if pwm <= p[0] else F[-1]
+            i = 0 if pwm <= p[0] else len(p) - 2
+        else:
+            # bisection on the (sorted) PWM column
+            lo, hi = 0, len(p) - 1
+            while hi - lo > 1:
+                mid = (lo + hi) >> 1
+                if p[mid] <= pwm:
+                    lo = mid
+                else:
+                    hi = mid
+            i = lo
+        return F[i] + (F[i + 1] - F[i]) * (pwm - p[i]) / (p[i + 1] - p[i])
+
+
+# ------------------------------------------------------------------------------------------
+# AP_Motors6DOF (MANUAL mode)
+# ------------------------------------------------------------------------------------------
+_f32 = np.float32
+
+
+@dataclass(frozen=True)
+class Motors6DOF:
+    """AP_Motors6DOF::output_armed_stabilizing_vectored[_6dof] and output_to_motors, in float32.
+
+    Inputs are the motor library's: roll, pitch, yaw, forward, lateral in -1..1 and the
+    bidirectional throttle (2 * (throttle_in - 0.5)). `directions` are MOT_n_DIRECTION (+-1).
+    The thrust linearisation (MOT_THST_EXPO) and the output slew are taken as identity/off, as
+    observed on ArduSub 4.7-dev SITL (section 8: PWM = trunc(1500 + 400 out)); check on your
+    firmware. `truncate` and `limits` False are ablation switches, not ArduSub behaviour.
+    """
+    frame: int = FRAME_VECTORED_6DOF
+    directions: tuple = ()
+    fv_cplng_k: float = 1.0          # MOT_FV_CPLNG_K
+    pwm_min: int = 1100              # MOT_PWM_MIN
+    pwm_max: int = 1900              # MOT_PWM_MAX
+    truncate: bool = True
+    limits: bool = True
+    _fac: tuple = field(default=(), repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.frame not in FACTORS:
+            raise ValueError(f"unsupported FRAME_CONFIG {self.frame!r}")
+        n = len(FACTORS[self.frame])
+        dirs = self.directions or (1,) * n
+        if len(dirs) != n or any(d not in (1, -1) for d in dirs):
+            raise ValueError(f"MOT_n_DIRECTION must be {n} values of +1/-1, got {dirs!r}")
+        object.__setattr__(self, "directions", tuple(int(d) for d in dirs))
+        f = np.array(FACTORS[self.frame], dtype=np.float32)
+        object.__setattr__(self, "_fac", tuple(f[:, j].copy() for j in range(6)))
+
+    @property
+    def n_motors(self) -> int:
+        return len(self.directions)
+
+    def mix(self, roll, pitch, yaw, throttle, forward, lateral) -> np.ndarray:
+        """_thrust_rpyt_out (float32, one per motor)."""
+        Rf, Pf, Yf, Tf, Ff, Lf = self._fac
+        r, p, y = _f32(roll), _f32(pitch), _f32(yaw)
+        thr, fwd, lat = _f32(throttle), _f32(forward), _f32(lateral)
+        one = _f32(1.0)
+        if self.limits:   # "sanity check throttle": |thr| <= _throttle_thrust_max (= 1)
+            thr = min(max(thr, -one), one)
+        rev = np.array(self.directions, dtype=np.float32)
+        if self.frame == FRAME_VECTORED_6DOF:
+            rpt = r * Rf + p * Pf + thr * Tf
+            yfl = y * Yf + fwd * Ff + lat * Lf
+            if self.limits:
+                rpt_max = max(one, _f32(np.max(np.abs(rpt))))
+                yfl_max = max(one, _f32(np.max(np.abs(yfl))))
+                out = rev * (rpt / rpt_max + yfl / yfl_max)
+                return np.clip(out, -one, one)
+            return rev * (rpt + yfl)
+        # SUB_FRAME_VECTORED: forward/vertical coupling limit, then clip (no normalisation)
+        rpy = r * Rf + p * Pf + y * Yf
+        lim = one - _f32(self.fv_cplng_k) * _f32(abs(thr))
+        if lim < 0:
+            lim = _f32(0.0)
+        fwd_i = np.full(len(rpy), fwd, dtype=np.float32)
+        if fwd != 0 and self.limits:
+            for i in range(len(rpy)):
+                cd = _FWD_COUPLING_DIRECTION[i]
+                if cd != 0 and (fwd < 0) == (cd < 0):
+                    fwd_i[i] = min(max(fwd, -lim), lim)
+        lin = thr * Tf + fwd_i * Ff + lat * Lf
+        out = rev * (rpy + lin)
+        return np.clip(out, -one, one) if self.limits else out
+
+    def pwm(self, out) -> list:
+        """calc_thrust_to_pwm: 1500 + out * (MAX - 1500 or 1500 - MIN), truncated toward zero."""
+        up, dn = _f32(self.pwm_max - 1500), _f32(1500 - self.pwm_min)
+        res = []
+        for o in np.asarray(out, dtype=np.float32):
+            v = _f32(1500) + o * (up if o > 0 else dn)
+            res.append(int(v) if self.truncate else float(v))
+        return res
+
+    def neutral_pwm(self) -> list:
+        """Disarmed (SHUT_DOWN / GROUND_IDLE with no spin-up idle): 1500 on every motor."""
+        return [1500] * self.n_motors
+
+
+# ------------------------------------------------------------------------------------------
+# Thrusters: static curve + first-order lag, body wrench
+# ------------------------------------------------------------------------------------------
+@dataclass
+class ThrusterBank:
+    """Each thruster's thrust follows its static curve through a first-order lag
+    (dF/dt = (F_static(pwm) - F) / lag_s; bluerov2.md 2c: von Benzon's dominant time constant
+    is about 0.076 s, so 0.08 s by default; 0 means no lag). Mutable: the simulator owns it."""
+    t200: T200
+    positions: tuple
+    directions: tuple
+    lag_s: float = 0.08
+    F: list = field(default_factory=list)
+
+    def __post_init__(self):
+        if self.lag_s < 0:
+            raise ValueError(f"thrust lag must be >= 0 s, got {self.lag_s}")
+        n = len(self.positions)
+        if len(self.directions) != n:
+            raise ValueError("positions and directions differ in length")
+        self.F = [0.0] * n
+        self._setpoint = [0.0] * n
+        T = allocation_matrix(self.positions, self.directions)
+        self.T = T
+        self._Trows = tuple(tuple(float(v) for v in row) for row in T)
+
+    def set_pwm(self, pwms) -> None:
+        if len(pwms) != len(self.F):
+            raise ValueError(f"{len(self.F)} PWMs expected, got {len(pwms)}")
+        self._setpoint = [self.t200.thrust(p) for p in pwms]
+
+    def advance(self, h: float) -> list:
+        """Advance the lag by h seconds; returns each thruster's mean thrust over the step
+        (exact for the first-order lag with a constant setpoint)."""
+        sp = self._setpoint
+        if self.lag_s <= 0.0:
+            self.F = list(sp)
+            return self.F
+        e = math.exp(-h / self.lag_s)
+        g = self.lag_s / h * (1.0 - e)       # mean of exp(-s/lag) over the step
+        mean = [s + (f - s) * g for f, s in zip(self.F, sp)]
+        self.F = [s + (f - s) * e for f, s in zip(self.F, sp)]
+        return mean
+
+    def wrench(self, thrusts) -> list:
+        """tau = T F in {B}."""
+        return [sum(a * f for a, f in zip(row, thrusts)) for row in self._Trows]
+
+
+# ------------------------------------------------------------------------------------------
+# The whole chain, stepped at the plant's sub-step
+# ------------------------------------------------------------------------------------------
+@dataclass
+class ActuatorChain:
+    """MANUAL_CONTROL / RC override -> sim.pilot (overrides, 50 Hz read, failsafe, arming) ->
+    AP_Motors6DOF -> T200 with lag -> body wrench. Messages sent at t arrive at t + latency_s
+    and are handed to the pilot at the first sub-step boundary at or after that time."""
+    pilot: "object"
+    motors: Motors6DOF
+    bank: ThrusterBank
+    latency_s: float = 0.0
+    sysid: int = 255
+
+    def __post_init__(self):
+        self._queue = []          # (arrival_s, kind, payload)
+        self._armed_seen = None
+        self.pwm = self.motors.neutral_pwm()
+
+    def send_manual_control(self, now_s: float, x, y, z, r, s=0, t=0, buttons=0):
+        self._queue.append((now_s + self.latency_s, "mc", (x, y, z, r, s, t, buttons)))
+
+    def send_rc_override(self, now_s: float, channels):
+        self._queue.append((now_s + self.latency_s, "rc", tuple(channels)))
+
+    def _deliver(self, now_s: float):
+        p = self.pilot
+        target = p.params.sysid_thismav
+        while self._queue and self._queue[0][0] <= now_s + 1e-9:
+            t_a, kind, pl = self._queue.pop(0)
+            if kind == "mc":
+                x, y, z, r, s, t, b = pl
+                p.manual_control(t_a, self.sysid, target, x, y, z, r, s, t, b)
+            else:
+                p.rc_channels_override(t_a, self.sysid, target, pl)
+
+    def advance(self, now_s: float, h: float) -> list:
+        """Run [now_s, now_s + h]: deliver due messages, run the 50 Hz tasks due at now_s,
+        remix if the channels or the arming changed, advance the thrusters; returns the mean
+        body wrench over the step."""
+        self._deliver(now_s)
+        changed = self.pilot.update(now_s)
+        if changed or self.pilot.armed != self._armed_seen:
+            self._armed_seen = self.pilot.armed
+            if self.pilot.armed:
+                self.pwm = self.motors.pwm(self.motors.mix(*self.pilot.motor_inputs()))
+            else:
+                self.pwm = self.motors.neutral_pwm()     # no thrust when disarmed
+            self.bank.set_pwm(self.pwm)
+        return self.bank.wrench(self.bank.advance(h))
+
+
+# ------------------------------------------------------------------------------------------
+# One description of the chain for both sides (the vehicle in sim/, the controller's model)
+# ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ChainSpec:
+    """The actuator chain of a scenario. The switches after `command_mode` turn one part of
+    the chain off on both sides at once (to measure what it costs); they are not ArduSub
+    options."""
+    frame: int = FRAME_VECTORED_6DOF
+    voltage: float = 16.0
+    lag_s: float = 0.08
+    pilot_gain: float = 0.5             # JS_GAIN_DEFAULT (the gain in force at boot)
+    rc_read_period_s: float = 0.02      # ArduSub reads RC at 50 Hz
+    rc_read_phase_s: float = 0.005      # the vehicle's read schedule against the control ticks
+    latency_s: float = 0.0
+    command_mode: str = "manual_control"   # or "rc_override"
+    directions: tuple = ()              # MOT_n_DIRECTION
+    read_50hz: bool = True              # False: commands are read on arrival (every sub-step)
+    quantize: bool = True               # False: no integer channels / PWMs
+    dead_band: bool = True              # False: the T200 curve with its dead band closed
+    limits: bool = True                 # False: no channel / mixer / PWM limits
+
+    def t200(self) -> T200:
+        return T200.at_voltage(self.voltage, dead_band=self.dead_band, limits=self.limits)
+
+
+def build_chain(spec: ChainSpec, sub_step_s: float = 0.0025) -> ActuatorChain:
+    """The vehicle's side: a Pilot (armed), the mixer and the thrusters."""
+    from .pilot import Pilot, PilotParams
+    period = spec.rc_read_period_s if spec.read_50hz else sub_step_s
+    phase = spec.rc_read_phase_s if spec.read_50hz else 0.0
+    pp = PilotParams(js_gain_default=spec.pilot_gain, js_gain_min=min(0.25, spec.pilot_gain),
+                     rc_read_period_s=period, rc_read_phase_s=phase,
+                     quantize=spec.quantize, limits=spec.limits)
+    pilot = Pilot(pp)
+    pilot.arm(0.0)
+    pos, dirs = thruster_layout(spec.frame)
+    motors = Motors6DOF(spec.frame, spec.directions, truncate=spec.quantize, limits=spec.limits)
+    # a motor with MOT_n_DIRECTION = -1 is one whose propeller/wiring pushes the other way
+    sgn = motors.directions
+    push = tuple(tuple(s * v for v in d) for s, d in zip(sgn, dirs))
+    bank = ThrusterBank(spec.t200(), pos, push, spec.lag_s)
+    return ActuatorChain(pilot, motors, bank, spec.latency_s)
+
+
+def build_allocation(spec: ChainSpec, period_s: float = 0.01):
+    """The controller's side: relsvc.core.allocation.Allocation for the same vehicle."""
+    from relsvc.core.allocation import Allocation
+    pos, dirs = thruster_layout(spec.frame)
+    t = spec.t200()
+    motors_dirs = spec.directions or (1,) * len(pos)
+    push = tuple(tuple(s * v for v in d) for s, d in zip(motors_dirs, dirs))
+    return Allocation.from_layout(
+        spec.frame, pos, push, t.pwm_us, t.thrust_N, directions=tuple(motors_dirs),
+        pilot_gain=spec.pilot_gain, command_mode=spec.command_mode, period_s=period_s,
+        lag_s=spec.lag_s, read_period_s=spec.rc_read_period_s if spec.read_50hz else None,
+        read_phase_s=spec.rc_read_phase_s if spec.read_50hz else 0.0,
+        latency_s=spec.latency_s, quantize=spec.quantize, limits=spec.limits)
