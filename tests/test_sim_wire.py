@@ -1,0 +1,370 @@
+"""sim/ardusub.py on the wire, against real pymavlink peers and relsvc.io.mavlink on 127.0.0.1.
+
+Each test starts its own simulated vehicle on a free port (listen on port 0) and stops it.
+What ArduSub does is in ../shared/reference/ardusub.md (section 8 observed on SITL).
+"""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ["MAVLINK20"] = "1"       # reference sec. 9: before pymavlink.mavutil is first imported
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+from relsvc.core.so3 import quat_to_R
+from relsvc.io.mavlink import LinkSettings, MavlinkLink
+from sim.ardusub import SimArduSub, SimConfig
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+    mavutil.set_dialect("ardupilotmega")
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def wait_for(pred, timeout=3.0, step=0.005):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return bool(pred())
+
+
+@pytest.fixture
+def make_sim():
+    sims = []
+
+    def make(**kw):
+        kw.setdefault("listen", ("tcp:127.0.0.1:0",))
+        s = SimArduSub(SimConfig(**kw)).start()
+        sims.append(s)
+        return s
+    yield make
+    for s in sims:
+        s.close()
+
+
+@pytest.fixture
+def peers():
+    conns = []
+
+    def make(url, sysid=255, compid=190):
+        c = mavutil.mavlink_connection(url, source_system=sysid, source_component=compid)
+        conns.append(c)
+        return c
+    yield make
+    for c in conns:
+        c.close()
+
+
+def recv(conn, typ, pred=lambda m: True, timeout=3.0, each=None):
+    """The first message of type `typ` satisfying pred, from what arrived since the last call
+    (kept in conn._hist, so a STATUSTEXT that came before an ACK is not lost) or within timeout.
+    `each()` runs between reads (e.g. to keep pilot input flowing)."""
+    hist = conn.__dict__.setdefault("_hist", [])
+    for i, m in enumerate(hist):
+        if m.get_type() == typ and pred(m):
+            del hist[: i + 1]
+            return m
+    hist.clear()
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if each is not None:
+            each()
+        m = conn.recv_match(blocking=True, timeout=0.02)
+        if m is None:
+            continue
+        if m.get_type() == typ and pred(m):
+            return m
+        if len(hist) < 5000:
+            hist.append(m)
+    return None
+
+
+def count(conn, typ, dur, pred=lambda m: True):
+    n, end = 0, time.monotonic() + dur
+    while time.monotonic() < end:
+        m = conn.recv_match(type=typ, blocking=True, timeout=0.02)
+        if m is not None and pred(m):
+            n += 1
+    return n
+
+
+def command(conn, cmd, *params, target=(1, 1)):
+    p = list(params) + [0.0] * (7 - len(params))
+    conn.mav.command_long_send(target[0], target[1], cmd, 0, *p)
+    return recv(conn, "COMMAND_ACK", lambda m: m.command == cmd, timeout=2.0)
+
+
+def test_heartbeat_arm_and_modes(make_sim, peers):
+    sim = make_sim()
+    gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+    hb = recv(gcs, "HEARTBEAT")
+    assert hb is not None
+    assert (hb.type, hb.autopilot, hb.get_srcSystem(), hb.get_srcComponent()) == (12, 3, 1, 1)
+    assert (hb.base_mode, hb.custom_mode) == (81, 19)              # boots disarmed in MANUAL
+    # no pilot input since boot: the pilot-input failsafe holds (Sub.cpp sets it at boot)
+    assert hb.system_status == 5
+    gcs.mav.manual_control_send(1, 0, 0, 500, 0, 0)
+    assert recv(gcs, "HEARTBEAT", lambda m: m.system_status == 3) is not None
+    ack = command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack is not None and ack.result == 0 and ack.target_system == 255
+    assert recv(gcs, "STATUSTEXT", lambda m: m.text == "Arming motors") is not None
+    for _ in range(5):
+        gcs.mav.manual_control_send(1, 0, 0, 500, 0, 0)
+    assert recv(gcs, "HEARTBEAT", lambda m: m.base_mode == 209 and m.system_status == 4) is not None
+    # DO_SET_MODE and SET_MODE (ACKed as command 11), an unknown mode fails
+    ack = command(gcs, mav2.MAV_CMD_DO_SET_MODE, 1, 0)
+    assert ack.result == 0
+    assert recv(gcs, "HEARTBEAT", lambda m: m.custom_mode == 0 and m.base_mode == 209) is not None
+    gcs.mav.set_mode_send(1, 1, 16)
+    ack = recv(gcs, "COMMAND_ACK", lambda m: m.command == 11)
+    assert ack is not None and ack.result == 0
+    assert recv(gcs, "HEARTBEAT", lambda m: m.custom_mode == 16 and m.base_mode == 217) is not None
+    assert command(gcs, mav2.MAV_CMD_DO_SET_MODE, 1, 5).result == mav2.MAV_RESULT_FAILED
+    assert command(gcs, mav2.MAV_CMD_NAV_TAKEOFF).result == mav2.MAV_RESULT_UNSUPPORTED
+    # a command for another system is not answered
+    assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0, target=(2, 1)) is None
+    ack = command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    assert ack.result == 0
+    assert recv(gcs, "HEARTBEAT", lambda m: m.base_mode & 128 == 0) is not None
+
+
+def test_message_intervals_as_ardusub(make_sim, peers):
+    sim = make_sim()
+    gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+    assert recv(gcs, "HEARTBEAT") is not None
+    # defaults with nothing requested (sec. 8): ATTITUDE ~10 Hz, no ATTITUDE_QUATERNION
+    n_att = count(gcs, "ATTITUDE", 0.6)
+    assert 3 <= n_att <= 8
+    assert count(gcs, "ATTITUDE_QUATERNION", 0.2) == 0
+    qid, nvf = mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mav2.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT
+    ack = command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, qid, 1000)
+    assert ack.result == mav2.MAV_RESULT_DENIED
+    assert recv(gcs, "STATUSTEXT", lambda m: "too fast" in m.text) is not None
+    assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, nvf, 100000).result == mav2.MAV_RESULT_DENIED
+    assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, qid, 4000).result == 0
+    assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, qid, 10000).result == 0
+    n_q = count(gcs, "ATTITUDE_QUATERNION", 1.0)
+    print(f"\nATTITUDE_QUATERNION at a 10000 us interval: {n_q} in 1 s")
+    assert 50 <= n_q <= 105
+    # PilotGain: 2 Hz by default, faster after REQUEST_DATA_STREAM(EXTENDED_STATUS, 10)
+    is_gain = lambda m: m.name == "PilotGain"     # noqa: E731
+    n2 = count(gcs, "NAMED_VALUE_FLOAT", 1.0, is_gain)
+    gcs.mav.request_data_stream_send(1, 1, 2, 10, 1)
+    time.sleep(0.2)
+    n10 = count(gcs, "NAMED_VALUE_FLOAT", 1.0, is_gain)
+    print(f"PilotGain per second: {n2} by default, {n10} after the stream request")
+    assert 1 <= n2 <= 3 and 6 <= n10 <= 11
+    g = recv(gcs, "NAMED_VALUE_FLOAT", is_gain)
+    assert abs(g.value - 0.5) < 1e-6
+    # -1 stops a message, 0 returns it to its stream's rate
+    assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, qid, -1).result == 0
+    time.sleep(0.05)
+    gcs.recv_match(type="ATTITUDE_QUATERNION", blocking=False)
+    assert count(gcs, "ATTITUDE_QUATERNION", 0.3) <= 1
+
+
+def test_pilot_input_to_rc_channels_and_servos(make_sim, peers):
+    sim = make_sim()
+    gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+    assert recv(gcs, "HEARTBEAT") is not None
+    for mid in (mav2.MAVLINK_MSG_ID_RC_CHANNELS, mav2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW):
+        assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 20000).result == 0
+    assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+    # sec. 8: at gain 0.5, x=333 gives 1566 (truncated); Heavy forward: motors 1-2 reverse, 3-4 forward
+    end = time.monotonic() + 2
+    rc = servo = None
+    while time.monotonic() < end and (rc is None or servo is None):
+        gcs.mav.manual_control_send(1, 333, 0, 500, 0, 0)
+        m = gcs.recv_match(type=["RC_CHANNELS", "SERVO_OUTPUT_RAW"], blocking=True, timeout=0.02)
+        if m is not None and m.get_type() == "RC_CHANNELS" and m.chan5_raw == 1566:
+            rc = m
+        if m is not None and m.get_type() == "SERVO_OUTPUT_RAW" and m.servo3_raw > 1500:
+            servo = m
+    assert rc is not None and (rc.chan1_raw, rc.chan3_raw, rc.chan4_raw, rc.chan6_raw) == (1500, 1500, 1500, 1500)
+    # forward norm (1566 - 1500) / 400 = 0.165 -> out 0.165 -> 1500 +- 66 (truncated)
+    assert [getattr(servo, f"servo{i}_raw") for i in range(1, 9)] == [1434, 1434, 1566, 1566, 1500, 1500, 1500, 1500]
+    # the vehicle moves forward (body x): in W its velocity turns toward the heading (90 deg)
+    assert wait_for(lambda: sim.plant.nu[0] > 0.05, timeout=3)
+
+
+def test_foreign_sysid_pilot_input_is_ignored_and_the_link_says_so(make_sim):
+    sim = make_sim()
+    port = sim.ports[0]
+    st = dict(heartbeat_period_s=0.5, ignored_input_window_s=0.5, servo_output_raw_hz=50.0)
+    bad = MavlinkLink(LinkSettings(connection=f"tcp:127.0.0.1:{port}", source_system=200, **st)).start()
+    try:
+        assert bad.wait_autopilot(3)
+        bad.wait_intervals(3)
+        bad.arm()
+        end = time.monotonic() + 3
+        while time.monotonic() < end and bad.input_ignored is None:
+            bad.send_manual_control(0, 0, 800, 0)       # strong throttle: verticals would move
+            time.sleep(0.01)
+        assert bad.input_ignored is not None, bad.report()
+        txt = bad.input_ignored
+        assert "SYSID_MYGCS" in txt and "MAV_GCS_SYSID" in txt and "200" in txt
+        assert sim.stats["pilot_ignored"] > 10 and sim.stats["pilot_accepted"] == 0
+        assert all(p == 1500 for p in bad.servo.pwm_us[:8])
+        assert bad.report()["input_ignored"] == txt
+    finally:
+        bad.close()
+    # the same from the GCS sysid reaches the motors and nothing is reported
+    good = MavlinkLink(LinkSettings(connection=f"tcp:127.0.0.1:{port}", source_system=255, **st)).start()
+    try:
+        assert good.wait_autopilot(3)
+        good.wait_intervals(3)
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            good.send_manual_control(0, 0, 800, 0)
+            time.sleep(0.01)
+        assert good.input_ignored is None
+        assert good.servo is not None and good.servo.pwm_us[4] != 1500
+        assert sim.stats["pilot_accepted"] > 10
+    finally:
+        good.close()
+
+
+def test_pilot_input_failsafe_on_the_wire(make_sim, peers):
+    timeout = 0.5
+    sim = make_sim(fs_pilot_timeout_s=timeout)
+    gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+    assert recv(gcs, "HEARTBEAT") is not None
+    assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+    for _ in range(20):
+        gcs.mav.manual_control_send(1, 0, 0, 600, 0, 0)
+        time.sleep(0.01)
+    t_last = time.monotonic()
+    gcs.mav.manual_control_send(1, 0, 0, 600, 0, 0)
+    lost = recv(gcs, "STATUSTEXT", lambda m: m.text == "Lost manual control", timeout=3)
+    t_lost = time.monotonic()
+    assert lost is not None and lost.severity == 2
+    dt = t_lost - t_last
+    print(f"\n'Lost manual control' {dt * 1000:.0f} ms after the last input (FS_PILOT_TIMEOUT {timeout} s)")
+    assert timeout - 0.03 <= dt <= timeout + 0.5
+    assert recv(gcs, "STATUSTEXT", lambda m: m.text == "Disarming motors") is not None
+    hb = recv(gcs, "HEARTBEAT", lambda m: m.base_mode & 128 == 0)
+    assert hb is not None and hb.system_status == 5
+    assert not sim.armed and all(p == 1500 for p in sim.servo_pwm)
+    # input again: the failsafe clears (input keeps flowing, or it would trip again in 0.5 s)
+    assert recv(gcs, "HEARTBEAT", lambda m: m.system_status == 3,
+                each=lambda: gcs.mav.manual_control_send(1, 0, 0, 500, 0, 0)) is not None
+
+
+def test_garbage_and_foreign_commands_do_not_stop_the_vehicle(make_sim, peers):
+    sim = make_sim()
+    gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+    assert recv(gcs, "HEARTBEAT") is not None
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        gcs.port.send(rng.integers(0, 256, 200, dtype=np.uint8).tobytes())
+    time.sleep(0.1)
+    assert sim.stats["rx_bad"] > 0
+    assert sim._thread.is_alive()
+    ack = command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    # the garbage may have left the parser mid-frame: one retry resynchronises
+    ack = ack or command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack is not None and ack.result == 0
+
+
+def test_link_over_udp_and_telemetry_matches_the_plant(make_sim):
+    sim = make_sim(listen=("udp:127.0.0.1:0",))
+    with MavlinkLink(LinkSettings(connection=f"udpout:127.0.0.1:{sim.ports[0]}")) as link:
+        assert link.wait_autopilot(3)
+        res = link.wait_intervals(3)
+        assert res == dict.fromkeys(("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW"),
+                                    "ACCEPTED")
+        assert wait_for(lambda: link.position is not None and link.attitude is not None and
+                        link.pilot_gain is not None)
+        a, p = link.attitude, link.position
+        # the vehicle barely moves at rest (+2 N buoyancy): telemetry equals the plant within 1 cm
+        np.testing.assert_allclose(p.p_W, sim.plant.p_WB, atol=0.01)
+        R = quat_to_R(a.q_WB)
+        np.testing.assert_allclose(R, sim.plant.R_WB, atol=1e-3)
+        assert 0 <= a.t_rx - a.t < 0.05 and link.pilot_gain.value == 0.5
+        n0 = link.received.get("ATTITUDE_QUATERNION", 0)
+        time.sleep(0.5)
+        rate = (link.received.get("ATTITUDE_QUATERNION", 0) - n0) / 0.5
+        print(f"\nATTITUDE_QUATERNION over UDP: {rate:.0f} Hz (100 requested)")
+        assert rate > 40
+
+
+def test_noise_option_uses_the_sensor_models(make_sim):
+    sim = make_sim(listen=("udp:127.0.0.1:0",), noise=True, seed=7)
+    with MavlinkLink(LinkSettings(connection=f"udpout:127.0.0.1:{sim.ports[0]}")) as link:
+        assert link.wait_autopilot(3)
+        errs = []
+        last = None
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            p = link.position
+            if p is not None and p is not last:
+                errs.append(p.p_W - sim.plant.p_WB)
+                last = p
+            time.sleep(0.01)
+        e = np.array(errs)
+        assert len(e) > 20
+        print(f"\nposition error with noise: std {e.std(axis=0)} m, mean {e.mean(axis=0)} m")
+        # issue 4's defaults: 0.05 m white + 0.05 m bias per axis
+        assert 0.01 < np.sqrt((e ** 2).mean()) < 0.3
+
+
+def test_object_pose_goes_to_the_sink_at_15_hz(make_sim):
+    got = []
+    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",)),
+                     pose_sink=lambda t_ns, frame, p, q: got.append((time.time_ns(), t_ns, frame, p, q))).start()
+    try:
+        time.sleep(1.0)
+    finally:
+        sim.close()
+    assert 12 <= len(got) <= 17
+    wall, t_ns, frame, p, q = got[0]
+    assert frame == "body" and len(p) == 3 and len(q) == 4
+    assert abs(np.linalg.norm(q) - 1) < 1e-9
+    assert 0 <= wall - t_ns < 50e6            # stamped at measurement, delivered at once (no noise)
+    # the paper's start: object at (0, 0, 2) m, vehicle at (5, 0, 1) m facing east -> C in B
+    np.testing.assert_allclose(p, [0.0, 5.0, 1.0], atol=0.02)
+
+
+def test_main_serves_and_stops_on_sigterm():
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    proc = subprocess.Popen([sys.executable, "-c", "import sys, sim.ardusub as a; sys.exit(a.main(sys.argv[1:]))",
+                             "--listen", f"tcp:127.0.0.1:{port}"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        link = MavlinkLink(LinkSettings(connection=f"tcp:127.0.0.1:{port}", tcp_retry_s=0.1)).start()
+        try:
+            assert link.wait_autopilot(10), proc.stderr.read1().decode() if proc.poll() is not None else ""
+        finally:
+            link.close()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=5)
+        err = proc.stderr.read().decode()
+        assert rc == 0, err
+        assert "stopped after" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_bad_sim_config_is_a_clear_error():
+    with pytest.raises(ValueError, match="frame"):
+        SimConfig(frame="quad")
+    with pytest.raises(ValueError, match="listen"):
+        SimArduSub(SimConfig(listen=("serial:/dev/x",)))
+    with pytest.raises(ValueError, match="FS_PILOT_TIMEOUT"):
+        SimConfig(fs_pilot_timeout_s=5.0)
