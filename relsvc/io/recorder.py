@@ -1,6 +1,7 @@
 """MCAP log of a run: a writer thread behind a bounded queue, and the readers tools/ use.
 
-Writing. `Recorder.record(topic, data)` puts the record on a bounded queue and returns at once:
+Writing. `Recorder.record(topic, data)` appends the record to a bounded queue and returns at once
+(a few microseconds; it wakes no thread, the writer polls every 10 ms):
 the control loop never waits on disk, JSON encoding or compression. When the queue is full the
 record is dropped and counted (per topic); drops are reported in `stats()`, logged, and written
 into the log itself on the `/relsvc/recorder` topic. The writer thread encodes each record as
@@ -34,7 +35,7 @@ import json
 import logging
 import math
 import os
-import queue
+import collections
 import threading
 import time
 from dataclasses import dataclass, field
@@ -211,9 +212,6 @@ def encode(data: Any) -> tuple[bytes, bool]:
 
 # -- writer -------------------------------------------------------------------------------------
 
-_STOP = object()
-
-
 class Recorder:
     """MCAP writer on its own thread. `topics` maps a topic name to its JSON schema (a dict
     with a "title", used as the schema name); /tf, /relsvc/event and /relsvc/recorder are
@@ -231,7 +229,12 @@ class Recorder:
             self._topics[name] = schema
         self._flush_interval = float(flush_interval_s)
         self._fsync = fsync
-        self._q: queue.Queue = queue.Queue(maxsize=int(queue_size))
+        # A deque, not a queue.Queue: append is atomic and wakes nobody. A Queue's notify costs
+        # the producer ~30 us (the woken writer contends for the GIL); the writer polls instead.
+        self._q: collections.deque = collections.deque()
+        self._maxsize = int(queue_size)
+        self._poll_s = min(0.01, self._flush_interval)
+        self._stop = threading.Event()
         self._dropped: dict[str, int] = {}      # incremented by the producer only
         self._dropped_total = 0
         self._written = 0
@@ -301,12 +304,9 @@ class Recorder:
         if topic not in self._topics:
             raise KeyError(f"topic {topic!r} was not declared (known: {', '.join(self._topics)})")
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
-        if not self._closed and self._error is None:
-            try:
-                self._q.put_nowait((topic, t, data))
-                return True
-            except queue.Full:
-                pass
+        if not self._closed and self._error is None and len(self._q) < self._maxsize:
+            self._q.append((topic, t, data))
+            return True
         self._dropped[topic] = self._dropped.get(topic, 0) + 1
         self._dropped_total += 1
         return False
@@ -324,7 +324,7 @@ class Recorder:
 
     def stats(self) -> dict:
         return {"written": self._written, "dropped": self._dropped_total,
-                "dropped_by_topic": dict(self._dropped), "queued": self._q.qsize(),
+                "dropped_by_topic": dict(self._dropped), "queued": len(self._q),
                 "queue_high_water": self._high_water, "nonfinite": self._nonfinite,
                 "unencodable": self._unencodable, "error": self._error, "path": str(self.path)}
 
@@ -372,18 +372,17 @@ class Recorder:
         try:
             self._write(TOPIC_TF, time.time_ns(), frame_transform(time.time_ns(), FRAME_ENU, FRAME_W,
                                                                   (0, 0, 0), _Q_ENU_NED))
-            while True:
-                try:
-                    item = q.get(timeout=max(0.0, next_flush - time.monotonic()))
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
-                if item is not None:
-                    n = q.qsize() + 1
-                    if n > self._high_water:
-                        self._high_water = n
-                    self._write(*item)
+            while not self._stop.is_set():
+                n = len(q)
+                if n > self._high_water:
+                    self._high_water = n
+                while q and not self._stop.is_set():
+                    self._write(*q.popleft())
+                    # hand the GIL back between records: a control loop waking up now waits
+                    # for one record's encoding, not for a batch (nor the 5 ms switch interval)
+                    time.sleep(0)
+                    if time.monotonic() >= next_flush:
+                        break
                 now = time.monotonic()
                 if now >= next_flush:
                     if self._dropped_total != reported_drops:
@@ -393,13 +392,10 @@ class Recorder:
                         self._stats_record(final=False)
                     self._flush()
                     next_flush = max(next_flush + interval, now + 0.5 * interval)
-            while True:                     # drain what was queued before close()
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
-                    break
-                if item is not _STOP:
-                    self._write(*item)
+                elif not q:
+                    self._stop.wait(min(self._poll_s, max(0.0, next_flush - now)))
+            while q:                        # drain what was queued before close()
+                self._write(*q.popleft())
             self._stats_record(final=True)
         except Exception as e:              # disk full, I/O error: stop recording, not the loop
             self._error = f"{type(e).__name__}: {e}"
@@ -410,14 +406,8 @@ class Recorder:
         Returns the final stats. Safe to call twice."""
         with self._lock:
             if not self._closed:
-                self._closed = True
-                while True:                 # the queue may be full: wait for room for the sentinel
-                    try:
-                        self._q.put(_STOP, timeout=0.1)
-                        break
-                    except queue.Full:
-                        if not self._thread.is_alive():
-                            break
+                self._closed = True         # record() refuses from here on
+                self._stop.set()
                 self._thread.join(timeout)
                 if self._thread.is_alive():
                     self._error = self._error or "writer thread did not finish in time"
