@@ -32,6 +32,7 @@ class Scenario:
     obj: DriftingObject = field(default_factory=DriftingObject)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     sensing: Any = None     # None: the controller sees the truth; sensors.SensingConfig: it sees samples
+    actuators: Any = None   # None: ideal actuation; thrusters.ChainSpec: pilot input -> mixing -> T200s
 
 
 @dataclass
@@ -48,6 +49,7 @@ class RunLog:
     P_d: np.ndarray
     wall_s: float
     estimator: dict | None = None   # estimator error statistics (sensing chain), see _est_stats
+    saturated: np.ndarray | None = None     # (N,) actuator chain: any axis saturated this tick
 
     def metrics(self, dt: float) -> dict:
         eul, ang = orientation_errors(self.R_CB, self.R_d)
@@ -67,6 +69,15 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
         raise ValueError("a sensing scenario needs StepParams.estimator")
     est_rows = []
     nu_last = None
+    chain = None
+    if sc.actuators is not None:
+        from .thrusters import build_chain
+        if params.actuation is None:
+            raise ValueError("an actuator-chain scenario needs StepParams.actuation (an Allocation)")
+        chain = build_chain(sc.actuators, sc.plant_dt_s)
+        n_sub = max(1, int(round(dt / sc.plant_dt_s)))
+        h_sub = dt / n_sub
+        sat = []
     t0 = time.perf_counter()
     for k in range(n):
         t = k * dt
@@ -89,11 +100,26 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
         out["R_CB"].append(R_CB)
         out["R_d"].append(o.ref.R_d)
         out["tau_req"].append(o.tau_req)
-        out["tau_body"].append(o.tau_applied)
         out["p_WB"].append(veh.p_WB)
         out["p_WC"].append(obj.p_WC)
         out["P_d"].append(o.ref.P_d)
-        plant.advance(o.tau_applied, dt)
+        if chain is None:
+            out["tau_body"].append(o.tau_applied)
+            plant.advance(o.tau_applied, dt)
+        else:
+            # commands -> sim.pilot -> 50 Hz read -> mixing -> T200 + lag, at the plant's sub-step
+            cm = o.commands
+            if sc.actuators.command_mode == "rc_override":
+                chain.send_rc_override(t, cm.rc_pwm)
+            else:
+                chain.send_manual_control(t, *cm.manual)
+            acc = [0.0] * 6
+            for j in range(n_sub):
+                w = chain.advance(t + j * h_sub, h_sub)
+                plant.advance(w, h_sub)
+                acc = [a + b for a, b in zip(acc, w)]
+            out["tau_body"].append(np.array(acc) / n_sub)
+            sat.append(any(cm.saturated))
     wall = time.perf_counter() - t0
     a = {k: np.array(v) for k, v in out.items()}
     stats = None
@@ -102,7 +128,8 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
         stats["pose_dropped"] = sensors.pose.dropped
         stats["rejections"] = {k: v for k, v in rejections(state.estimator).items() if v}
     return RunLog(np.arange(n) * dt, a["pos_err"], a["R_CB"], a["R_d"], a["tau_req"], a["tau_body"],
-                  a["p_WB"], a["p_WC"], a["P_d"], wall, stats)
+                  a["p_WB"], a["p_WC"], a["P_d"], wall, stats,
+                  None if chain is None else np.array(sat, dtype=bool))
 
 
 def _est_row(t, e, veh, obj, nu_last, dt):

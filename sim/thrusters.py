@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
+from operator import mul as _mul
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -286,6 +287,7 @@ class ThrusterBank:
             raise ValueError("positions and directions differ in length")
         self.F = [0.0] * n
         self._setpoint = [0.0] * n
+        self._h_cached = None
         T = allocation_matrix(self.positions, self.directions)
         self.T = T
         self._Trows = tuple(tuple(float(v) for v in row) for row in T)
@@ -302,15 +304,18 @@ class ThrusterBank:
         if self.lag_s <= 0.0:
             self.F = list(sp)
             return self.F
-        e = math.exp(-h / self.lag_s)
-        g = self.lag_s / h * (1.0 - e)       # mean of exp(-s/lag) over the step
+        if h != self._h_cached:
+            self._h_cached = h
+            self._e = math.exp(-h / self.lag_s)
+            self._g = self.lag_s / h * (1.0 - self._e)   # mean of exp(-s/lag) over the step
+        e, g = self._e, self._g
         mean = [s + (f - s) * g for f, s in zip(self.F, sp)]
         self.F = [s + (f - s) * e for f, s in zip(self.F, sp)]
         return mean
 
     def wrench(self, thrusts) -> list:
         """tau = T F in {B}."""
-        return [sum(a * f for a, f in zip(row, thrusts)) for row in self._Trows]
+        return [sum(map(_mul, row, thrusts)) for row in self._Trows]
 
 
 # ------------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
+from operator import mul as _mul
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,6 +79,7 @@ class _Group:
     m: tuple          # k: normal of the mixer's range (empty if k == p)
     Apinv: tuple      # p x k: u = Apinv y
     dirs: tuple       # MOT_n_DIRECTION of the motors
+    mn: tuple = ()    # m_i n_i
 
 
 @dataclass(frozen=True)
@@ -277,7 +279,8 @@ class Allocation:
                              "(the scalar root would not be monotone)")
         return _Group(motors, inputs, axes, tuple(map(tuple, np.linalg.pinv(Tg))),
                       tuple(float(v) for v in n), tuple(float(v) for v in mvec),
-                      tuple(map(tuple, np.linalg.pinv(A))), dirs)
+                      tuple(map(tuple, np.linalg.pinv(A))), dirs,
+                      tuple(float(a * b) for a, b in zip(mvec, n)))
 
     # -- what the controller should know -----------------------------------------------------
     @property
@@ -348,25 +351,34 @@ class Allocation:
 
     def _solve_group(self, g: _Group, tau_g, lam0: float):
         """Exact thrusts F, motor outputs y, pilot inputs u for the group wrench tau_g."""
-        P = g.P
+        c = self._c
+        Ft, Yt, S = c["inv_F"], c["inv_Y"], c["inv_S"]
+        jmax = len(S) - 1
         kk = len(g.motors)
-        F0 = [sum(P[i][a] * tau_g[a] for a in range(len(tau_g))) for i in range(kk)]
-        inv = self._inv_thrust
+        F0 = [sum(map(_mul, row, tau_g)) for row in g.P]
         dirs = g.dirs
         if not g.n:
             F = F0
-            y = [inv(F[i], dirs[i])[0] for i in range(kk)]
             lam = 0.0
         else:
             n, m = g.n, g.m
+            mn = g.mn
             lam, lo, hi = lam0, -math.inf, math.inf
             for _ in range(60):
+                # phi(lam) = m . G(F0 + lam n) and its slope (piecewise linear, increasing)
                 ph = dph = 0.0
                 for i in range(kk):
-                    yi, si = inv(F0[i] + lam * n[i], dirs[i])
-                    ph += m[i] * yi
-                    dph += m[i] * n[i] * si
-                if abs(ph) < 1e-10:
+                    d = dirs[i]
+                    x = (F0[i] + lam * n[i]) * d
+                    j = bisect_right(Ft, x) - 1
+                    if j < 0:
+                        j = 0
+                    elif j > jmax:
+                        j = jmax
+                    sj = S[j]
+                    ph += m[i] * d * (Yt[j] + (x - Ft[j]) * sj)
+                    dph += mn[i] * sj
+                if -1e-9 < ph < 1e-9:
                     break
                 if ph < 0.0:
                     lo = lam
@@ -374,14 +386,23 @@ class Allocation:
                     hi = lam
                 new = lam - ph / dph
                 if not lo < new < hi:
-                    new = 0.5 * (lo + hi) if (lo > -math.inf and hi < math.inf) else new
+                    if lo > -math.inf and hi < math.inf:
+                        new = 0.5 * (lo + hi)
                 if new == lam:
                     break
                 lam = new
             F = [F0[i] + lam * n[i] for i in range(kk)]
-            y = [inv(F[i], dirs[i])[0] for i in range(kk)]
-        A = g.Apinv
-        u = [sum(A[j][i] * y[i] for i in range(kk)) for j in range(len(g.inputs))]
+        y = []
+        for i in range(kk):
+            d = dirs[i]
+            x = F[i] * d
+            j = bisect_right(Ft, x) - 1
+            if j < 0:
+                j = 0
+            elif j > jmax:
+                j = jmax
+            y.append(d * (Yt[j] + (x - Ft[j]) * S[j]))
+        u = [sum(map(_mul, row, y)) for row in g.Apinv]
         return F, y, u, lam
 
     def _excess(self, g: _Group, y, u, lo, hi) -> float:
@@ -718,7 +739,7 @@ class Allocation:
             _lag_segment(F, sp, t1 - tcur, lag, acc)
         Fm = [a / L for a in acc]
         Tr = self._c["Trows"]
-        tau_applied = np.array([sum(a * f for a, f in zip(row, Fm)) for row in Tr])
+        tau_applied = np.array([sum(map(_mul, row, Fm)) for row in Tr])
         sat = [False] * 6
         for gi, g in enumerate(self._c["groups"]):
             if scales[gi] < 1.0:
