@@ -54,6 +54,9 @@ class StepInputs:
     attitude: tuple = ()
     position: tuple = ()
     poses: tuple = ()
+    # the pilot gain in force on the vehicle (ArduSub's PilotGain, from telemetry): MANUAL_CONTROL
+    # is scaled by it; None: the actuation's configured gain
+    pilot_gain: float | None = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,8 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
     if params.actuation is None:
         act_state, commands, applied = None, None, terms.tau
     else:
-        act_state, commands, applied = params.actuation.allocate(state.actuation, terms.tau)
+        act_state, commands, applied = (
+            params.actuation.allocate(state.actuation, terms.tau) if inputs.pilot_gain is None else
+            params.actuation.allocate(state.actuation, terms.tau, pilot_gain=inputs.pilot_gain))
     new_state = StepState(TdcState(applied, veh.nu, coup, True), act_state, est_state)
     return new_state, StepOutputs(terms.tau, applied, terms, rel, ref, commands, est)
