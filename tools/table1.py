@@ -19,18 +19,43 @@ PAPER = {
     "compared": {"x_mm": 219.3, "y_mm": 220.4, "z_mm": 220.0, "roll_deg": 3.898, "pitch_deg": 4.911,
                  "yaw_deg": 3.729},
 }
-CHAINS = ("ideal",)
+CHAINS = ("ideal", "actuators")
+ACTUATED_CHAINS = ("actuators", "full")   # chains that run the ArduSub actuator chain
+
+
+def actuator_spec(chain: str):
+    """The BlueROV2 Heavy's ArduSub chain (sim/thrusters.ChainSpec defaults: MANUAL_CONTROL at
+    PilotGain 0.5, 50 Hz RC read, AP_Motors6DOF, T200 at 16 V, 0.08 s lag) or None (ideal)."""
+    if chain not in ACTUATED_CHAINS:
+        return None
+    from sim.thrusters import ChainSpec
+    return ChainSpec()
+
+
+def actuation_for(spec):
+    """The controller's allocation for that chain (None: ideal actuation)."""
+    if spec is None:
+        return None
+    from sim.thrusters import build_allocation
+    return build_allocation(spec)
 AXES = ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")
 
 
 def run_table(chain: str = "ideal", duration_s: float = 120.0) -> dict:
     if chain not in CHAINS:
         raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
-    sc = Scenario(duration_s=duration_s)
+    spec = actuator_spec(chain)
+    sc = Scenario(duration_s=duration_s, actuators=spec)
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
     for name, moving in (("proposed", True), ("compared", False)):
-        log = run(sc, StepParams(moving_object=moving))
+        log = run(sc, StepParams(moving_object=moving, actuation=actuation_for(spec)))
         result["controllers"][name] = log.metrics(sc.control_dt_s)
+        if log.saturated is not None:
+            # share of ticks in which the allocation reduced any axis' request
+            frac = float(log.saturated.mean())
+            result["controllers"][name]["saturated_fraction"] = frac
+            if name == "proposed":
+                result["saturated_fraction"] = frac
         if name == "proposed":
             result["realtime_factor"] = duration_s / log.wall_s
     return result
