@@ -456,3 +456,18 @@ def test_loop_lateness_figures(tmp_path):
     finally:
         sys.setswitchinterval(old)
     print("\n" + "\n".join(lines))
+
+
+def test_configuration_round_trips_through_the_log(tmp_path):
+    """Replay (issue 6) rebuilds the run's Config from the log's metadata."""
+    from relsvc import config as C
+    cfg = C.loads("[controller]\nKD = [0.1, 0.2, 0.30000000000000004, 4, 5, 6]\nvariant = 'compared'\n"
+                  "[reference]\nkind = 'hold'\n[reference.hold]\nP_m = [0.5, -2, -1]\n")
+    p = tmp_path / "c.mcap"
+    with Recorder(p, config=cfg.to_dict()):
+        pass
+    lr = LogReader(p)
+    assert C.from_dict(lr.config) == cfg
+    s = lr.summary()
+    assert s["complete"] is True and s["counts"] == {TOPIC_TF: 1, TOPIC_RECORDER: 1}
+    assert s["schema_version"] == rec.SCHEMA_VERSION and s["first_ns"] <= s["last_ns"]

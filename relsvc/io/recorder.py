@@ -557,6 +557,20 @@ class LogReader:
             out.setdefault(r.topic, []).append(r.data)
         return out
 
+    def summary(self) -> dict:
+        """One pass: per-topic message counts, first and last log time [ns], and whether the
+        log is complete (closed cleanly) or where it was torn."""
+        counts: dict[str, int] = {}
+        first = last = None
+        for r in self.messages():
+            counts[r.topic] = counts.get(r.topic, 0) + 1
+            if first is None:
+                first = r.log_time_ns
+            last = r.log_time_ns
+        return {"path": str(self.path), "schema_version": self.schema_version,
+                "software_version": self.software_version, "complete": self.complete,
+                "error": self.error, "counts": counts, "first_ns": first, "last_ns": last}
+
     def topics(self) -> dict[str, str]:
         """Topic -> schema name, for the channels present (one pass over the file's start)."""
         out, schemas = {}, {}
