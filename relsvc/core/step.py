@@ -76,6 +76,15 @@ def initial_state(params: StepParams) -> StepState:
     return StepState(TdcState(), act, est)
 
 
+def disengaged_state(params: StepParams, state: StepState) -> StepState:
+    """The state for a tick in which our wrench is not what acts on the vehicle (not engaged,
+    failsafe): the TDE's delayed values and the actuation model restart from rest, while the
+    estimator keeps tracking. The daemon applies it every such tick and logs that it did, so
+    the replay does the same."""
+    act = None if params.actuation is None else params.actuation.initial_state()
+    return StepState(TdcState(), act, state.estimator)
+
+
 def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[StepState, StepOutputs]:
     ref = params.reference.sample(inputs.t_ref)
     tdc_state, est_state, est = state.tdc, state.estimator, None
