@@ -31,6 +31,7 @@ complete chunk, `reader.complete` is then False and `reader.error` says where it
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -184,6 +185,11 @@ def _default(o):
         return o.item()
     if isinstance(o, (tuple, set, frozenset)):
         return list(o)
+    if dataclasses.is_dataclass(o) and not isinstance(o, type):
+        # the controller's inputs, encoded here on the writer thread rather than in the loop,
+        # in the exact form relsvc.records.decode reads back for the replay
+        from relsvc.records import encode as encode_record
+        return encode_record(o)
     raise TypeError(f"cannot record a {type(o).__name__}")
 
 
