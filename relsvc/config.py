@@ -152,6 +152,9 @@ def str_map(default: dict, values: tuple) -> Any:
 ARDUSUB_MODES = ("STABILIZE", "ACRO", "ALT_HOLD", "AUTO", "GUIDED", "CIRCLE", "SURFACE",
                  "POSHOLD", "MANUAL", "MOTOR_DETECT", "SURFTRAK")
 
+# what a PoseStamped's frame_id can map to (relsvc/io/zenoh.py converts ROS's FLU/ENU axes)
+FRAME_KINDS = ("body", "world", "body_flu", "world_enu")
+
 # 4000 us (250 Hz) is the fastest interval ArduSub's 400 Hz loop accepts (reference, section 8).
 _MAX_MSG_HZ = 250.0
 
@@ -187,10 +190,14 @@ class ZenohConfig:
     cmd_key: str = string("relsvc/cmd")
     liveliness_key: str = string("relsvc/alive/rov1")
     status_hz: float = num(10.0, positive=True, max=100.0)
-    # How a PoseStamped's header.frame_id says whether the pose is of C in B or C in W.
-    frame_ids: tuple = str_map({"base_link": "body", "body": "body", "camera": "body",
-                                "map": "world", "world": "world", "odom": "world"},
-                               ("body", "world"))
+    # How a PoseStamped's header.frame_id says whether the pose is of C in B or C in W, and in
+    # which axes: "body" (B, forward-right-down), "world" (W, north-east-down), or ROS's own
+    # REP 103/105 conventions, converted on arrival: "body_flu" (base_link: forward-left-up),
+    # "world_enu" (map, odom: east-north-up). base_link_frd, map_ned, odom_ned: REP 105's names
+    # for the aerospace frames.
+    frame_ids: tuple = str_map({"base_link": "body_flu", "base_link_frd": "body", "body": "body",
+                                "map": "world_enu", "odom": "world_enu", "map_ned": "world",
+                                "odom_ned": "world", "world": "world"}, FRAME_KINDS)
     # "sender": the message's stamp (wall clock, needs synced clocks) sets the sample time;
     # "receive": the arrival time does (for senders whose clocks are not synchronised).
     stamp: str = choice("sender", ("sender", "receive"))

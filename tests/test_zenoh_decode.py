@@ -9,6 +9,7 @@ import pytest
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 
 from relsvc.config import ZenohConfig, loads
+from relsvc.core.so3 import quat_to_R
 from relsvc.io.zenoh import (POSE_STAMPED_HASH, REASONS, PoseDecoder, Reject, decode_pose,
                              decode_pose_stamped, encode_pose_json, encode_pose_stamped,
                              rmw_zenoh_key, ros2_bridge_key)
@@ -115,12 +116,12 @@ def test_cdr_sample_frame_mapping_and_quaternion_order():
     dec, clk = decoder()
     c = math.cos(0.25)
     t = WALL0 - 100_000_000
-    raw = ros_bytes(t // 10**9, t % 10**9, "map", (4, 5, 6), (0, 0, math.sin(0.25), c))
+    raw = ros_bytes(t // 10**9, t % 10**9, "map_ned", (4, 5, 6), (0, 0, math.sin(0.25), c))
     s = dec.on_payload(raw, "zenoh/bytes")
     assert s.frame == "world" and s.t == pytest.approx(MONO0 - 0.1, abs=1e-9)
     np.testing.assert_allclose(s.q, [c, 0, 0, math.sin(0.25)])      # (x, y, z, w) -> (w, x, y, z)
     clk.advance(0.02)
-    raw = ros_bytes(clk.wall // 10**9, clk.wall % 10**9, "base_link", (1, 0, 0), (0, 0, 0, 1))
+    raw = ros_bytes(clk.wall // 10**9, clk.wall % 10**9, "base_link_frd", (1, 0, 0), (0, 0, 0, 1))
     assert dec.on_payload(raw, "application/cdr;geometry_msgs/msg/PoseStamped").frame == "body"
     clk.advance(0.02)
     raw = ros_bytes(clk.wall // 10**9, clk.wall % 10**9, "sonar", (1, 0, 0), (0, 0, 0, 1))
@@ -129,6 +130,33 @@ def test_cdr_sample_frame_mapping_and_quaternion_order():
     # a site's own mapping from the config file
     cfg = loads('[zenoh.frame_ids]\nsonar = "body"').zenoh
     assert decode_pose(raw, None, dict(cfg.frame_ids)).frame == "body"
+
+
+def test_ros_axes_are_converted():
+    """map (ENU) and base_link (FLU) poses come out in W (NED) and B (FRD); the expected values
+    come from the rotation matrices between the conventions, not from the decoder's quaternions."""
+    T_enu = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])      # ENU -> NED
+    T_flu = np.diag([1.0, -1, -1])                              # FLU -> FRD
+    rng = np.random.default_rng(3)
+    dec, clk = decoder()
+    for frame_id, T, frame in (("map", T_enu, "world"), ("odom", T_enu, "world"), ("base_link", T_flu, "body")):
+        for _ in range(5):
+            clk.advance(0.01)
+            p = rng.standard_normal(3)
+            q = rng.standard_normal(4)
+            q /= np.linalg.norm(q)                              # (x, y, z, w) on the wire
+            raw = ros_bytes(clk.wall // 10**9, clk.wall % 10**9, frame_id, tuple(p), tuple(q))
+            s = dec.on_payload(raw)
+            assert s is not None and s.frame == frame
+            np.testing.assert_allclose(s.p, T @ p, atol=1e-12)
+            R_in = quat_to_R([q[3], q[0], q[1], q[2]])
+            np.testing.assert_allclose(quat_to_R(s.q), T @ R_in, atol=1e-12)
+    # an object 2 m north of the origin with the identity attitude in ENU (x_C east): NED x = 2, x_C east
+    clk.advance(0.01)
+    raw = ros_bytes(clk.wall // 10**9, clk.wall % 10**9, "map", (0.0, 2.0, 0.0), (0, 0, 0, 1))
+    s = dec.on_payload(raw)
+    np.testing.assert_allclose(s.p, [2, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(quat_to_R(s.q) @ [1, 0, 0], [0, 1, 0], atol=1e-12)   # C's x -> east
 
 
 def test_small_quaternion_error_is_renormalised():

@@ -80,7 +80,7 @@ def test_json_and_ros2_poses_arrive(pair):
     # ROS 2 PoseStamped, bridge key, bytes from the independent serializer
     t = now_ns()
     c, sn = math.cos(0.3), math.sin(0.3)
-    peer.put("diver/pose", ros_bytes(t // 10**9, t % 10**9, "map", (7.0, 8.0, 9.0), (0, 0, sn, c)))
+    peer.put("diver/pose", ros_bytes(t // 10**9, t % 10**9, "map_ned", (7.0, 8.0, 9.0), (0, 0, sn, c)))
     s = wait_until(lambda: (lambda x: x if x is not None and x.p[0] == 7.0 else None)(link.latest_pose()))
     assert s.frame == "world"
     np.testing.assert_allclose(s.q, [c, 0, 0, sn])

@@ -14,7 +14,10 @@ Pose formats (detected from the sample's encoding, else from the first bytes):
   zenoh-bridge-ros2dds forwards it (key `diver/pose` for topic /diver/pose) and rmw_zenoh
   publishes it (key `<domain>/diver/pose/geometry_msgs::msg::dds_::PoseStamped_/<type hash>`).
   header.frame_id says body or world through `zenoh.frame_ids`; orientation is (x, y, z, w) on
-  the wire and becomes (w, x, y, z).
+  the wire and becomes (w, x, y, z). ROS frames follow REP 103/105 (base_link forward-left-up,
+  map/odom east-north-up): a frame_id mapped to "body_flu" or "world_enu" is turned into our
+  B (forward-right-down) or W (north-east-down) axes on arrival: p' = T p, R' = T R with T the
+  fixed rotation between the two conventions; C's own axes are the sender's.
 
 Time rule. The message's stamp is wall-clock time; the controller's clock is the daemon's
 monotonic clock. On arrival both clocks are read together (t_rx, wall_rx) and the sample's age
@@ -181,6 +184,25 @@ def decode_pose_stamped(buf: bytes) -> tuple[int, int, str, tuple, tuple]:
     return sec, nanosec, frame_id, vals[:3], vals[3:]
 
 
+# (w, x, y, z) of the fixed rotations T taking ROS axes into ours:
+# FLU -> FRD: 180 deg about x, diag(1, -1, -1); ENU -> NED: 180 deg about (1, 1, 0)/sqrt(2),
+# [[0, 1, 0], [1, 0, 0], [0, 0, -1]]
+_S = math.sqrt(0.5)
+_AXES = {"body": ("body", None), "world": ("world", None),
+         "body_flu": ("body", (0.0, 1.0, 0.0, 0.0)), "world_enu": ("world", (0.0, _S, _S, 0.0))}
+
+
+def _qmul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _qrot(q, v):
+    return _qmul(_qmul(q, (0.0, *v)), (q[0], -q[1], -q[2], -q[3]))[1:]
+
+
 def decode_pose(buf: bytes, encoding: str | None, frame_ids: dict) -> PoseMessage:
     """Either format, chosen by the zenoh encoding when it says, else by the first bytes."""
     if not buf:
@@ -201,11 +223,15 @@ def decode_pose(buf: bytes, encoding: str | None, frame_ids: dict) -> PoseMessag
     if fmt == "json":
         return decode_pose_json(buf)
     sec, nanosec, frame_id, pos, quat = decode_pose_stamped(buf)
-    frame = frame_ids.get(frame_id)
-    if frame is None:
+    kind = frame_ids.get(frame_id)
+    if kind not in _AXES:
         raise Reject("unknown_frame_id", f"{frame_id[:40]!r} (map it in zenoh.frame_ids)")
+    frame, T = _AXES[kind]
     x, y, z, w = quat
-    return PoseMessage(sec * 1_000_000_000 + nanosec, frame, tuple(pos), (w, x, y, z), "cdr", frame_id)
+    q = (w, x, y, z)
+    if T is not None and all(math.isfinite(v) for v in pos + quat):
+        pos, q = _qrot(T, pos), _qmul(T, q)     # p' = T p, R' = T R
+    return PoseMessage(sec * 1_000_000_000 + nanosec, frame, tuple(pos), q, "cdr", frame_id)
 
 
 class PoseDecoder:
@@ -525,7 +551,8 @@ class PosePublisher:
             raise ValueError(f"fmt must be 'json' or 'cdr', got {fmt!r}")
         self.fmt = fmt
         self.key = key
-        self._frame_ids = frame_ids or {"body": "base_link", "world": "map"}
+        # REP 105's names for forward-right-down and north-east-down: no conversion needed
+        self._frame_ids = frame_ids or {"body": "base_link_frd", "world": "map_ned"}
         enc = zenoh.Encoding.APPLICATION_JSON if fmt == "json" else \
             zenoh.Encoding.APPLICATION_CDR.with_schema("geometry_msgs/msg/PoseStamped")
         self._pub = session.declare_publisher(key, encoding=enc, express=True)
