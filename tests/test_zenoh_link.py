@@ -160,6 +160,10 @@ def test_status_published(pair):
         assert got[0]["state"] == "ready" and got[0]["bad"] is None     # NaN -> null: valid JSON
         assert got[-1] == {"state": "engaged", "seq": 2}
         assert len(got) - n0 >= 2
+        link.set_status({"oops": object()})     # a service bug: counted, the thread goes on
+        assert wait_until(lambda: link.counters()["status_errors"] > 0)
+        link.set_status({"state": "ready"})
+        assert wait_until(lambda: got[-1] == {"state": "ready"})
     finally:
         sub.undeclare()
 

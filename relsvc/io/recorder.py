@@ -241,7 +241,8 @@ class Recorder:
         self._maxsize = int(queue_size)
         self._poll_s = min(0.01, self._flush_interval)
         self._stop = threading.Event()
-        self._dropped: dict[str, int] = {}      # incremented by the producer only
+        self._dropped: dict[str, int] = {}
+        self._drop_lock = threading.Lock()
         self._dropped_total = 0
         self._written = 0
         self._nonfinite = 0
@@ -313,8 +314,9 @@ class Recorder:
         if not self._closed and self._error is None and len(self._q) < self._maxsize:
             self._q.append((topic, t, data))
             return True
-        self._dropped[topic] = self._dropped.get(topic, 0) + 1
-        self._dropped_total += 1
+        with self._drop_lock:       # only on the (rare) drop path: exact counts from any thread
+            self._dropped[topic] = self._dropped.get(topic, 0) + 1
+            self._dropped_total += 1
         return False
 
     def record_tf(self, t_ns: int, parent: str, child: str, p, q_wxyz, log_time_ns: int | None = None) -> bool:

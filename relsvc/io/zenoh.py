@@ -381,6 +381,7 @@ class ZenohLink:
         self._cmd_counts = {"accepted": 0, "refused": 0}
         self._status: dict | None = None
         self._status_sent = 0
+        self._status_errors = 0
         self._stop = threading.Event()
         self._session = None
         self._entities: list = []
@@ -458,8 +459,8 @@ class ZenohLink:
                 try:
                     self._pub.put(_status_json(st))
                     self._status_sent += 1
-                except Exception:
-                    pass                # a closed session at shutdown, or an unencodable dict
+                except Exception:       # a closed session at shutdown, or an unencodable dict
+                    self._status_errors += 1
             nxt += period
             self._stop.wait(max(0.0, nxt - time.monotonic()))
 
@@ -538,7 +539,8 @@ class ZenohLink:
     def counters(self) -> dict:
         with self._cmd_lock:
             cmds = dict(self._cmd_counts)
-        return {"pose": self.poses.counters(), "commands": cmds, "status_sent": self._status_sent}
+        return {"pose": self.poses.counters(), "commands": cmds, "status_sent": self._status_sent,
+                "status_errors": self._status_errors}
 
 
 class PosePublisher:
