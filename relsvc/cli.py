@@ -1,0 +1,167 @@
+"""`relsvc run | sim | dry-run | config check | analyze | replay`."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+
+os.environ.setdefault("MAVLINK20", "1")     # before pymavlink is first imported (ardusub.md s. 9)
+
+
+def _cmd_run(a) -> int:
+    """The daemon against a real vehicle (or SITL, or `relsvc sim`)."""
+    from relsvc import config as config_mod
+    from relsvc.io.mavlink import LinkSettings, MavlinkLink
+    from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.io.zenoh import ZenohLink
+    from relsvc.params import step_params
+    from relsvc.service import TICK_TOPIC, Service, install_signal_handlers, try_realtime
+
+    try:
+        cfg = config_mod.load(a.config)
+    except (config_mod.ConfigError, OSError) as e:
+        print(f"relsvc run: {e}", file=sys.stderr)
+        return 2
+    link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
+    zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
+    recorder = None
+    if cfg.log.enabled:
+        recorder = Recorder.in_directory(cfg.log.directory, topics={TICK_TOPIC: TICK_SCHEMA},
+                                         config=cfg.to_dict(), metadata={"kind": "run"},
+                                         queue_size=cfg.log.queue_size, flush_interval_s=cfg.log.flush_interval_s,
+                                         chunk_size=cfg.log.chunk_size, compression=cfg.log.compression,
+                                         fsync=cfg.log.fsync)
+        print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
+    service = Service(cfg, step_params(cfg), link, zlink, recorder)
+    install_signal_handlers(service)
+    rt = try_realtime(cfg.controller.realtime_priority)
+    print(f"relsvc run: {cfg.mavlink.connection}, scheduling {rt}; engage with a query on "
+          f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
+    try:
+        figures = service.run(duration_s=a.duration)
+    finally:
+        zlink.close()
+        link.close()
+        if recorder is not None:
+            recorder.close()
+    print(json.dumps({"loop": figures}), file=sys.stderr)
+    return 0
+
+
+def _cmd_sim(a, rest) -> int:
+    """The simulated vehicle, with the object's pose (and, for dry runs, its truth) on zenoh."""
+    from relsvc.io.zenoh import PosePublisher, open_session
+    from relsvc.config import ZenohConfig
+    import sim.ardusub as sim_ardusub
+
+    zcfg = ZenohConfig(mode="peer", listen=tuple(a.zenoh_listen or ()), connect=tuple(a.zenoh_connect or ()),
+                       multicast_scouting=False)
+    session = open_session(zcfg)
+    pub = PosePublisher(session, key=a.pose_key, fmt=a.pose_format)
+    truth_pub = None
+    truth_sink = None
+    if a.truth:
+        from relsvc.dryrun import TRUTH_KEY
+        truth_pub = session.declare_publisher(TRUTH_KEY)
+
+        def truth_sink(record: dict) -> None:
+            truth_pub.put(json.dumps(record))
+    try:
+        return sim_ardusub.main(rest, pose_sink=pub.put, truth_sink=truth_sink)
+    finally:
+        pub.close()
+        if truth_pub is not None:
+            truth_pub.undeclare()
+        session.close()
+
+
+def _cmd_dry_run(a) -> int:
+    from relsvc.dryrun import dry_run
+
+    def progress(t, svc):
+        if not a.json:
+            print(f"  {t:6.1f} s  {svc.mode}", file=sys.stderr, flush=True)
+    try:
+        m = dry_run(a.duration, config_path=a.config, log_dir=a.log_dir, noise=not a.no_noise,
+                    seed=a.seed, progress=progress)
+    except (RuntimeError, TimeoutError, OSError) as e:
+        print(f"relsvc dry-run: {e}", file=sys.stderr)
+        return 1
+    if a.json:
+        print(json.dumps(m))
+    else:
+        print(format_metrics(m))
+    return 0
+
+
+def format_metrics(m: dict) -> str:
+    r = m["rmse"]
+    lines = [f"dry run: {m['engaged_s']:.1f} s engaged, errors against the {m['error_source']}; log {m.get('log')}",
+             "RMSE in {C}:  x %.1f mm  y %.1f mm  z %.1f mm   roll %.3f  pitch %.3f  yaw %.3f deg" % (
+                 r["x_mm"], r["y_mm"], r["z_mm"], r["roll_deg"], r["pitch_deg"], r["yaw_deg"]),
+             f"MAE pos {m['mae_pos_m'] * 1e3:.1f} mm, ori {m['mae_ori_deg']:.3f} deg; MAI {m['mai_pos_N']:.2f} N, "
+             f"{m['mai_ori_Nm']:.3f} N m; MTI {m['mti_pos_N_per_s']:.1f} N/s, {m['mti_ori_Nm_per_s']:.2f} N m/s"]
+    if "saturated_fraction" in m:
+        lines.append(f"saturated ticks: {100 * m['saturated_fraction']:.1f} %")
+    lp, lt = m["loop"], m["latency_ms"]
+    lines.append(f"loop: jitter p99 {lp['period_jitter_p99_ms']:.3f} ms, {lp['deadline_misses']} missed deadlines, "
+                 f"tick p50 {lp['tick_p50_us']:.0f} us p99 {lp['tick_p99_us']:.0f} us")
+    lines.append(f"latency: tick-to-send p99 {lt['tick_to_send_p99']:.3f} ms, telemetry age p50 "
+                 f"{lt['sample_age_p50']:.1f} ms p99 {lt['sample_age_p99']:.1f} ms")
+    if m.get("daemon_cpu_percent") is not None:
+        lines.append(f"daemon CPU: {m['daemon_cpu_percent']:.1f} % of a core")
+    for ep in m.get("failsafe_episodes", []):
+        lines.append(f"failsafe at {ep['start_s']:.2f} s for {ep['duration_s']:.2f} s: {ep['cause']}")
+    return "\n".join(lines)
+
+
+def _cmd_config(a) -> int:
+    from relsvc import config as config_mod
+    report = config_mod.check(a.file)
+    print(report)
+    return 0 if report.ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="relsvc", description="Relative-space TDC for ArduSub vehicles")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("run", help="the daemon against a vehicle")
+    p.add_argument("--config", required=True, help="TOML file (see config/default.toml)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p = sub.add_parser("sim", help="the simulated ArduSub vehicle (other options: relsvc sim -- --help)",
+                       add_help=False)
+    p.add_argument("--zenoh-listen", action="append", help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-connect", action="append", help="zenoh endpoint to connect to")
+    p.add_argument("--pose-key", default="relsvc/object/pose")
+    p.add_argument("--pose-format", choices=("json", "cdr"), default="json")
+    p.add_argument("--truth", action="store_true", help="publish the true state on relsvc/sim/truth")
+    p = sub.add_parser("dry-run", help="simulated vehicle + daemon on loopback, the paper's mission")
+    p.add_argument("--duration", type=float, default=120.0, help="engaged seconds (default 120)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--config", default=None, help="TOML file (default: the built-in defaults)")
+    p.add_argument("--log-dir", default=None)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--no-noise", action="store_true", help="perfect sensing in the simulator")
+    p = sub.add_parser("config", help="configuration tools")
+    csub = p.add_subparsers(dest="config_cmd", required=True)
+    c = csub.add_parser("check", help="validate a file and print the Theorem 1 check")
+    c.add_argument("file")
+    return ap
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    ap = build_parser()
+    a, rest = ap.parse_known_args(argv)
+    if a.cmd == "sim":
+        return _cmd_sim(a, [r for r in rest if r != "--"])
+    if rest:
+        ap.error(f"unrecognized arguments: {' '.join(rest)}")
+    return {"run": _cmd_run, "dry-run": _cmd_dry_run, "config": _cmd_config}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

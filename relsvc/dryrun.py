@@ -1,0 +1,210 @@
+"""`relsvc dry-run`: the simulated vehicle and the daemon on loopback, the paper's mission.
+
+The simulated ArduSub (`relsvc sim`) runs in its own process, as SITL would: it speaks MAVLink
+on a TCP port, publishes the drifting object's pose on zenoh as a recognition module does, and
+(dry runs only) its true state on `relsvc/sim/truth`, which the daemon records so that the
+errors are measured against the true motion. This process is the daemon, exactly as
+`relsvc run` builds it, plus a helper thread that does what the pilot would: wait for the links,
+arm, select MANUAL and send the engage command over zenoh.
+
+The printed metrics are computed from the MCAP log the run wrote (relsvc.analysis), so
+`relsvc analyze LOG` gives the same numbers.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from relsvc import config as config_mod
+from relsvc.analysis import TRUTH_SCHEMA, TRUTH_TOPIC, mission_metrics
+
+TRUTH_KEY = "relsvc/sim/truth"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_config(cfg, mav_port: int, zenoh_port: int, daemon_zenoh_port: int):
+    """The configuration with its links pointed at the simulator on loopback. The daemon also
+    listens on its own zenoh port: a peer does not route for others, so whoever sends it
+    commands (the dry run's pilot, a user's `z_get`) connects there."""
+    return replace(cfg,
+                   mavlink=replace(cfg.mavlink, connection=f"tcp:127.0.0.1:{mav_port}"),
+                   zenoh=replace(cfg.zenoh, mode="peer", listen=(f"tcp/127.0.0.1:{daemon_zenoh_port}",),
+                                 connect=(f"tcp/127.0.0.1:{zenoh_port}",), multicast_scouting=False))
+
+
+def start_sim(mav_port: int, zenoh_port: int, *, frame: str, noise: bool, seed: int,
+              extra: tuple = ()) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "relsvc.cli", "sim", "--listen", f"tcp:127.0.0.1:{mav_port}",
+           "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--truth", "--frame", frame,
+           "--seed", str(seed), *(("--noise",) if noise else ()), *extra]
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _engage_over_zenoh(session, key: str, timeout: float = 2.0) -> dict:
+    for r in session.get(key, payload=json.dumps({"cmd": "engage"}), timeout=timeout):
+        if r.ok is not None:
+            return json.loads(r.ok.payload.to_string())
+    return {"accepted": False, "error": "no reply from the daemon's queryable"}
+
+
+class Pilot(threading.Thread):
+    """Does what the pilot would before a mission: wait for telemetry and an object estimate,
+    arm, select MANUAL, engage. Never touches the loop's thread."""
+
+    def __init__(self, service, link, cfg, daemon_zenoh_port: int, timeout_s: float = 30.0):
+        super().__init__(name="dry-run-pilot", daemon=True)
+        self.service, self.link, self.cfg = service, link, cfg
+        self.daemon_zenoh_port = daemon_zenoh_port
+        self.timeout_s = timeout_s
+        self.engaged_at: float | None = None
+        self.error: str | None = None
+        self.done = threading.Event()
+
+    def _wait(self, pred, what: str, deadline: float) -> None:
+        while not pred():
+            if time.monotonic() > deadline or self.service._stop.is_set():
+                raise TimeoutError(f"dry run: timed out waiting for {what}")
+            time.sleep(0.02)
+
+    def run(self) -> None:
+        from relsvc.io.zenoh import open_session
+        deadline = time.monotonic() + self.timeout_s
+        session = None
+        try:
+            self._wait(lambda: self.service.mode == "ready", "fresh telemetry", deadline)
+            out = lambda: self.service._last_out        # noqa: E731
+            self._wait(lambda: out() is not None and out().estimate is not None and out().estimate.ready,
+                       "an object estimate", deadline)
+            self.link.set_mode("MANUAL")
+            self.link.arm()
+            session = open_session(replace(self.cfg.zenoh, listen=(),
+                                           connect=(f"tcp/127.0.0.1:{self.daemon_zenoh_port}",)))
+            for _ in range(20):
+                reply = _engage_over_zenoh(session, self.cfg.zenoh.cmd_key)
+                if not reply.get("accepted"):
+                    raise RuntimeError(f"dry run: engage refused: {reply.get('error')}")
+                t_ask = time.monotonic()
+                self._wait(lambda: self.service.mode != "ready" or time.monotonic() - t_ask > 0.2,
+                           "the loop to take the engage command", deadline)
+                if self.service.mode == "engaged":
+                    self.engaged_at = time.monotonic()
+                    return
+                time.sleep(0.05)        # refused by the loop (see its events); try again
+            raise RuntimeError(f"dry run: the daemon did not engage: {self.service.events[-3:]}")
+        except Exception as e:
+            self.error = str(e)
+            self.service.stop()
+        finally:
+            if session is not None:
+                session.close()
+            self.done.set()
+
+
+def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None = None,
+            noise: bool = True, seed: int = 1, realtime: bool = True, progress=None) -> dict:
+    """Fly the mission; returns the metrics record (and where the log is)."""
+    from relsvc.io.mavlink import LinkSettings, MavlinkLink
+    from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.io.zenoh import ZenohLink
+    from relsvc.params import step_params
+    from relsvc.service import TICK_TOPIC, Service, try_realtime
+
+    base = config_mod.load(config_path)
+    mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
+    cfg = loopback_config(base, mav_port, zenoh_port, daemon_port)
+    sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed)
+    link = zlink = recorder = truth_sub = None
+    try:
+        link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
+        # the simulator opens its zenoh listener a moment after start: retry the connect
+        for attempt in range(50):
+            try:
+                zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
+                break
+            except Exception:
+                if sim.poll() is not None:
+                    raise RuntimeError(f"dry run: the simulator exited: {sim.stderr.read()[-2000:]}")
+                time.sleep(0.1)
+        else:
+            raise RuntimeError("dry run: cannot reach the simulator's zenoh endpoint")
+        directory = log_dir or cfg.log.directory
+        recorder = Recorder.in_directory(directory, prefix="dry-run",
+                                         topics={TICK_TOPIC: TICK_SCHEMA, TRUTH_TOPIC: TRUTH_SCHEMA},
+                                         config=cfg.to_dict(), metadata={"kind": "dry-run", "seed": seed,
+                                                                         "noise": noise},
+                                         queue_size=cfg.log.queue_size, flush_interval_s=cfg.log.flush_interval_s,
+                                         chunk_size=cfg.log.chunk_size, compression=cfg.log.compression)
+
+        def on_truth(sample):           # zenoh's thread: only hand the record to the queue
+            try:
+                d = json.loads(sample.payload.to_bytes())
+                recorder.record(TRUTH_TOPIC, d, int(d["t_ns"]))
+            except Exception:
+                pass
+        truth_sub = zlink.session.declare_subscriber(TRUTH_KEY, on_truth)
+        params = step_params(cfg)
+        service = Service(cfg, params, link, zlink, recorder)
+        rt = try_realtime(cfg.controller.realtime_priority if realtime else 0)
+        recorder.event("start", f"dry run: {duration_s:g} s, noise {noise}, seed {seed}, scheduling {rt}")
+        pilot = Pilot(service, link, cfg, daemon_port)
+        pilot.start()
+        cpu = {}
+
+        def on_tick(svc, now):
+            if pilot.engaged_at is not None:
+                if "t0" not in cpu:
+                    cpu.update(t0=time.monotonic(), c0=time.process_time())
+                if now - pilot.engaged_at >= duration_s:
+                    cpu.update(t1=time.monotonic(), c1=time.process_time())
+                    svc.stop()
+                elif progress is not None and svc.seq % 1000 == 0:
+                    progress(now - pilot.engaged_at, svc)
+            if svc.mode == "ready" and pilot.engaged_at is not None and now - pilot.engaged_at > 0.5:
+                svc.stop()              # the pilot or a failsafe disengaged: the mission is over
+        service.run(on_tick=on_tick)
+        pilot.done.wait(5.0)
+        if pilot.error:
+            raise RuntimeError(pilot.error)
+        try:
+            link.disarm()
+        except Exception:
+            pass
+        loop = service.figures.summary()
+    finally:
+        if truth_sub is not None:
+            truth_sub.undeclare()
+        if zlink is not None:
+            zlink.close()
+        if link is not None:
+            link.close()
+        if recorder is not None:
+            recorder.close()
+        sim.terminate()
+        try:
+            sim.wait(5.0)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait()
+    from relsvc.io.recorder import LogReader
+    reader = LogReader(recorder.path)
+    topics = reader.by_topic()
+    m = mission_metrics(topics.get(TICK_TOPIC, []), topics.get(TRUTH_TOPIC, []),
+                        topics.get("/relsvc/event", []))
+    m["log"] = str(recorder.path)
+    m["daemon_cpu_percent"] = (100.0 * (cpu["c1"] - cpu["c0"]) / (cpu["t1"] - cpu["t0"])
+                               if "c1" in cpu else None)
+    m["loop_live"] = loop
+    return m

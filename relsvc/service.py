@@ -1,0 +1,403 @@
+"""The relsvc daemon: the 100 Hz loop, its watchdogs and the engage/failsafe state machine.
+
+One tick, on absolute deadlines (t0 + k * period; a late tick never makes the next one early):
+read the newest samples (the MAVLink reader thread and the zenoh callback only store them),
+take queued commands, run `core.step` (estimator -> TDC -> allocation), decide, send, and hand
+the tick record to the recorder's queue. Nothing here blocks on I/O: the link's sends are
+non-blocking (a send that would block is dropped and counted), the recorder's queue drops when
+full (counted), and the status is published by zenoh's own thread from the dict handed over.
+
+States
+- waiting:  no autopilot heartbeat yet, or its telemetry is older than the timeout.
+- ready:    telemetry is fresh; the controller runs (its estimator keeps tracking) but nothing
+            is sent, so the pilot's GCS has the vehicle.
+- engaged:  on an engage command only, and only while armed, in an allowed mode (MANUAL by
+            default), with fresh telemetry and a fresh object estimate. Commands are sent.
+- failsafe: engaged, but telemetry older than its timeout (0.2 s), the object estimate older
+            than its timeout (1 s) or the object farther than the limit: neutral commands are
+            sent. It stays there until a disengage (-> ready) or a new engage.
+A pilot disarming or changing mode disengages at once (engaged or failsafe -> ready) and stops
+sending; nothing re-engages without a new command. On shutdown: neutral commands, closed log.
+
+While not engaged the controller's delayed values are reset every tick (the wrench acting on
+the vehicle is the pilot's, not ours), so an engage starts the TDE from rest; the estimator's
+state is kept. The tick record says when a reset happened, so the replay reproduces it.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from relsvc.core.so3 import R_to_quat
+from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
+
+log = logging.getLogger("relsvc.service")
+
+WAITING, READY, ENGAGED, FAILSAFE = "waiting", "ready", "engaged", "failsafe"
+NEUTRAL_MANUAL = (0, 0, 500, 0, 0, 0)          # MANUAL_CONTROL: z 500 is no vertical thrust
+NEUTRAL_RC = (1500,) * 6 + (65535, 65535)       # RC override ch1..6 neutral, ch7/8 untouched
+TICK_TOPIC = "/relsvc/tick"
+
+
+def _finite(seq) -> bool:
+    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in seq)
+
+
+@dataclass
+class LoopFigures:
+    """Per-tick timing kept as figures (preallocated, no allocation on the 100 Hz path)."""
+    capacity: int = 1 << 17
+    n: int = 0
+    lateness_s: np.ndarray = field(default=None)
+    compute_s: np.ndarray = field(default=None)
+    to_send_s: np.ndarray = field(default=None)
+    sample_age_s: np.ndarray = field(default=None)
+    deadline_misses: int = 0
+
+    def __post_init__(self):
+        for name in ("lateness_s", "compute_s", "to_send_s", "sample_age_s"):
+            setattr(self, name, np.full(self.capacity, np.nan))
+
+    def add(self, lateness, compute, to_send, sample_age):
+        i = self.n % self.capacity
+        self.lateness_s[i] = lateness
+        self.compute_s[i] = compute
+        self.to_send_s[i] = to_send
+        self.sample_age_s[i] = sample_age
+        self.n += 1
+
+    def summary(self) -> dict:
+        def pct(a, q, scale):
+            a = a[: min(self.n, self.capacity)]
+            a = a[np.isfinite(a)]
+            return float(np.percentile(a, q) * scale) if a.size else None
+        return {"ticks": self.n, "deadline_misses": self.deadline_misses,
+                "period_jitter_p99_ms": pct(np.abs(self.lateness_s), 99, 1e3),
+                "period_jitter_max_ms": pct(np.abs(self.lateness_s), 100, 1e3),
+                "tick_p50_us": pct(self.compute_s, 50, 1e6), "tick_p99_us": pct(self.compute_s, 99, 1e6),
+                "tick_to_send_p99_ms": pct(self.to_send_s, 99, 1e3),
+                "sample_age_p50_ms": pct(self.sample_age_s, 50, 1e3),
+                "sample_age_p99_ms": pct(self.sample_age_s, 99, 1e3)}
+
+
+class Service:
+    """The daemon's loop around a MAVLink link, a zenoh link and a recorder (any may be absent
+    in tests: recorder None records nothing). `params` is the StepParams built from the config."""
+
+    def __init__(self, cfg, params: StepParams, link, zlink, recorder=None, *,
+                 clock=time.monotonic, references: dict | None = None):
+        self.cfg = cfg
+        self.params = params
+        self.link = link
+        self.zlink = zlink
+        self.recorder = recorder
+        self.clock = clock
+        self.references = references or {}
+        self.period = 1.0 / cfg.controller.rate_hz
+        self.state = initial_state(params)
+        self.mode = WAITING
+        self.reason = "no autopilot heartbeat yet"
+        self.t_engage: float | None = None
+        self.seq = 0
+        self.figures = LoopFigures()
+        self.events: list = []                      # (t, kind, message) kept for the status
+        self._seen = {"attitude": None, "position": None, "pose": None}
+        self._stop = threading.Event()
+        self._last_out = None
+        self._last_sent = None
+        self._sent_count = 0
+        self._neutral_sent = 0
+        self._nonfinite_blocked = 0
+        self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
+        self._announced: set = set()
+        self.cpu_s = 0.0
+        self.wall_s = 0.0
+
+    # -- events and status -------------------------------------------------------------------
+    def _event(self, now: float, kind: str, message: str, **detail) -> None:
+        log.info("%s: %s", kind, message)
+        self.events.append((now, kind, message))
+        del self.events[:-20]
+        if self.recorder is not None:
+            self.recorder.event(kind, message, detail or None, t_ns=int(now * 1e9))
+
+    def _set_mode(self, now: float, mode: str, reason: str) -> None:
+        if mode != self.mode:
+            self._event(now, "state", f"{self.mode} -> {mode}: {reason}", old=self.mode, new=mode,
+                        reason=reason)
+        self.mode, self.reason = mode, reason
+
+    def status(self, now: float) -> dict:
+        est = None if self._last_out is None else self._last_out.estimate
+        att, pos = self.link.attitude, self.link.position
+        return {
+            "t_ns": int(now * 1e9), "state": self.mode, "reason": self.reason,
+            "engaged_s": None if self.t_engage is None else now - self.t_engage,
+            "ages_s": {"attitude": None if att is None else now - att.t_rx,
+                       "position": None if pos is None else now - pos.t_rx,
+                       "object": None if est is None or not math.isfinite(est.pose_age_s) else est.pose_age_s},
+            "sent": self._sent_count, "neutral_sent": self._neutral_sent,
+            "nonfinite_blocked": self._nonfinite_blocked,
+            "loop": self.figures.summary(),
+            "mavlink": self.link.report(),
+            "zenoh": self.zlink.counters() if self.zlink is not None else None,
+            "recorder": None if self.recorder is None else self.recorder.stats(),
+            "events": [f"{k}: {m}" for _, k, m in self.events[-5:]],
+        }
+
+    # -- commands ----------------------------------------------------------------------------
+    def _engage_blockers(self, now: float, est) -> list[str]:
+        fs, st = self.cfg.failsafe, self.link.status
+        why = []
+        if st is None or not st.armed:
+            why.append("vehicle is not armed")
+        if st is None or st.mode not in fs.allowed_modes:
+            why.append(f"mode {None if st is None else st.mode} not in {list(fs.allowed_modes)}")
+        age = self._telemetry_age(now)
+        if age > fs.telemetry_timeout_s:
+            why.append(f"telemetry {age:.2f} s old (timeout {fs.telemetry_timeout_s} s)")
+        if est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
+            why.append("no fresh object estimate")
+        if self.link.input_ignored:
+            why.append(self.link.input_ignored)
+        return why
+
+    def _handle(self, now: float, cmd) -> None:
+        est = None if self._last_out is None else self._last_out.estimate
+        if cmd.cmd == "engage":
+            why = self._engage_blockers(now, est)
+            if why:
+                self._event(now, "command", f"engage #{cmd.id} refused: {'; '.join(why)}", id=cmd.id)
+                return
+            self.t_engage = now
+            self.state = disengaged_state(self.params, self.state)
+            self._set_mode(now, ENGAGED, f"engage command #{cmd.id}")
+        elif cmd.cmd == "disengage":
+            self._disengage(now, f"disengage command #{cmd.id}")
+        elif cmd.cmd == "reference":
+            if self.mode in (ENGAGED, FAILSAFE):
+                self._event(now, "command", f"reference #{cmd.id} refused: disengage first "
+                            "(a new reference while engaged would be a step)", id=cmd.id)
+                return
+            self.params = replace(self.params, reference=cmd.reference)
+            self._event(now, "command", f"reference #{cmd.id}: {cmd.kind}", id=cmd.id, kind=cmd.kind,
+                        params=cmd.params)
+
+    def _disengage(self, now: float, reason: str) -> None:
+        self.t_engage = None
+        ok = self.link.status is not None and self._telemetry_age(now) <= self.cfg.failsafe.telemetry_timeout_s
+        self._set_mode(now, READY if ok else WAITING, reason)
+
+    # -- the tick ----------------------------------------------------------------------------
+    def _telemetry_age(self, now: float) -> float:
+        att, pos = self.link.attitude, self.link.position
+        if att is None or pos is None:
+            return math.inf
+        return now - min(att.t_rx, pos.t_rx)
+
+    def _new(self, name: str, sample):
+        """The sample if it arrived since the last tick, as a tuple for StepInputs."""
+        if sample is None or sample is self._seen[name]:
+            return ()
+        self._seen[name] = sample
+        return (sample,)
+
+    def _pilot_gain(self, now: float) -> float | None:
+        """ArduSub scales MANUAL_CONTROL by the PilotGain in force (a changed JS_GAIN_DEFAULT
+        only applies after a reboot), so the allocation is told the gain ArduSub reports; None
+        (the configured gain) until one arrives or with pilot_gain_policy "assume"."""
+        if self.cfg.vehicle.pilot_gain_policy != "read":
+            return None
+        g = self.link.pilot_gain
+        if g is None or not (math.isfinite(g.value) and 0.0 < g.value <= 1.0):
+            return None
+        if g.value != self._gain_in_use:
+            self._event(now, "pilot_gain", f"PilotGain {g.value:g} in force (was {self._gain_in_use})")
+            self._gain_in_use = g.value
+        return float(g.value)
+
+    def tick(self, now: float, deadline: float) -> None:
+        fs = self.cfg.failsafe
+        for c in (self.zlink.take_commands() if self.zlink is not None else ()):
+            self._handle(now, c)
+        gain = self._pilot_gain(now)
+        st = self.link.status
+        # the pilot (or ArduSub's own failsafe) disarmed or changed mode: hand back at once
+        if self.mode in (ENGAGED, FAILSAFE) and (st is None or not st.armed or st.mode not in fs.allowed_modes):
+            self._disengage(now, "pilot disarmed" if st is not None and not st.armed else
+                            f"mode changed to {None if st is None else st.mode}")
+        tel_age = self._telemetry_age(now)
+        if self.mode == WAITING and st is not None and tel_age <= fs.telemetry_timeout_s:
+            self._set_mode(now, READY, "telemetry fresh")
+        elif self.mode == READY and tel_age > fs.telemetry_timeout_s:
+            self._set_mode(now, WAITING, f"telemetry {tel_age:.2f} s old")
+
+        reset = self.mode != ENGAGED
+        if reset:
+            self.state = disengaged_state(self.params, self.state)
+        att = self.link.attitude
+        inputs = StepInputs(t_ref=0.0 if self.t_engage is None else now - self.t_engage, t=now,
+                            attitude=self._new("attitude", att),
+                            position=self._new("position", self.link.position),
+                            poses=self._new("pose", None if self.zlink is None else self.zlink.latest_pose()),
+                            pilot_gain=gain)
+        self.state, out = step(self.params, self.state, inputs)
+        self._last_out = out
+        t_computed = self.clock()
+
+        if self.mode == ENGAGED:
+            est = out.estimate
+            if tel_age > fs.telemetry_timeout_s:
+                self._set_mode(now, FAILSAFE, f"telemetry {tel_age:.3f} s old (timeout {fs.telemetry_timeout_s} s)")
+            elif est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
+                age = math.inf if est is None else est.pose_age_s
+                self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
+            elif out.rel is not None and float(np.linalg.norm(out.rel.P)) > fs.max_relative_distance_m:
+                self._set_mode(now, FAILSAFE, f"object {np.linalg.norm(out.rel.P):.1f} m away "
+                               f"(limit {fs.max_relative_distance_m} m)")
+
+        sent_at, sent = None, None
+        if self.mode == ENGAGED and out.commands is not None:
+            sent = self._command_of(out.commands)
+            if not _finite(sent):
+                self._nonfinite_blocked += 1
+                self._set_mode(now, FAILSAFE, "controller produced a non-finite command")
+                sent = None
+        if self.mode == FAILSAFE:
+            sent = NEUTRAL_MANUAL if self._manual() else NEUTRAL_RC
+            self._neutral_sent += 1
+        if sent is not None:
+            sent_at = self._send(sent)
+            if sent_at is not None:
+                self._sent_count += 1
+            self._last_sent = sent
+        if out.commands is not None and out.commands.notice and "notice" not in self._announced:
+            self._announced.add("notice")
+            self._event(now, "actuation", out.commands.notice)
+
+        age = math.nan if att is None else now - att.t
+        self.figures.add(now - deadline, t_computed - now,
+                         math.nan if sent_at is None else sent_at - now, age)
+        if self.recorder is not None:
+            self._record(now, deadline, reset, inputs, out, sent, sent_at, t_computed)
+        self.seq += 1
+        if self.zlink is not None and self.seq % max(1, int(round(self.cfg.controller.rate_hz / self.cfg.zenoh.status_hz))) == 0:
+            self.zlink.set_status(self.status(now))
+
+    def _manual(self) -> bool:
+        return self.cfg.mavlink.command == "manual_control"
+
+    def _command_of(self, commands) -> tuple:
+        return tuple(commands.manual) if self._manual() else tuple(commands.rc_pwm)
+
+    def _send(self, cmd: tuple):
+        if self._manual():
+            return self.link.send_manual_control(*cmd)
+        return self.link.send_rc_override(cmd)
+
+    def _record(self, now, deadline, reset, inputs, out, sent, sent_at, t_computed) -> None:
+        t_ns = int(now * 1e9)
+        est = out.estimate
+        att = self.link.attitude
+        rec = {"seq": self.seq, "t_ns": t_ns, "deadline_ns": int(deadline * 1e9), "state": self.mode,
+               "reason": self.reason, "reset": reset, "inputs": inputs,
+               "reference": {"t_ref": inputs.t_ref, "P_d": out.ref.P_d, "R_d": out.ref.R_d,
+                             "v_d": out.ref.v_d},
+               "tau_req": out.tau_req, "tau_applied": out.tau_applied,
+               "timing": {"lateness_us": (now - deadline) * 1e6, "compute_us": (t_computed - now) * 1e6,
+                          "to_send_us": None if sent_at is None else (sent_at - now) * 1e6,
+                          "sample_age_us": None if att is None else (now - att.t) * 1e6}}
+        if out.terms is not None:
+            rec["error_C"] = {"Cx_e": out.terms.Cx_e, "Cxdot_e": out.terms.Cxdot_e, "P": out.rel.P,
+                              "R_CB": out.rel.R_CB}
+        if out.commands is not None:
+            c = out.commands
+            rec["commands"] = {"manual": c.manual, "rc_pwm": c.rc_pwm, "motor_pwm": c.motor_pwm,
+                               "saturated": c.saturated, "sent": sent, "sent_ok": sent_at is not None}
+        if est is not None:
+            e = {"ready": est.ready, "pose_age_s": est.pose_age_s if math.isfinite(est.pose_age_s) else None,
+                 "pose_stale": est.pose_stale, "sigma_p_m": est.sigma_p_m}
+            if est.ready:
+                e.update(p_WB=est.p_WB, q_WB=R_to_quat(est.R_WB), nu=est.nu, p_WC=est.obj.p_WC,
+                         q_WC=R_to_quat(est.obj.R_WC), v_WC=est.obj.v_WC, w_WC=est.obj.w_WC)
+                self.recorder.record_tf(t_ns, "world", "body", est.p_WB, e["q_WB"])
+                self.recorder.record_tf(t_ns, "world", "object", est.obj.p_WC, e["q_WC"])
+            rec["estimate"] = e
+        self.recorder.record(TICK_TOPIC, rec, t_ns)
+
+    # -- the loop ----------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None, on_tick=None) -> dict:
+        """Tick on absolute deadlines until stop() (or a signal, or duration_s). Sleeps to just
+        before each deadline and spins the last ~0.3 ms: the sleep's wake-up error is what
+        would otherwise show as jitter, and the spin costs about 3 % of a core."""
+        t0 = self.clock()
+        cpu0 = time.process_time()
+        k = 0
+        spin = 3e-4
+        try:
+            while not self._stop.is_set():
+                deadline = t0 + k * self.period
+                if duration_s is not None and deadline - t0 >= duration_s:
+                    break
+                now = self.clock()
+                if now < deadline - spin:
+                    time.sleep(deadline - spin - now)
+                while (now := self.clock()) < deadline:
+                    pass
+                self.tick(now, deadline)
+                if on_tick is not None:
+                    on_tick(self, now)
+                k += 1
+                late = self.clock() - (t0 + k * self.period)
+                if late > 0:
+                    # this tick ran past the next deadline: count the misses and skip them,
+                    # never burst to catch up
+                    missed = int(late / self.period) + 1
+                    self.figures.deadline_misses += missed
+                    k += missed
+        finally:
+            self.wall_s = self.clock() - t0
+            self.cpu_s = time.process_time() - cpu0
+            self.shutdown()
+        return self.figures.summary()
+
+    def shutdown(self) -> None:
+        """Neutral commands if we were flying, then stop. The log is closed by the owner."""
+        now = self.clock()
+        if self.mode in (ENGAGED, FAILSAFE):
+            for _ in range(3):
+                self._send(NEUTRAL_MANUAL if self._manual() else NEUTRAL_RC)
+                self._neutral_sent += 1
+            self._event(now, "shutdown", "neutral commands sent, disengaged")
+            self.t_engage = None
+            self.mode, self.reason = READY, "shut down"
+
+
+def install_signal_handlers(service: Service) -> None:
+    """SIGINT/SIGTERM end the loop after the current tick (then neutral, then the log closes)."""
+    def handler(signum, frame):
+        service.stop()
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def try_realtime(priority: int) -> str:
+    """SCHED_FIFO for the loop's process when allowed (root on Linux): a busy other core then
+    cannot delay our wake-ups. Returns what happened, for the log."""
+    if priority <= 0:
+        return "off"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return f"SCHED_FIFO {priority}"
+    except (AttributeError, PermissionError, OSError) as e:
+        return f"not available ({e})"
