@@ -59,7 +59,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil import after this one
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-from relsvc.core.so3 import R_to_euler, R_to_quat, euler_to_R  # noqa: E402
+from relsvc.core.so3 import R_to_euler, R_to_quat, euler_to_R, quat_to_R  # noqa: E402
 
 from . import thrusters as thr  # noqa: E402
 from .pilot import Pilot, PilotParams  # noqa: E402
@@ -111,6 +111,7 @@ class SimConfig:
     fs_pilot_timeout_s: float = 3.0  # FS_PILOT_TIMEOUT
     rc_override_time_s: float = 3.0  # RC_OVERRIDE_TIME
     loop_hz: float = 400.0
+    heartbeat_hz: float = 1.0       # ArduSub: 1 Hz (a faster one only shortens tests)
     thrust_lag_s: float = 0.08
     battery_v: float = 16.0
     noise: bool = False             # telemetry and object pose through sim/sensors.py
@@ -129,6 +130,8 @@ class SimConfig:
         for k in ("sysid", "gcs_sysid"):
             if not 1 <= getattr(self, k) <= 255:
                 raise ValueError(f"{k}: expected 1..255, got {getattr(self, k)!r}")
+        if not 0.2 <= self.heartbeat_hz <= 50.0:
+            raise ValueError(f"heartbeat_hz: expected 0.2..50, got {self.heartbeat_hz!r}")
         if not 50.0 <= self.loop_hz <= 2000.0:
             raise ValueError(f"loop_hz: expected 50..2000, got {self.loop_hz!r}")
         if self.pose_frame not in ("body", "world"):
@@ -150,6 +153,7 @@ class _Client:
         self.dec = mavlink2.MAVLink(None)
         self.dec.robust_parsing = True
         self.tail = b""
+        self.out: list = []
         self.stream_hz = dict(DEFAULT_STREAM_HZ)
         self.interval_s: dict = {}      # msg id -> seconds (> 0) or -1 (stopped); absent: stream
         self.next_due: dict = {}
@@ -165,9 +169,20 @@ class _Client:
         return 1.0 / hz if hz > 0 else None
 
     def send(self, msg) -> None:
+        """Queue a message; flush() writes the loop's messages in one system call per client
+        (5x fewer syscalls at 100 Hz telemetry, and one wake-up of the reader instead of five)."""
         buf = msg.pack(self.enc)
         self.enc.seq = (self.enc.seq + 1) % 256
-        self.send_bytes(buf)
+        if self.stream:
+            self.out.append(buf)
+        else:
+            self.send_bytes(buf)        # UDP: one datagram per message, as ArduPilot does
+
+    def flush(self) -> None:
+        if self.out:
+            buf = b"".join(self.out)
+            self.out.clear()
+            self.send_bytes(buf)
 
     def send_bytes(self, buf: bytes) -> None:
         """Never blocks: a full socket drops the message (as ArduPilot skips a message when the
@@ -356,6 +371,7 @@ class SimArduSub:
             if dt_us > self.stats["max_step_us"]:
                 self.stats["max_step_us"] = dt_us
             self._telemetry(self.clock())
+            self._flush()
 
     def _service_io(self, deadline: float) -> None:
         while True:
@@ -372,22 +388,32 @@ class SimArduSub:
             if not r:
                 return
             now = self.clock()
-            for s in r:
-                if s is self._wake_r:
-                    try:
-                        os.read(self._wake_r, 64)
-                    except OSError:
-                        pass
-                    if self._stop.is_set():
-                        return
-                elif s in self._servers:
-                    self._accept(s)
-                elif isinstance(s, socket.socket) and s.fileno() in self._udp_socks and s.type == socket.SOCK_DGRAM:
-                    self._read_udp(s, now)
-                else:
-                    cl = next((c for c in self.clients if c.sock is s), None)
-                    if cl is not None:
-                        self._read_tcp(cl, now)
+            try:
+                self._on_readable(r, now)
+            finally:
+                self._flush()
+            if self._stop.is_set():
+                return
+
+    def _flush(self):
+        for cl in list(self.clients):
+            cl.flush()
+
+    def _on_readable(self, r, now: float):
+        for s in r:
+            if s is self._wake_r:
+                try:
+                    os.read(self._wake_r, 64)
+                except OSError:
+                    pass
+            elif s in self._servers:
+                self._accept(s)
+            elif isinstance(s, socket.socket) and s.fileno() in self._udp_socks and s.type == socket.SOCK_DGRAM:
+                self._read_udp(s, now)
+            else:
+                cl = next((c for c in self.clients if c.sock is s), None)
+                if cl is not None:
+                    self._read_tcp(cl, now)
 
     def _prune(self):
         for cl in list(self.clients):
@@ -614,9 +640,12 @@ class SimArduSub:
         if self.telemetry is not None:
             att, pos = self.telemetry.observe(now - self.t_boot, p, R, v_W, w_B)
             q, w_B, p, v_W = att.q_WB, att.w_B, pos.p_W, pos.v_W
+            R = quat_to_R(q)
         else:
             q = R_to_quat(R)
-        self._meas = (q, np.asarray(w_B, float), np.asarray(p, float), np.asarray(v_W, float))
+        # plain floats: the encoders below run ~500 times a second
+        self._meas = (tuple(float(x) for x in q), tuple(float(x) for x in w_B), tuple(float(x) for x in p),
+                      tuple(float(x) for x in v_W), tuple(float(x) for x in R_to_euler(R)))
         return self._meas
 
     def _object(self, t: float, now: float):
@@ -649,9 +678,10 @@ class SimArduSub:
     # -- messages out ------------------------------------------------------------------------------
     def _telemetry(self, now: float):
         if now >= self._next_hb:
-            self._next_hb += 1.0
-            if now - self._next_hb > 1.0:
-                self._next_hb = now + 1.0
+            hp = 1.0 / self.cfg.heartbeat_hz
+            self._next_hb += hp
+            if now - self._next_hb > hp:
+                self._next_hb = now + hp
             for cl in list(self.clients):
                 self._send_msg(cl, M.MAVLINK_MSG_ID_HEARTBEAT, now)
         for cl in list(self.clients):
@@ -703,22 +733,19 @@ class SimArduSub:
         if mid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
             cl.send(M.MAVLink_system_time_message(int((now + self._wall_minus_mono) * 1e6), bms))
             return
-        q, w, p, v = self._measure(now)
+        q, w, p, v, rpy = self._measure(now)
         if mid == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            cl.send(M.MAVLink_attitude_quaternion_message(bms, *(float(x) for x in q), *(float(x) for x in w),
-                                                          (0, 0, 0, 0)))
+            cl.send(M.MAVLink_attitude_quaternion_message(bms, *q, *w, (0, 0, 0, 0)))
         elif mid in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_AHRS2, M.MAVLINK_MSG_ID_VFR_HUD,
                      M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
-            from relsvc.core.so3 import quat_to_R
-            rpy = R_to_euler(quat_to_R(q))
             lat = HOME[0] + math.degrees(p[0] / EARTH_R)
             lon = HOME[1] + math.degrees(p[1] / (EARTH_R * math.cos(math.radians(HOME[0]))))
             alt = HOME[2] - p[2]
             hdg = math.degrees(rpy[2]) % 360.0
             if mid == M.MAVLINK_MSG_ID_ATTITUDE:
-                cl.send(M.MAVLink_attitude_message(bms, *(float(x) for x in rpy), *(float(x) for x in w)))
+                cl.send(M.MAVLink_attitude_message(bms, *rpy, *w))
             elif mid == M.MAVLINK_MSG_ID_AHRS2:
-                cl.send(M.MAVLink_ahrs2_message(*(float(x) for x in rpy), float(alt), int(lat * 1e7), int(lon * 1e7)))
+                cl.send(M.MAVLink_ahrs2_message(*rpy, float(alt), int(lat * 1e7), int(lon * 1e7)))
             elif mid == M.MAVLINK_MSG_ID_VFR_HUD:
                 gs = float(math.hypot(v[0], v[1]))
                 thr_pct = int(round(50 + 50 * float(self.pilot.motor_inputs()[3]))) if self.armed else 50
@@ -728,7 +755,7 @@ class SimArduSub:
                     bms, int(lat * 1e7), int(lon * 1e7), int(alt * 1000), int(-p[2] * 1000),
                     int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), int(hdg * 100) % 36000))
         elif mid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            cl.send(M.MAVLink_local_position_ned_message(bms, *(float(x) for x in p), *(float(x) for x in v)))
+            cl.send(M.MAVLink_local_position_ned_message(bms, *p, *v))
 
 
 # -- command line --------------------------------------------------------------------------------

@@ -381,3 +381,32 @@ def test_boot_clock_rule():
     r = bc.reboots
     assert bc.to_local(5, 3000.0) == pytest.approx(3000.0)
     assert bc.reboots == r + 1
+
+
+def test_autopilot_reboot_restarts_the_clock_and_the_requests(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat()
+    assert wait_for(lambda: found(link))
+
+    def answer_all(dur):
+        end = time.monotonic() + dur
+        n = 0
+        while time.monotonic() < end:
+            peer.pump(0.02)
+            for m in peer.got:
+                if m.get_type() == "COMMAND_LONG" and m.command == 511:
+                    peer.conn.mav.command_ack_send(511, 0, 0, 0, 200, 191)
+                    n += 1
+            peer.got = [m for m in peer.got if m.get_type() != "COMMAND_LONG"]
+            if n >= 4 and not link._requests and link._req_pending is None:
+                break
+        return n
+    assert answer_all(3) == 4
+    peer.conn.mav.attitude_quaternion_send(600_000, 1, 0, 0, 0, 0, 0, 0)
+    assert wait_for(lambda: link.attitude is not None)
+    t_before = link.attitude.t
+    peer.conn.mav.attitude_quaternion_send(50, 1, 0, 0, 0, 0, 0, 0)      # 10 min -> 50 ms: rebooted
+    assert wait_for(lambda: link.counters()["reboots"] == 1)
+    assert wait_for(lambda: link.attitude.t > t_before - 1.0 and link.attitude.t <= link.attitude.t_rx)
+    assert answer_all(3) == 4                                             # asked again
+    assert any("rebooted" in t for _, t in link.diagnostics)

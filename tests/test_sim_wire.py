@@ -103,7 +103,7 @@ def command(conn, cmd, *params, target=(1, 1)):
 
 
 def test_heartbeat_arm_and_modes(make_sim, peers):
-    sim = make_sim()
+    sim = make_sim(heartbeat_hz=5.0)
     gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
     hb = recv(gcs, "HEARTBEAT")
     assert hb is not None
@@ -234,7 +234,7 @@ def test_foreign_sysid_pilot_input_is_ignored_and_the_link_says_so(make_sim):
 
 def test_pilot_input_failsafe_on_the_wire(make_sim, peers):
     timeout = 0.5
-    sim = make_sim(fs_pilot_timeout_s=timeout)
+    sim = make_sim(fs_pilot_timeout_s=timeout, heartbeat_hz=5.0)
     gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
     assert recv(gcs, "HEARTBEAT") is not None
     assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
@@ -368,3 +368,29 @@ def test_bad_sim_config_is_a_clear_error():
         SimArduSub(SimConfig(listen=("serial:/dev/x",)))
     with pytest.raises(ValueError, match="FS_PILOT_TIMEOUT"):
         SimConfig(fs_pilot_timeout_s=5.0)
+
+
+def test_object_pose_published_on_zenoh_through_the_cli_glue(make_sim):
+    """The glue `relsvc sim` uses: sim.ardusub's pose_sink = relsvc.io.zenoh.PosePublisher.put;
+    the daemon's ZenohLink receives the drifting object as from a recognition module."""
+    import socket as so
+    from relsvc.config import ZenohConfig
+    from relsvc.io.zenoh import PosePublisher, ZenohLink, open_session
+    with so.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        zport = s.getsockname()[1]
+    zl = ZenohLink(ZenohConfig(listen=(f"tcp/127.0.0.1:{zport}",))).open()
+    sess = open_session(ZenohConfig(connect=(f"tcp/127.0.0.1:{zport}",)))
+    pub = PosePublisher(sess, key="relsvc/object/pose")
+    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",)), pose_sink=pub.put).start()
+    try:
+        assert wait_for(lambda: zl.latest_pose() is not None, timeout=5)
+        ps = zl.latest_pose()
+        assert ps.frame == "body"
+        np.testing.assert_allclose(ps.p, [0.0, 5.0, 1.0], atol=0.1)
+        assert 0 <= ps.t_rx - ps.t < 0.1
+    finally:
+        sim.close()
+        pub.close()
+        sess.close()
+        zl.close()

@@ -116,10 +116,12 @@ class GainSample:
 
 @dataclass(frozen=True)
 class SentCommand:
-    """The last pilot-input command that left, and when (on the link's clock)."""
+    """The last pilot-input command that left, and when: t_sent on the link's (monotonic) clock,
+    for the tick-to-send latency; t_sent_wall_ns the wall clock, for the log."""
     t_sent: float
     kind: str                   # "MANUAL_CONTROL" | "RC_CHANNELS_OVERRIDE"
     values: tuple
+    t_sent_wall_ns: int = 0
 
 
 # -- the clock rule -----------------------------------------------------------------------------
@@ -686,7 +688,7 @@ class MavlinkLink:
                                                       0, 0b11, s, t, 0, 0, 0, 0, 0, 0)
         t_sent = self._send(msg, "MANUAL_CONTROL")
         if t_sent is not None:
-            self.last_command = SentCommand(t_sent, "MANUAL_CONTROL", vals)
+            self.last_command = SentCommand(t_sent, "MANUAL_CONTROL", vals, time.time_ns())
             gain = self.pilot_gain.value if self.pilot_gain is not None else 0.5
             # expected RC deviation [us] per sec. 1: x, y, r scaled by 0.4 gain, z by 0.8 gain,
             # t unscaled; s (pitch) left out: no pitch thruster on the standard frame (sec. 8)
@@ -714,7 +716,7 @@ class MavlinkLink:
             self.settings.target_system, self.settings.target_component, *full)
         t_sent = self._send(msg, "RC_CHANNELS_OVERRIDE")
         if t_sent is not None:
-            self.last_command = SentCommand(t_sent, "RC_CHANNELS_OVERRIDE", tuple(vals))
+            self.last_command = SentCommand(t_sent, "RC_CHANNELS_OVERRIDE", tuple(vals), time.time_ns())
             dev = max((abs(full[i] - 1500) for i in _RC_ACTIVE_CHANNELS if 1100 <= full[i] <= 1900),
                       default=0)
             self._note_command(t_sent, dev >= self.settings.active_command_us)
