@@ -216,6 +216,9 @@ class ControllerConfig:
     KP: tuple = vector((9.0,) * 6, 6, positive=True)
     Mbar: tuple = vector((10.0, 10.0, 10.0, 0.3, 0.3, 0.3), 6, positive=True)
     L_s: float = num(0.01, positive=True, max=1.0)
+    # SCHED_FIFO priority of the daemon (1..99, needs root or CAP_SYS_NICE; 0: normal
+    # scheduling): keeps the 100 Hz wake-ups on time when the other core is busy
+    realtime_priority: int = integer(0, min=0, max=99)
 
 
 def _reference_section(cls) -> Callable:

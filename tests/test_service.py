@@ -1,0 +1,128 @@
+"""The daemon's loop and state machine against the simulated ArduSub and real zenoh peers on
+loopback (no mocks: the real links, the real loop, the real simulator)."""
+import json
+import math
+import os
+import time
+
+import numpy as np
+import pytest
+
+from relsvc.io.recorder import LogReader
+from relsvc.io.zenoh import encode_pose_stamped
+from relsvc.service import NEUTRAL_MANUAL
+from tests.rig import Rig, wait_for
+
+
+@pytest.fixture
+def rig(tmp_path):
+    r = Rig(tmp_path)
+    yield r
+    r.close()
+
+
+def test_engages_tracks_and_refuses_when_disarmed(rig):
+    rig.ready()
+    reply = rig.command({"cmd": "engage"})          # the queryable accepts: the loop decides
+    assert reply["accepted"]
+    wait_for(lambda: any("refused" in m for _, _, m in rig.svc.events), 2.0, "a refusal")
+    assert rig.svc.mode == "ready"
+    assert any("not armed" in m for _, _, m in rig.svc.events)
+    rig.arm_and_engage()
+    sent0 = rig.link.sent.get("MANUAL_CONTROL", 0)
+    e0 = np.linalg.norm(rig.svc._last_out.terms.Cx_e[:3])
+    time.sleep(3.0)
+    assert rig.svc.mode == "engaged"
+    assert rig.link.sent.get("MANUAL_CONTROL", 0) - sent0 > 250          # ~100 Hz
+    assert rig.sim.stats["pilot_accepted"] > 250
+    e1 = np.linalg.norm(rig.svc._last_out.terms.Cx_e[:3])
+    assert e1 < 0.5 * e0 and e1 < 0.1, (e0, e1)
+
+
+def test_vehicle_killed_means_failsafe_within_one_tick_of_the_timeout(rig):
+    rig.arm_and_engage()
+    time.sleep(0.5)
+    rig.sim.close()                                 # the vehicle (its TCP end) goes away
+    wait_for(lambda: rig.svc.mode == "failsafe", 3.0, "failsafe")
+    timeout = rig.cfg.failsafe.telemetry_timeout_s
+    period = 1.0 / rig.cfg.controller.rate_hz
+    i = next(k for k, (_, mode, _) in enumerate(rig.ticks) if mode == "failsafe")
+    now, _, _ = rig.ticks[i]
+    last_rx = rig.ticks[i][2]
+    lateness = now - (last_rx + timeout)
+    assert 0.0 <= lateness <= period + 2e-3, lateness
+    assert "telemetry" in rig.svc.reason
+
+
+def test_stale_object_sends_neutral(rig):
+    rig.arm_and_engage()
+    time.sleep(0.5)
+    t_off = time.monotonic()
+    rig.poses_on = False
+    wait_for(lambda: rig.svc.mode == "failsafe", 3.0, "failsafe")
+    waited = time.monotonic() - t_off
+    assert "object" in rig.svc.reason
+    assert 0.9 < waited < 1.5                       # object_timeout_s = 1.0 (+ the last pose's age)
+    time.sleep(0.1)
+    assert rig.link.last_command.values == NEUTRAL_MANUAL
+    assert rig.svc._neutral_sent > 5
+
+
+def test_pilot_mode_change_disengages_and_nothing_re_engages(rig):
+    rig.arm_and_engage()
+    time.sleep(0.3)
+    rig.link.set_mode("STABILIZE")                  # what the pilot's GCS would do
+    wait_for(lambda: rig.svc.mode == "ready", 2.0, "disengaged")
+    assert "mode changed" in rig.svc.reason
+    time.sleep(0.1)
+    n = rig.link.sent.get("MANUAL_CONTROL", 0)
+    rig.link.set_mode("MANUAL")
+    time.sleep(1.0)
+    assert rig.svc.mode == "ready"
+    assert rig.link.sent.get("MANUAL_CONTROL", 0) == n     # stopped sending, stays stopped
+
+
+def test_garbage_on_both_links_is_counted_while_the_loop_keeps_its_rate(rig):
+    rig.arm_and_engage()
+    rng = np.random.default_rng(0)
+    bad = [b"", b"\xff\x00garbage", b'{"t_ns": "x", "frame": "body", "p": [0,0,0], "q": [1,0,0,0]}',
+           json.dumps({"t_ns": time.time_ns(), "frame": "body", "p": [float("nan"), 0, 0],
+                       "q": [1, 0, 0, 0]}).encode(),
+           encode_pose_stamped(time.time_ns(), "base_link", [1, 2, 3], [1, 0, 0, 0])[:30],
+           json.dumps({"t_ns": time.time_ns(), "frame": "body", "p": [1, 2], "q": [1, 0, 0, 0]}).encode(),
+           json.dumps({"t_ns": time.time_ns(), "frame": "body", "p": [1, 2, 3], "q": [2, 0, 0, 0]}).encode()]
+    seq0, misses0 = rig.svc.seq, rig.svc.figures.deadline_misses
+    t0 = time.monotonic()
+    for k in range(100):
+        for cl in list(rig.sim.clients):
+            cl.send_bytes(rng.bytes(40))
+        rig.zs.put("relsvc/object/pose", bad[k % len(bad)])
+        time.sleep(0.02)
+    dt = time.monotonic() - t0
+    ticks = rig.svc.seq - seq0
+    assert rig.svc.mode == "engaged"
+    assert ticks >= 0.95 * dt * rig.cfg.controller.rate_hz - 2, (ticks, dt)
+    assert rig.link.counters()["garbage_bytes"] > 1000
+    rej = rig.zlink.counters()["pose"]
+    rejected = rej["rejected"] if "rejected" in rej else rej
+    total = sum(v for v in rejected.values() if isinstance(v, int))
+    assert total >= 90, rej
+    assert rig.svc.figures.deadline_misses - misses0 <= 2
+
+
+def test_every_tick_is_logged_and_the_log_reads_back(tmp_path):
+    r = Rig(tmp_path)
+    try:
+        r.arm_and_engage()
+        time.sleep(1.0)
+    finally:
+        r.close()
+    rd = LogReader(r.log_path)
+    ticks = rd.read("/relsvc/tick")
+    assert rd.complete
+    assert len(ticks) == r.svc.seq
+    assert [t["seq"] for t in ticks] == list(range(len(ticks)))
+    eng = [t for t in ticks if t["state"] == "engaged"]
+    assert len(eng) > 80
+    assert all(math.isfinite(v) for t in eng for v in t["tau_req"])
+    assert eng[-1]["commands"]["sent_ok"]
