@@ -104,6 +104,7 @@ class SimConfig:
     sysid: int = 1                  # SYSID_THISMAV / MAV_SYSID
     compid: int = 1
     gcs_sysid: int = 255            # SYSID_MYGCS / MAV_GCS_SYSID
+    gcs_sysid_hi: int = 0           # MAV_GCS_SYSID_HI (4.7): > gcs_sysid makes the GCS ids a range
     frame: str = "vectored_6dof"    # SITL --model: "vectored" (BlueROV2) | "vectored_6dof" (Heavy)
     js_gain_default: float = 0.5    # JS_GAIN_DEFAULT: the PilotGain at boot
     js_thr_gain: float = 1.0        # JS_THR_GAIN
@@ -241,18 +242,21 @@ class SimArduSub:
         c = self.cfg
         frame = thr.FRAME_VECTORED_6DOF if c.frame == "vectored_6dof" else thr.FRAME_VECTORED
         self.motors = thr.Motors6DOF(frame=frame)
-        pos, dirs = thr.thruster_layout(frame)
+        pos, dirs = thr.thruster_layout(frame)      # MOT_n_DIRECTION all +1 (ArduSub's default)
         self.bank = thr.ThrusterBank(thr.T200.at_voltage(c.battery_v), pos, dirs, lag_s=c.thrust_lag_s)
         self.plant = Plant(c.vehicle, current_W=c.current_W_m_s, dt_max=1.0 / c.loop_hz + 1e-9)
         self.plant.set_state(c.vehicle_p0_m, euler_to_R(*c.vehicle_euler0_rad), np.zeros(6))
         self.servo_pwm = self.motors.neutral_pwm()
-        self._servo_armed = False
         # ArduSub's pilot-input rules, RC channels and failsafe (sim/pilot.py); no RC receiver,
         # as on a tethered ROV (sec. 8, SIM_RC_FAIL=1)
         self.pilot = Pilot(PilotParams(sysid_thismav=c.sysid, gcs_sysid=c.gcs_sysid,
                                        js_gain_default=c.js_gain_default, js_thr_gain=c.js_thr_gain,
                                        fs_pilot_input=c.fs_pilot_input, fs_pilot_timeout_s=c.fs_pilot_timeout_s,
-                                       rc_override_time_s=c.rc_override_time_s, rc_receiver=False))
+                                       gcs_sysid_hi=c.gcs_sysid_hi, rc_override_time_s=c.rc_override_time_s,
+                                       rc_receiver=False))
+        # the same chain object the offline runner steps (sim/thrusters.py), fed by the wire
+        # instead of its queue: 50 Hz read, remix on change, T200s with lag, body wrench
+        self.chain = thr.ActuatorChain(self.pilot, self.motors, self.bank, 0.0)
         self.telemetry = self.pose_sensor = None
         if c.noise:
             from . import sensors
@@ -608,18 +612,10 @@ class SimArduSub:
     def _step(self, t: float, h: float, now: float):
         """One ArduSub loop at sim time t (seconds since boot): 50 Hz channel read and failsafe
         check, mixing, thrusters, plant; the object's pose measurement."""
-        p = self.pilot
-        changed = p.update(t)
-        if p.events:
+        tau = self.chain.advance(t - h, h)       # the loop that ends at t
+        if self.pilot.events:
             self._flush_events()
-        if p.armed != self._servo_armed or (changed and p.armed):
-            # the mixer runs on what the 50 Hz read left in the channels (sec. 1 timing)
-            self._servo_armed = p.armed
-            self.servo_pwm = (self.motors.pwm(self.motors.mix(*p.motor_inputs())) if p.armed
-                              else self.motors.neutral_pwm())
-            self.bank.set_pwm(self.servo_pwm)
-        F = self.bank.advance(h)
-        tau = self.bank.wrench(F)
+        self.servo_pwm = self.chain.pwm
         self.plant.advance(tau, h)
         self.stats["steps"] += 1
         self._meas = None
@@ -770,6 +766,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sysid", type=int, default=d.sysid, help="SYSID_THISMAV / MAV_SYSID (default 1)")
     ap.add_argument("--gcs-sysid", type=int, default=d.gcs_sysid,
                     help="SYSID_MYGCS / MAV_GCS_SYSID: the only sender whose pilot input counts (default 255)")
+    ap.add_argument("--gcs-sysid-hi", type=int, default=d.gcs_sysid_hi,
+                    help="MAV_GCS_SYSID_HI (ArduSub 4.7): accept GCS ids gcs-sysid..this (default 0: off)")
     ap.add_argument("--frame", choices=("vectored", "vectored_6dof"), default=d.frame)
     ap.add_argument("--gain", type=float, default=d.js_gain_default, help="JS_GAIN_DEFAULT (PilotGain at boot)")
     ap.add_argument("--fs-pilot-input", type=int, choices=(0, 1, 2), default=d.fs_pilot_input)
@@ -785,7 +783,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args) -> SimConfig:
     return SimConfig(listen=tuple(args.listen) if args.listen else SimConfig().listen, sysid=args.sysid,
-                     gcs_sysid=args.gcs_sysid, frame=args.frame, js_gain_default=args.gain,
+                     gcs_sysid=args.gcs_sysid, gcs_sysid_hi=args.gcs_sysid_hi, frame=args.frame, js_gain_default=args.gain,
                      fs_pilot_input=args.fs_pilot_input, fs_pilot_timeout_s=args.fs_pilot_timeout,
                      noise=args.noise, seed=args.seed, pose_hz=args.pose_hz, pose_frame=args.pose_frame,
                      loop_hz=args.loop_hz)

@@ -394,3 +394,19 @@ def test_object_pose_published_on_zenoh_through_the_cli_glue(make_sim):
         pub.close()
         sess.close()
         zl.close()
+
+
+def test_gcs_sysid_range_and_target_rule(make_sim, peers):
+    """MAV_GCS_SYSID..MAV_GCS_SYSID_HI (4.7) are all GCS ids; MANUAL_CONTROL needs target = 1."""
+    sim = make_sim(gcs_sysid=200, gcs_sysid_hi=210)
+    url = f"tcp:127.0.0.1:{sim.ports[0]}"
+    inside, outside = peers(url, sysid=205), peers(url, sysid=255)
+    assert recv(inside, "HEARTBEAT") is not None and recv(outside, "HEARTBEAT") is not None
+    for _ in range(5):
+        outside.mav.manual_control_send(1, 0, 0, 500, 0, 0)      # not in 200..210
+        inside.mav.manual_control_send(2, 0, 0, 500, 0, 0)       # wrong target
+    assert wait_for(lambda: sim.stats["pilot_ignored"] == 10)
+    assert sim.stats["pilot_accepted"] == 0
+    for _ in range(5):
+        inside.mav.manual_control_send(1, 0, 0, 500, 0, 0)
+    assert wait_for(lambda: sim.stats["pilot_accepted"] == 5)
