@@ -466,8 +466,6 @@ class Allocation:
     def inverse(self, tau_req, state: AllocState):
         """Pilot inputs u (6, in units of 400 us of channel), the target wrench after
         saturation, the scale of each group, and the new warm starts."""
-        c = self._c
-        groups = c["groups"]
         tables = state.tables
         if self.command_mode == "manual_control":
             lo, hi = tables.lo, tables.hi
@@ -477,6 +475,23 @@ class Allocation:
         for v in tau:
             if not math.isfinite(v):
                 raise ValueError(f"requested wrench is not finite: {tau}")
+        res = self._inverse_pass(tau, state, lo, hi, None)
+        if self.frame == FRAME_VECTORED and self.limits and res is not None:
+            # forward/vertical coupling limit (vectored only): the motors whose coupling
+            # direction matches get forward clamped to 1 - K |throttle|. Keep |forward| within
+            # it, with the throttle this request needs, so the mixer passes u unchanged.
+            u = res[0]
+            lim = max(0.0, 1.0 - self.fv_cplng_k * abs(u[THR]))
+            if abs(u[FWD]) > lim + 1e-12:
+                res = self._inverse_pass(tau, state, lo, hi, lim)
+        if res is None:
+            # even the coupling from earlier groups alone is out of reach: scale everything
+            return self._inverse_uniform(tau, state, lo, hi)
+        return res
+
+    def _inverse_pass(self, tau, state, lo, hi, fwd_lim):
+        c = self._c
+        groups = c["groups"]
         u = [0.0] * 6
         target = [0.0] * 6
         scales = []
@@ -486,20 +501,14 @@ class Allocation:
         for gi, g in enumerate(groups):
             base = [tau[a] for a in g.axes]
             extra = None
-            if self.frame == FRAME_VECTORED and gi == 0 and self.limits:
-                # forward/vertical coupling limit: keep |forward| <= 1 - K |throttle| so that no
-                # motor's forward share gets clamped (throttle from the previous tick's command)
-                gv = groups[1]
-                _, _, uv, _ = self._solve_group(gv, [tau[a] for a in gv.axes], state.lam[1])
-                thr_est = uv[gv.inputs.index(THR)]
-                lim = max(0.0, 1.0 - self.fv_cplng_k * abs(thr_est))
+            if fwd_lim is not None and FWD in g.inputs:
                 fj = g.inputs.index(FWD)
+                lim = fwd_lim
                 extra = (lambda uu, lim=lim, fj=fj: abs(uu[fj]) / lim if lim > 0 else
                          (math.inf if abs(uu[fj]) > 1e-12 else 0.0))
             res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, extra)
             if res is None:
-                # even the coupling from earlier groups alone is out of reach: scale everything
-                return self._inverse_uniform(tau, state, lo, hi)
+                return None
             s, (F, y, ug, lam) = res
             scales.append(s)
             lams.append(lam)
@@ -561,18 +570,39 @@ class Allocation:
 
     # -- commands ------------------------------------------------------------------------------
     def commands_for(self, u, tables: ManualTables | None):
-        """Pilot inputs -> (channel offsets the vehicle will use, MANUAL_CONTROL, RC override)."""
+        """Pilot inputs -> (channel offsets the vehicle will use, MANUAL_CONTROL, RC override).
+
+        The channel wanted is rounded to the nearest microsecond and the MANUAL_CONTROL value
+        chosen that makes ArduSub's truncating float32 formula land on it exactly."""
         offs = [0] * 6
         manual = [0, 0, 500, 0, 0, 0]
+        mc = self.command_mode == "manual_control"
+        if mc and tables is not None:
+            g32 = float(_F32(tables.gain))
+            rpy_scale = float(_F32(0.4 * g32))
+            thr_scale = float(_F32(0.8 * g32 * float(_F32(self.thr_gain))))
         for a in range(6):
             want = u[a] * 400.0
-            if not self.quantize:
-                offs[a] = want if not self.limits else min(max(want, -400.0), 400.0)
+            slot = (FWD, LAT, THR, YAW, PITCH, ROLL).index(a)
+            if not (self.quantize and self.limits):
+                # ablations: continuous (no truncation) and/or unlimited channels
+                if self.limits:
+                    want = min(max(want, -400.0), 400.0)
+                if self.quantize:
+                    want = float(math.floor(want + 0.5))
+                offs[a] = want
+                if mc:
+                    scale = rpy_scale if a in (YAW, FWD, LAT) else thr_scale if a == THR else 1.0
+                    cmd = want / scale + (500.0 if a == THR else 0.0)
+                    if self.quantize:   # unlimited but integer: the int16 ArduSub would truncate
+                        cmd = int(math.floor(cmd + 0.5))
+                        base = 1500 if a != THR else int(_F32(1500) - _F32(500) * _F32(thr_scale))
+                        offs[a] = (int(_F32(cmd) * _F32(scale) + _F32(base)) - 1500
+                                   if a in (YAW, FWD, LAT, THR) else cmd)
+                    manual[slot] = cmd
                 continue
-            cval = int(math.floor(want + 0.5)) + 1500
-            if self.limits or self.command_mode == "manual_control":
-                cval = min(max(cval, 1100), 1900)
-            if self.command_mode == "manual_control":
+            cval = min(max(int(math.floor(want + 0.5)) + 1500, 1100), 1900)
+            if mc:
                 j = cval - 1100
                 if a in (YAW, FWD, LAT):
                     cmd, got = tables.rpy_cmd[j], tables.rpy_chan[j]
@@ -581,11 +611,9 @@ class Allocation:
                 else:
                     cmd, got = cval - 1500, cval
                 offs[a] = got - 1500
-                manual[(FWD, LAT, THR, YAW, PITCH, ROLL).index(a)] = cmd
+                manual[slot] = cmd
             else:
                 offs[a] = cval - 1500
-        if not self.quantize:
-            manual = [v for v in manual]
         rc = [1500] * 8
         for a in range(6):
             rc[CHANNEL_OF[a] - 1] = 1500 + offs[a]
@@ -599,6 +627,8 @@ class Allocation:
         +-1 times channel offsets); the float32 formulas when it does."""
         fac = self._c["fac"]
         dirs = self.directions
+        if self.limits:     # norm_input is constrained to -1..1 (an RC override may exceed)
+            offs = [o if -400 <= o <= 400 else (400 if o > 0 else -400) for o in offs]
         if self.quantize and self.limits:
             ys = [sum(f * o for f, o in zip(row, offs)) for row in fac]
             clip = any(abs(v) > 400 for v in ys)
@@ -644,7 +674,9 @@ class Allocation:
         f = np.array(self._c["fac"], dtype=np.float32)
         nrm = [_F32(o) / _F32(400) for o in offs]
         thr = _F32(2.0) * ((nrm[THR] + _F32(1.0)) / _F32(2.0) - _F32(0.5))
-        r, p, y, fw, lt = nrm[ROLL], nrm[PITCH], nrm[YAW], nrm[FWD], nrm[LAT]
+        # MANUAL mode: yaw * ACRO_YAW_P / 4.5 (default 4.5: 1, but not bit-exactly in float32)
+        y = nrm[YAW] * _F32(4.5) / _F32(4.5)
+        r, p, fw, lt = nrm[ROLL], nrm[PITCH], nrm[FWD], nrm[LAT]
         rev = np.array(self.directions, dtype=np.float32)
         one = _F32(1.0)
         if self.frame == FRAME_VECTORED_6DOF:
