@@ -471,3 +471,21 @@ def test_configuration_round_trips_through_the_log(tmp_path):
     s = lr.summary()
     assert s["complete"] is True and s["counts"] == {TOPIC_TF: 1, TOPIC_RECORDER: 1}
     assert s["schema_version"] == rec.SCHEMA_VERSION and s["first_ns"] <= s["last_ns"]
+
+
+def test_dataclass_records_with_nonfinite_values(tmp_path):
+    """The service logs the controller's input dataclasses; a NaN inside one is written as null
+    (counted), not lost as unencodable."""
+    from relsvc.core.samples import PoseSample
+    from relsvc.records import decode
+    p = tmp_path / "dc.mcap"
+    good = PoseSample(1.5, 1.6, "body", np.array([1.0, 2.0, 0.1]), np.array([1.0, 0, 0, 0]))
+    bad = PoseSample(1.5, 1.6, "body", np.array([np.nan, 2.0, 3.0]), np.array([1.0, 0, 0, 0]))
+    with Recorder(p, {"/x": {"title": "test.X"}}) as r:
+        r.record("/x", {"pose": good})
+        r.record("/x", {"pose": bad})
+    assert r.stats()["nonfinite"] == 1 and r.stats()["unencodable"] == 0
+    a, b = LogReader(p).read("/x")
+    back = decode(a["pose"])
+    assert back.t == 1.5 and back.p.tobytes() == good.p.tobytes()
+    assert b["pose"]["p"] == [None, 2.0, 3.0]

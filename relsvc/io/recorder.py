@@ -204,6 +204,8 @@ def _finite_or_none(o):
         return _finite_or_none(o.tolist())
     if isinstance(o, np.generic):
         return _finite_or_none(o.item())
+    if dataclasses.is_dataclass(o) and not isinstance(o, type):
+        return _finite_or_none(_default(o))
     return o
 
 
