@@ -96,6 +96,7 @@ MIN_INTERVAL_US = 4000      # fastest accepted on the 400 Hz loop (sec. 8)
 MAX_INTERVAL_US = 60_000_000
 HOME = (-27.563, -48.459, 0.0)   # BlueOS SITL's --home (sec. 4)
 EARTH_R = 6378137.0
+TRUTH_HZ = 100.0                # the true state for dry runs, at the daemon's rate
 
 
 @dataclass(frozen=True)
@@ -218,10 +219,11 @@ class SimArduSub:
     """The simulated vehicle. `start()` runs it on a thread (tests), `run()` in the caller's
     thread (main). `ports` are the bound ports (listen on port 0 to get a free one)."""
 
-    def __init__(self, cfg: SimConfig = SimConfig(), pose_sink=None, clock=time.monotonic):
+    def __init__(self, cfg: SimConfig = SimConfig(), pose_sink=None, truth_sink=None, clock=time.monotonic):
         self.cfg = cfg
         self.clock = clock
         self.pose_sink = pose_sink
+        self.truth_sink = truth_sink
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = os.pipe()
@@ -267,6 +269,7 @@ class SimArduSub:
         self._meas = None               # (t, p, q, v_W, w_B) measured this loop
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
+        self._next_truth = 0.0
 
     def _open(self):
         for spec in self.cfg.listen:
@@ -620,6 +623,24 @@ class SimArduSub:
         self.stats["steps"] += 1
         self._meas = None
         self._object(t, now)
+        if self.truth_sink is not None and t >= self._next_truth - 1e-9:
+            self._next_truth = max(self._next_truth + 1.0 / TRUTH_HZ, t)
+            self._truth(t)
+
+    def _truth(self, t: float):
+        """The true state at sim time t for the dry run's error measurement (relsvc.analysis
+        TRUTH_SCHEMA): t_ns on the monotonic clock, which every process on the machine shares."""
+        pl = self.plant
+        om = self.cfg.obj.motion(t)
+        rec = {"t_ns": int(round((self.t_boot + t) * 1e9)), "p_WB": [float(v) for v in pl.x[0:3]],
+               "q_WB": [float(v) for v in pl.x[3:7]], "nu": [float(v) for v in pl.x[7:13]],
+               "p_WC": [float(v) for v in om.p_WC], "q_WC": [float(v) for v in R_to_quat(om.R_WC)]}
+        try:
+            self.truth_sink(rec)
+        except Exception as e:
+            self.stats["truth_sink_errors"] = self.stats.get("truth_sink_errors", 0) + 1
+            if self.stats["truth_sink_errors"] == 1:
+                print(f"sim: truth publisher failed: {e!r}", file=sys.stderr)
 
     def failsafe(self) -> bool:
         return bool(self.pilot.failsafe_pilot_input) and self.cfg.fs_pilot_input != 0
@@ -789,13 +810,14 @@ def config_from_args(args) -> SimConfig:
                      loop_hz=args.loop_hz)
 
 
-def main(argv=None, pose_sink=None) -> int:
+def main(argv=None, pose_sink=None, truth_sink=None) -> int:
     """`relsvc sim`. pose_sink(t_ns, frame, p, q) publishes the object's pose (the caller builds
-    it from relsvc.io.zenoh); without one the object is not published."""
+    it from relsvc.io.zenoh); without one the object is not published. truth_sink(dict) gets
+    the true state at 100 Hz (dry runs)."""
     args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(args)
-        sim = SimArduSub(cfg, pose_sink=pose_sink)
+        sim = SimArduSub(cfg, pose_sink=pose_sink, truth_sink=truth_sink)
     except (ValueError, OSError) as e:
         print(f"relsvc sim: {e}", file=sys.stderr)
         return 2

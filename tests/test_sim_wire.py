@@ -410,3 +410,20 @@ def test_gcs_sysid_range_and_target_rule(make_sim, peers):
     for _ in range(5):
         inside.mav.manual_control_send(1, 0, 0, 500, 0, 0)
     assert wait_for(lambda: sim.stats["pilot_accepted"] == 5)
+
+
+def test_truth_sink_at_100_hz_on_the_monotonic_clock():
+    got = []
+    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",)), truth_sink=got.append).start()
+    try:
+        time.sleep(0.5)
+    finally:
+        sim.close()
+    assert 40 <= len(got) <= 52
+    r = got[-1]
+    assert set(r) == {"t_ns", "p_WB", "q_WB", "nu", "p_WC", "q_WC"}
+    assert 0 <= time.monotonic_ns() - r["t_ns"] < 0.5e9
+    d = np.diff([g["t_ns"] for g in got]) * 1e-9
+    np.testing.assert_allclose(np.median(d), 0.01, atol=1e-6)
+    np.testing.assert_allclose(got[0]["p_WB"], [5.0, 0.0, 1.0], atol=1e-3)
+    np.testing.assert_allclose(got[0]["p_WC"], [0.0, 0.0, 2.0], atol=1e-3)
