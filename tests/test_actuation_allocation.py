@@ -71,11 +71,15 @@ def feasible_samples(frame, n, seed):
     forward/vertical coupling clamp, |forward| <= 1 - |throttle|)."""
     rng = np.random.default_rng(seed)
     out = []
-    for offs in rand_offsets(rng, 6 * n, frame, span=194):
-        offs = tuple(int(v) for v in offs)
-        p = vehicle_pwms(frame, offs)
-        if frame == FRAME_VECTORED and abs(offs[4]) > 388 - abs(offs[3]):
-            continue
+    # continuous channel offsets and untruncated PWMs: wrenches between the integer grid too
+    m = Motors6DOF(frame, truncate=False)
+    for offs in rand_offsets(rng, 6 * n, frame, span=194) + rng.uniform(-0.5, 0.5, (6 * n, 6)):
+        if frame == FRAME_VECTORED:
+            offs[1] = 0.0
+            if abs(offs[4]) > 388 - abs(offs[3]):
+                continue
+        r, pt, y, t, f, l = offs / 400.0
+        p = m.pwm(m.mix(r, pt, y, t, f, l))
         if max(abs(v - 1500) for v in p) <= 388:
             out.append(vehicle_wrench(frame, p))
         if len(out) == n:
