@@ -47,6 +47,46 @@ def time_ticks(duration_s: float) -> dict:
     return percentiles_us(samples)
 
 
+class _TimedActuation:
+    """Delegates to an Allocation and times each allocate() call on its own."""
+
+    def __init__(self, alloc):
+        self.alloc, self.samples = alloc, []
+
+    def initial_state(self):
+        return self.alloc.initial_state()
+
+    def allocate(self, state, tau, **kw):
+        t0 = time.perf_counter()
+        r = self.alloc.allocate(state, tau, **kw)
+        self.samples.append(time.perf_counter() - t0)
+        return r
+
+
+def time_actuated(duration_s: float) -> dict:
+    """The paper's scenario through the ArduSub actuator chain (table1 --chain actuators):
+    the allocation alone, and the whole tick (TDC + allocation), each call timed."""
+    from sim.thrusters import ChainSpec, build_allocation
+    spec = ChainSpec()
+    timed_alloc = _TimedActuation(build_allocation(spec))
+    ticks = []
+    real_step = core_step.step
+
+    def timed(params, state, inputs):
+        t0 = time.perf_counter()
+        r = real_step(params, state, inputs)
+        ticks.append(time.perf_counter() - t0)
+        return r
+
+    runner.step = timed
+    try:
+        log = run(Scenario(duration_s=duration_s, actuators=spec), StepParams(actuation=timed_alloc))
+    finally:
+        runner.step = real_step
+    return {"allocation_us": percentiles_us(timed_alloc.samples), "tick_actuators_us": percentiles_us(ticks),
+            "realtime_factor_actuators": duration_s / log.wall_s}
+
+
 def realtime_factor(duration_s: float, repeats: int = 3) -> float:
     """Best of a few runs: the figure is the loop's speed, not the machine's other load."""
     best = min(run(Scenario(duration_s=duration_s), StepParams()).wall_s for _ in range(repeats))
@@ -59,12 +99,17 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run")
     a = ap.parse_args(argv)
     res = {"tick_us": time_ticks(a.duration), "realtime_factor": realtime_factor(a.duration)}
+    res.update(time_actuated(a.duration))
     if a.json:
         print(json.dumps(res))
     else:
         t = res["tick_us"]
         print(f"controller tick: p50 {t['p50']:.1f} us, p99 {t['p99']:.1f} us over {t['n']} ticks")
         print(f"offline loop: {res['realtime_factor']:.0f}x real time")
+        al, ta = res["allocation_us"], res["tick_actuators_us"]
+        print(f"allocation: p50 {al['p50']:.1f} us, p99 {al['p99']:.1f} us; tick with allocation: "
+              f"p50 {ta['p50']:.1f} us, p99 {ta['p99']:.1f} us; actuator-chain loop "
+              f"{res['realtime_factor_actuators']:.0f}x real time")
     return 0
 
 

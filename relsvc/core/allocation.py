@@ -350,33 +350,45 @@ class Allocation:
         return d * (Yt[j] + (x - Ft[j]) * s), s
 
     def _solve_group(self, g: _Group, tau_g, lam0: float):
-        """Exact thrusts F, motor outputs y, pilot inputs u for the group wrench tau_g."""
+        """Exact thrusts F, motor outputs y, pilot inputs u for the group wrench tau_g.
+
+        phi(lam) = m . G(F0 + lam n) is piecewise linear and increasing: a Newton step that
+        stays inside the same linear piece of every motor's curve is the exact root, so a
+        warm start from the previous tick usually needs one evaluation."""
         c = self._c
         Ft, Yt, S = c["inv_F"], c["inv_Y"], c["inv_S"]
         jmax = len(S) - 1
         kk = len(g.motors)
         F0 = [sum(map(_mul, row, tau_g)) for row in g.P]
         dirs = g.dirs
+        rng = range(kk)
         if not g.n:
             F = F0
             lam = 0.0
+            y = []
+            for i in rng:
+                d = dirs[i]
+                x = F[i] * d
+                j = bisect_right(Ft, x) - 1
+                j = 0 if j < 0 else (jmax if j > jmax else j)
+                y.append(d * (Yt[j] + (x - Ft[j]) * S[j]))
         else:
-            n, m = g.n, g.m
-            mn = g.mn
+            n, m, mn = g.n, g.m, g.mn
             lam, lo, hi = lam0, -math.inf, math.inf
+            js = [0] * kk
+            y = [0.0] * kk
             for _ in range(60):
-                # phi(lam) = m . G(F0 + lam n) and its slope (piecewise linear, increasing)
                 ph = dph = 0.0
-                for i in range(kk):
+                for i in rng:
                     d = dirs[i]
                     x = (F0[i] + lam * n[i]) * d
                     j = bisect_right(Ft, x) - 1
-                    if j < 0:
-                        j = 0
-                    elif j > jmax:
-                        j = jmax
+                    j = 0 if j < 0 else (jmax if j > jmax else j)
                     sj = S[j]
-                    ph += m[i] * d * (Yt[j] + (x - Ft[j]) * sj)
+                    yi = d * (Yt[j] + (x - Ft[j]) * sj)
+                    y[i] = yi
+                    js[i] = j
+                    ph += m[i] * yi
                     dph += mn[i] * sj
                 if -1e-9 < ph < 1e-9:
                     break
@@ -385,23 +397,28 @@ class Allocation:
                 else:
                     hi = lam
                 new = lam - ph / dph
+                # exact if every motor stays on its linear piece
+                same = True
+                for i in rng:
+                    x = (F0[i] + new * n[i]) * dirs[i]
+                    j = js[i]
+                    if not ((j == 0 or x >= Ft[j]) and (j == jmax or x <= Ft[j + 1])):
+                        same = False
+                        break
+                if same:
+                    lam = new
+                    for i in rng:
+                        d = dirs[i]
+                        j = js[i]
+                        y[i] = d * (Yt[j] + ((F0[i] + lam * n[i]) * d - Ft[j]) * S[j])
+                    break
                 if not lo < new < hi:
                     if lo > -math.inf and hi < math.inf:
                         new = 0.5 * (lo + hi)
                 if new == lam:
                     break
                 lam = new
-            F = [F0[i] + lam * n[i] for i in range(kk)]
-        y = []
-        for i in range(kk):
-            d = dirs[i]
-            x = F[i] * d
-            j = bisect_right(Ft, x) - 1
-            if j < 0:
-                j = 0
-            elif j > jmax:
-                j = jmax
-            y.append(d * (Yt[j] + (x - Ft[j]) * S[j]))
+            F = [F0[i] + lam * n[i] for i in rng]
         u = [sum(map(_mul, row, y)) for row in g.Apinv]
         return F, y, u, lam
 
@@ -574,9 +591,24 @@ class Allocation:
 
         The channel wanted is rounded to the nearest microsecond and the MANUAL_CONTROL value
         chosen that makes ArduSub's truncating float32 formula land on it exactly."""
+        mc = self.command_mode == "manual_control"
+        if self.quantize and self.limits:
+            fl = math.floor
+            cv = [min(max(int(fl(v * 400.0 + 0.5)), -400), 400) + 400 for v in u]  # 1100..1900 -> 0..800
+            r0, p0, y0, t0, f0, l0 = cv
+            if mc:
+                rcm, rch, tcm, tch = tables.rpy_cmd, tables.rpy_chan, tables.thr_cmd, tables.thr_chan
+                offs = (r0 - 400, p0 - 400, rch[y0] - 1500, tch[t0] - 1500, rch[f0] - 1500,
+                        rch[l0] - 1500)
+                manual = (rcm[f0], rcm[l0], tcm[t0], rcm[y0], p0 - 400, r0 - 400)
+            else:
+                offs = (r0 - 400, p0 - 400, y0 - 400, t0 - 400, f0 - 400, l0 - 400)
+                manual = (0, 0, 500, 0, 0, 0)
+            rc = (1500 + offs[1], 1500 + offs[0], 1500 + offs[3], 1500 + offs[2], 1500 + offs[4],
+                  1500 + offs[5], 65535, 65535)
+            return offs, manual, rc
         offs = [0] * 6
         manual = [0, 0, 500, 0, 0, 0]
-        mc = self.command_mode == "manual_control"
         if mc and tables is not None:
             g32 = float(_F32(tables.gain))
             rpy_scale = float(_F32(0.4 * g32))
@@ -630,7 +662,7 @@ class Allocation:
         if self.limits:     # norm_input is constrained to -1..1 (an RC override may exceed)
             offs = [o if -400 <= o <= 400 else (400 if o > 0 else -400) for o in offs]
         if self.quantize and self.limits:
-            ys = [sum(f * o for f, o in zip(row, offs)) for row in fac]
+            ys = [sum(map(_mul, row, offs)) for row in fac]
             clip = any(abs(v) > 400 for v in ys)
             if self.frame == FRAME_VECTORED:
                 lim = 400.0 - self.fv_cplng_k * abs(offs[THR])
