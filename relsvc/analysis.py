@@ -1,24 +1,33 @@
 """Mission metrics from a relsvc MCAP log: the paper's Table 1 record plus what an operator
-needs (saturation, failsafe episodes, loop timing, object-pose age, estimator health).
+needs (saturation per axis, failsafe episodes with causes and durations, loop jitter and
+missed deadlines, latency, object-pose age, estimator health and innovation).
 
 Errors are measured against the truth when the log has it (`/sim/truth`, recorded in dry runs
-and simulations), else against the controller's own estimate (then `"error_source":
-"estimate"`). Only ticks in the engaged state count for the tracking metrics. The dry run
-prints exactly what `mission_metrics` computes from its log, so `relsvc analyze` on that log
-reproduces the dry run's numbers.
+and offline runs), else against the controller's own estimate (then `"error_source":
+"estimate"`). Only ticks in the engaged state with a controller output count for the tracking
+metrics. The dry run prints exactly what `mission_metrics` computes from its log, so
+`relsvc analyze` on that log reproduces the dry run's numbers.
+
+Speed: a 10-minute log is 60 000 ticks, so nothing here runs numpy per tick. The records are
+turned into arrays once (list comprehensions over the decoded dicts) and every formula works
+on whole columns: the rotations, the truth interpolation and the Euler angles are the same
+formulas as relsvc.core (quat_to_R, R_to_euler, rotation_angle), written for stacks of
+matrices.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from relsvc.core.metrics import orientation_errors, table1_metrics
-from relsvc.core.so3 import quat_to_R
+from relsvc.core.metrics import table1_metrics
 
 TICK_TOPIC = "/relsvc/tick"
 TRUTH_TOPIC = "/sim/truth"
 EVENT_TOPIC = "/relsvc/event"
+RECORDER_TOPIC = "/relsvc/recorder"
 AXES = ("X", "Y", "Z", "K", "M", "N")
 
 TRUTH_SCHEMA = {
@@ -34,81 +43,322 @@ TRUTH_SCHEMA = {
 }
 
 
-def _pct(a, q):
-    a = np.asarray([v for v in a if v is not None and math.isfinite(v)], float)
-    return float(np.percentile(a, q)) if a.size else None
+# -- reading ------------------------------------------------------------------------------------
 
+@dataclass
+class LogData:
+    """What the analysis and the plots need from one log, read in one pass."""
+    path: Path
+    ticks: list
+    truth: list
+    events: list
+    recorder: list
+    config: dict
+    metadata: dict
+    schema_version: int
+    complete: bool | None
+    error: str | None           # where a torn log stopped
+    label: str = ""
+
+    @property
+    def controller(self) -> str:
+        return str(self.config.get("controller", {}).get("variant", "?"))
+
+
+def load(path: str | Path) -> LogData:
+    """Read a log (raises relsvc.io.recorder.LogError with a clear message if it cannot)."""
+    from relsvc.io.recorder import LogReader
+    reader = LogReader(path)
+    want = (TICK_TOPIC, TRUTH_TOPIC, EVENT_TOPIC, RECORDER_TOPIC)
+    out: dict[str, list] = {t: [] for t in want}
+    for r in reader.messages(want):
+        if isinstance(r.data, dict):
+            out[r.topic].append(r.data)
+    # a record without the fields every tick has is damage, not data
+    ticks = [r for r in out[TICK_TOPIC] if "t_ns" in r and "state" in r and "deadline_ns" in r]
+    return LogData(Path(path), ticks, out[TRUTH_TOPIC], out[EVENT_TOPIC], out[RECORDER_TOPIC],
+                   reader.config, reader.metadata, reader.schema_version, reader.complete, reader.error,
+                   label=Path(path).stem)
+
+
+# -- vectorised rotations (relsvc.core.so3's formulas on stacks) ----------------------------------
+
+def quats_to_R(q: np.ndarray) -> np.ndarray:
+    """(N, 4) (w, x, y, z) -> (N, 3, 3), normalised first (as so3.quat_to_R)."""
+    q = np.asarray(q, float)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - w * z)
+    R[:, 0, 2] = 2 * (x * z + w * y)
+    R[:, 1, 0] = 2 * (x * y + w * z)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - w * x)
+    R[:, 2, 0] = 2 * (x * z - w * y)
+    R[:, 2, 1] = 2 * (y * z + w * x)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def euler_of(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) -> (N, 3) roll, pitch, yaw of R = Rz Ry Rx (so3.R_to_euler)."""
+    pitch = -np.arcsin(np.clip(R[:, 2, 0], -1.0, 1.0))
+    roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    return np.stack((roll, pitch, yaw), axis=1)
+
+
+def angle_of(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) -> (N,) rotation angle acos((tr R - 1) / 2) (so3.rotation_angle)."""
+    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def _mT_m(A, B):
+    """A^T B per row."""
+    return np.einsum("nji,njk->nik", A, B)
+
+
+def _mT_v(A, v):
+    return np.einsum("nji,nj->ni", A, v)
+
+
+# -- the truth ----------------------------------------------------------------------------------
 
 def _truth_arrays(truth: list) -> dict | None:
+    truth = [r for r in truth if isinstance(r, dict) and all(k in r for k in ("t_ns", "p_WB", "q_WB", "p_WC", "q_WC"))]
     if not truth:
         return None
     truth = sorted(truth, key=lambda r: r["t_ns"])
     return {"t": np.array([r["t_ns"] for r in truth], float) * 1e-9,
             "p_WB": np.array([r["p_WB"] for r in truth], float),
-            "q_WB": np.array([r["q_WB"] for r in truth], float),
+            "R_WB": quats_to_R(np.array([r["q_WB"] for r in truth], float)),
             "p_WC": np.array([r["p_WC"] for r in truth], float),
-            "q_WC": np.array([r["q_WC"] for r in truth], float)}
+            "R_WC": quats_to_R(np.array([r["q_WC"] for r in truth], float))}
 
 
-def _true_relative(tr: dict, t: float):
-    """P and R_CB of the true motion at time t: positions interpolated linearly, attitudes
-    from the nearest truth sample (100 Hz: at most 5 ms away)."""
+def truth_at(tr: dict, t: np.ndarray) -> dict:
+    """The true vehicle and object at the times t [s]: positions interpolated linearly (held
+    outside the truth's span), attitudes from the nearest sample (100 Hz: at most 5 ms away).
+    Returns p_WB, R_WB, p_WC, R_WC and the relative P, R_CB."""
     ts = tr["t"]
-    i = int(np.clip(np.searchsorted(ts, t), 1, len(ts) - 1))
-    a = 0.0 if ts[i] == ts[i - 1] else float(np.clip((t - ts[i - 1]) / (ts[i] - ts[i - 1]), 0.0, 1.0))
-    j = i if a >= 0.5 else i - 1
-    p_WB = tr["p_WB"][i - 1] + a * (tr["p_WB"][i] - tr["p_WB"][i - 1])
-    p_WC = tr["p_WC"][i - 1] + a * (tr["p_WC"][i] - tr["p_WC"][i - 1])
-    R_WB, R_WC = quat_to_R(tr["q_WB"][j]), quat_to_R(tr["q_WC"][j])
-    return R_WC.T @ (p_WB - p_WC), R_WC.T @ R_WB
+    t = np.asarray(t, float)
+    if len(ts) == 1:
+        i = np.zeros(len(t), int)
+        a = np.zeros(len(t))
+        i0 = i
+    else:
+        i = np.clip(np.searchsorted(ts, t), 1, len(ts) - 1)
+        i0 = i - 1
+        span = ts[i] - ts[i0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = np.where(span == 0.0, 0.0, np.clip((t - ts[i0]) / np.where(span == 0.0, 1.0, span), 0.0, 1.0))
+    j = np.where(a >= 0.5, i, i0)
+    aa = a[:, None]
+    p_WB = tr["p_WB"][i0] + aa * (tr["p_WB"][i] - tr["p_WB"][i0])
+    p_WC = tr["p_WC"][i0] + aa * (tr["p_WC"][i] - tr["p_WC"][i0])
+    R_WB, R_WC = tr["R_WB"][j], tr["R_WC"][j]
+    return {"p_WB": p_WB, "R_WB": R_WB, "p_WC": p_WC, "R_WC": R_WC,
+            "P": _mT_v(R_WC, p_WB - p_WC), "R_CB": _mT_m(R_WC, R_WB)}
 
 
-def failsafe_episodes(ticks: list) -> list:
-    """Contiguous runs of the failsafe state: start, duration and the cause the daemon gave."""
-    out, cur = [], None
-    period = _period_s(ticks)
-    for r in ticks:
-        if r["state"] == "failsafe":
-            if cur is None:
-                cur = {"start_s": r["t_ns"] * 1e-9, "ticks": 0, "cause": r.get("reason")}
-            cur["ticks"] += 1
-        elif cur is not None:
-            cur["duration_s"] = cur["ticks"] * period
-            out.append(cur)
-            cur = None
-    if cur is not None:
-        cur["duration_s"] = cur["ticks"] * period
-        out.append(cur)
-    return out
+# -- columns ------------------------------------------------------------------------------------
+
+def _col(rows, get, n: int) -> np.ndarray:
+    """A float array (len(rows), n) of get(row); None (a non-finite value in the log) -> NaN."""
+    vals = [get(r) for r in rows]
+    try:
+        return np.array(vals, float).reshape(len(rows), n)
+    except (TypeError, ValueError):
+        return np.array([[math.nan if x is None else x for x in v] if v is not None else [math.nan] * n
+                         for v in vals], float).reshape(len(rows), n)
+
+
+def engaged_ticks(ticks: list) -> list:
+    return [r for r in ticks if r["state"] == "engaged" and "error_C" in r]
+
+
+def tracking_columns(eng: list, tr: dict | None) -> dict:
+    """Per engaged tick: t [s], P and R_CB (the truth's if given, else the controller's view),
+    the reference P_d, R_d, the wrench requested and applied."""
+    n = len(eng)
+    t = np.array([r["t_ns"] for r in eng], float) * 1e-9
+    cols = {"t": t,
+            "P_d": _col(eng, lambda r: r["reference"]["P_d"], 3),
+            "R_d": _col(eng, lambda r: r["reference"]["R_d"], 9).reshape(n, 3, 3),
+            "tau_req": _col(eng, lambda r: r["tau_req"], 6),
+            "tau_applied": _col(eng, lambda r: r.get("tau_applied"), 6)}
+    if tr is not None:
+        cols.update(truth_at(tr, t))
+    else:
+        cols["P"] = _col(eng, lambda r: r["error_C"]["P"], 3)
+        cols["R_CB"] = _col(eng, lambda r: r["error_C"]["R_CB"], 9).reshape(n, 3, 3)
+    return cols
+
+
+# -- metrics ------------------------------------------------------------------------------------
+
+def _pct(a, q):
+    a = np.asarray([v for v in a if v is not None and isinstance(v, (int, float)) and math.isfinite(v)], float)
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def _ms(v, scale=1e-3):
+    return None if v is None else v * scale
 
 
 def _period_s(ticks: list) -> float:
     if len(ticks) < 2:
         return 0.01
-    d = np.diff([r["deadline_ns"] for r in ticks])
+    d = np.diff(np.array([r["deadline_ns"] for r in ticks], np.int64))
     return float(np.median(d)) * 1e-9
 
 
-def mission_metrics(ticks: list, truth: list | None = None, events: list | None = None) -> dict:
+def failsafe_episodes(ticks: list) -> list:
+    """Contiguous runs of the failsafe state: start (daemon clock and since the log's first
+    tick), ticks, duration, the cause the daemon gave and what ended it."""
+    out, cur = [], None
+    period = _period_s(ticks)
+    t_first = ticks[0]["t_ns"] * 1e-9 if ticks else 0.0
+
+    def close(cur, nxt):
+        cur["duration_s"] = cur["ticks"] * period
+        cur["ended_by"] = None if nxt is None else f"{nxt['state']}: {nxt.get('reason')}"
+        out.append(cur)
+
+    for r in ticks:
+        if r["state"] == "failsafe":
+            if cur is None:
+                cur = {"start_s": r["t_ns"] * 1e-9, "ticks": 0, "cause": r.get("reason"),
+                       "since_start_s": r["t_ns"] * 1e-9 - t_first}
+            cur["ticks"] += 1
+        elif cur is not None:
+            close(cur, r)
+            cur = None
+    if cur is not None:
+        close(cur, None)
+    return out
+
+
+def _loop_figures(ticks: list, dt: float) -> dict:
+    lat = np.array([_num(r.get("timing", {}).get("lateness_us")) for r in ticks], float)
+    comp = np.array([_num(r.get("timing", {}).get("compute_us")) for r in ticks], float)
+    dl = np.array([r["deadline_ns"] for r in ticks], np.int64)
+    misses = int(np.sum(np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0))) if len(dl) > 1 else 0
+    seq = np.array([r.get("seq", -1) for r in ticks], np.int64)
+    gaps = int(np.sum(np.maximum(np.diff(seq) - 1, 0))) if len(seq) > 1 else 0
+    alat = np.abs(lat)
+    fin = np.isfinite(alat)
+    # a tick whose start lateness plus compute exceeds the period ran into the next deadline
+    over = np.isfinite(lat) & np.isfinite(comp)
+    overruns = int(np.sum((lat[over] + comp[over]) * 1e-6 > dt))
+    return {"period_jitter_p99_ms": _ms(_npct(alat[fin], 99)), "deadline_misses": misses,
+            "tick_p50_us": _npct(comp[np.isfinite(comp)], 50),
+            "tick_p99_us": _npct(comp[np.isfinite(comp)], 99),
+            "period_jitter_p50_ms": _ms(_npct(alat[fin], 50)),
+            "period_jitter_max_ms": _ms(float(alat[fin].max()) if fin.any() else None),
+            "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
+            "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3}
+
+
+def _num(v):
+    return v if isinstance(v, (int, float)) and v is not None else math.nan
+
+
+def _npct(a: np.ndarray, q):
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def _estimator_figures(ticks: list, tr: dict | None) -> dict:
+    """Health of the estimator over every tick it ran: readiness, pose staleness, predicted
+    sigma, the innovation of each object pose and vehicle position sample against the
+    estimate of the tick before it (predicted to the sample's time), and, with a truth, the
+    estimate's error."""
+    with_est = [r for r in ticks if isinstance(r.get("estimate"), dict)]
+    if not with_est:
+        return {}
+    ready = [r for r in with_est if r["estimate"].get("ready")]
+    out = {"ticks": len(with_est), "not_ready_ticks": len(with_est) - len(ready),
+           "pose_stale_fraction": float(np.mean([bool(r["estimate"].get("pose_stale")) for r in with_est])),
+           "pose_age_max_ms": _ms(_pct([r["estimate"].get("pose_age_s") for r in with_est], 100), 1e3),
+           "sigma_p_p50_mm": _ms(_pct([r["estimate"].get("sigma_p_m") for r in ready], 50), 1e3),
+           "sigma_p_p99_mm": _ms(_pct([r["estimate"].get("sigma_p_m") for r in ready], 99), 1e3)}
+    if len(ready) < 2:
+        return out
+    t = np.array([r["t_ns"] for r in ready], float) * 1e-9
+    p_WC = _col(ready, lambda r: r["estimate"]["p_WC"], 3)
+    v_WC = _col(ready, lambda r: r["estimate"]["v_WC"], 3)
+    p_WB = _col(ready, lambda r: r["estimate"]["p_WB"], 3)
+    R_WB = quats_to_R(_col(ready, lambda r: r["estimate"]["q_WB"], 4))
+    nu = _col(ready, lambda r: r["estimate"]["nu"], 6)
+    # samples that arrived at ready tick k >= 1, against tick k-1's estimate
+    pose_rows, pos_rows = [], []
+    for k in range(1, len(ready)):
+        inp = ready[k].get("inputs") or {}
+        for s in inp.get("poses") or ():
+            if isinstance(s, dict) and s.get("p") is not None and s.get("t") is not None:
+                pose_rows.append((k, float(s["t"]), s.get("frame"), s["p"]))
+        for s in inp.get("position") or ():
+            if isinstance(s, dict) and s.get("p_W") is not None and s.get("t") is not None:
+                pos_rows.append((k, float(s["t"]), s["p_W"]))
+    if pose_rows:
+        k = np.array([r[0] for r in pose_rows])
+        tm = np.array([r[1] for r in pose_rows])
+        pm = np.array([r[3] for r in pose_rows], float)
+        body = np.array([r[2] == "body" for r in pose_rows])
+        pred = p_WC[k - 1] + v_WC[k - 1] * (tm - t[k - 1])[:, None]
+        # a pose in B is placed in W with the vehicle estimate nearest its measurement time
+        j = np.clip(np.searchsorted(t, tm), 0, len(t) - 1)
+        meas = np.where(body[:, None], p_WB[j] + np.einsum("nij,nj->ni", R_WB[j], pm), pm)
+        out["object_innovation_mm"] = _innov(meas - pred)
+    if pos_rows:
+        k = np.array([r[0] for r in pos_rows])
+        tm = np.array([r[1] for r in pos_rows])
+        pm = np.array([r[2] for r in pos_rows], float)
+        v_W = np.einsum("nij,nj->ni", R_WB[k - 1], nu[k - 1, :3])
+        pred = p_WB[k - 1] + v_W * (tm - t[k - 1])[:, None]
+        out["position_innovation_mm"] = _innov(pm - pred)
+    if tr is not None:
+        tt = truth_at(tr, t)
+        ev = np.linalg.norm(p_WB - tt["p_WB"], axis=1)
+        eo = np.linalg.norm(p_WC - tt["p_WC"], axis=1)
+        R_WC = quats_to_R(_col(ready, lambda r: r["estimate"]["q_WC"], 4))
+        P_hat = _mT_v(R_WC, p_WB - p_WC)
+        er = np.linalg.norm(P_hat - tt["P"], axis=1)
+        out["error_vs_truth"] = {"vehicle_pos_rms_mm": _rms(ev), "object_pos_rms_mm": _rms(eo),
+                                 "relative_pos_rms_mm": _rms(er),
+                                 "relative_pos_p99_mm": float(np.nanpercentile(er, 99) * 1e3)}
+    return out
+
+
+def _rms(x):
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x ** 2)) * 1e3) if x.size else None
+
+
+def _innov(d: np.ndarray) -> dict:
+    d = d[np.all(np.isfinite(d), axis=1)]
+    if not len(d):
+        return {"samples": 0}
+    n = np.linalg.norm(d, axis=1) * 1e3
+    rms = np.sqrt(np.mean(d ** 2, axis=0)) * 1e3
+    return {"samples": int(len(d)), "rms_x": float(rms[0]), "rms_y": float(rms[1]), "rms_z": float(rms[2]),
+            "norm_p50": float(np.percentile(n, 50)), "norm_p99": float(np.percentile(n, 99)),
+            "norm_max": float(n.max())}
+
+
+def mission_metrics(ticks: list, truth: list | None = None, events: list | None = None,
+                    recorder: list | None = None) -> dict:
     """Table 1's record M over the engaged ticks plus the operator's figures."""
-    eng = [r for r in ticks if r["state"] == "engaged" and "error_C" in r]
+    eng = engaged_ticks(ticks)
     if not eng:
         raise ValueError("the log has no engaged tick with a controller output: nothing to measure")
     dt = _period_s(ticks)
     tr = _truth_arrays(truth or [])
-    pos_err, R_CB, R_d, tau = [], [], [], []
-    for r in eng:
-        P_d = np.asarray(r["reference"]["P_d"], float)
-        if tr is not None:
-            P, R = _true_relative(tr, r["t_ns"] * 1e-9)
-        else:
-            P, R = np.asarray(r["error_C"]["P"], float), np.asarray(r["error_C"]["R_CB"], float)
-        pos_err.append(P - P_d)
-        R_CB.append(R)
-        R_d.append(np.asarray(r["reference"]["R_d"], float))
-        tau.append(r["tau_req"])
-    eul, ang = orientation_errors(np.array(R_CB), np.array(R_d))
-    m = table1_metrics(np.array(pos_err), eul, ang, np.array(tau, float), dt)
+    c = tracking_columns(eng, tr)
+    E = _mT_m(c["R_d"], c["R_CB"])
+    m = table1_metrics(c["P"] - c["P_d"], euler_of(E), angle_of(E), c["tau_req"], dt)
     m["error_source"] = "truth" if tr is not None else "estimate"
     m["engaged_s"] = len(eng) * dt
     sat = [r["commands"]["saturated"] for r in eng if r.get("commands")]
@@ -117,12 +367,7 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
         m["saturated_fraction"] = float(np.mean(s.any(axis=1)))
         m["saturated_by_axis"] = {a: float(v) for a, v in zip(AXES, s.mean(axis=0))}
     # loop figures over every tick the daemon ran
-    lat = [abs(r["timing"]["lateness_us"]) for r in ticks]
-    dl = np.array([r["deadline_ns"] for r in ticks], float)
-    misses = int(np.sum(np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0))) if len(dl) > 1 else 0
-    m["loop"] = {"period_jitter_p99_ms": _ms(_pct(lat, 99)), "deadline_misses": misses,
-                 "tick_p50_us": _pct([r["timing"]["compute_us"] for r in ticks], 50),
-                 "tick_p99_us": _pct([r["timing"]["compute_us"] for r in ticks], 99)}
+    m["loop"] = _loop_figures(ticks, dt)
     m["latency_ms"] = {"tick_to_send_p99": _ms(_pct([r["timing"].get("to_send_us") for r in eng], 99)),
                        "sample_age_p50": _ms(_pct([r["timing"].get("sample_age_us") for r in eng], 50)),
                        "sample_age_p99": _ms(_pct([r["timing"].get("sample_age_us") for r in eng], 99))}
@@ -131,8 +376,81 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
     m["failsafe_episodes"] = failsafe_episodes(ticks)
     if events is not None:
         m["events"] = len(events)
+    states: dict[str, float] = {}
+    for r in ticks:
+        states[r["state"]] = states.get(r["state"], 0.0) + dt
+    m["states_s"] = states
+    est = _estimator_figures(ticks, tr)
+    if est:
+        m["estimator"] = est
+    if recorder:
+        last = recorder[-1]
+        m["recorder"] = {"dropped": last.get("dropped"), "dropped_by_topic": last.get("dropped_by_topic"),
+                         "nonfinite": last.get("nonfinite"), "final": last.get("final")}
     return m
 
 
-def _ms(v, scale=1e-3):
-    return None if v is None else v * scale
+def analyze(path: str | Path) -> dict:
+    """Load one log and compute its metrics, with where it came from and whether it was torn."""
+    d = load(path)
+    m = mission_metrics(d.ticks, d.truth, d.events, d.recorder)
+    m["log"] = str(d.path)
+    m["controller"] = d.controller
+    m["complete"] = d.complete
+    if d.complete is False:
+        m["read_error"] = d.error
+    return m
+
+
+# -- text ---------------------------------------------------------------------------------------
+
+def _f(v, fmt):
+    return "n/a" if v is None else format(v, fmt)
+
+
+def format_report(m: dict) -> str:
+    """The metrics of one log as text (None figures shown as n/a)."""
+    r = m["rmse"]
+    lines = [f"{m.get('log', 'log')}: controller {m.get('controller', '?')}, {m['engaged_s']:.1f} s engaged, "
+             f"errors against the {m['error_source']}"]
+    if m.get("complete") is False:
+        lines.append(f"  PARTIAL READ: {m.get('read_error')}")
+    lines += [
+        "  RMSE in {C}:  x %.1f mm  y %.1f mm  z %.1f mm   roll %.3f  pitch %.3f  yaw %.3f deg" % (
+            r["x_mm"], r["y_mm"], r["z_mm"], r["roll_deg"], r["pitch_deg"], r["yaw_deg"]),
+        f"  MAE pos {m['mae_pos_m'] * 1e3:.1f} mm, ori {m['mae_ori_deg']:.3f} deg; MAI {m['mai_pos_N']:.2f} N, "
+        f"{m['mai_ori_Nm']:.3f} N m; MTI {m['mti_pos_N_per_s']:.1f} N/s, {m['mti_ori_Nm_per_s']:.2f} N m/s"]
+    if "saturated_fraction" in m:
+        by = "  ".join(f"{a} {100 * v:.1f}" for a, v in m["saturated_by_axis"].items())
+        lines.append(f"  saturated ticks: {100 * m['saturated_fraction']:.1f} % (per axis %: {by})")
+    lp, lt = m["loop"], m["latency_ms"]
+    lines.append(f"  loop: {lp['ticks']} ticks at {lp['period_ms']:.1f} ms; jitter p50 {_f(lp['period_jitter_p50_ms'], '.3f')} "
+                 f"p99 {_f(lp['period_jitter_p99_ms'], '.3f')} max {_f(lp['period_jitter_max_ms'], '.3f')} ms; "
+                 f"{lp['deadline_misses']} missed deadlines, {lp['overruns']} overruns, {lp['seq_gaps']} records missing; "
+                 f"tick p50 {_f(lp['tick_p50_us'], '.0f')} us p99 {_f(lp['tick_p99_us'], '.0f')} us")
+    lines.append(f"  latency: tick-to-send p99 {_f(lt['tick_to_send_p99'], '.3f')} ms, telemetry age p50 "
+                 f"{_f(lt['sample_age_p50'], '.1f')} ms p99 {_f(lt['sample_age_p99'], '.1f')} ms; object pose age "
+                 f"p50 {_f(m['object_pose_age_ms']['p50'], '.0f')} ms p99 {_f(m['object_pose_age_ms']['p99'], '.0f')} ms")
+    e = m.get("estimator")
+    if e:
+        s = (f"  estimator: {e['not_ready_ticks']} ticks not ready, pose stale {100 * e['pose_stale_fraction']:.1f} % "
+             f"of ticks, sigma_p p99 {_f(e.get('sigma_p_p99_mm'), '.1f')} mm")
+        oi = e.get("object_innovation_mm")
+        if oi and oi.get("samples"):
+            s += f"; object innovation p50 {oi['norm_p50']:.1f} p99 {oi['norm_p99']:.1f} mm ({oi['samples']} poses)"
+        lines.append(s)
+        ev = e.get("error_vs_truth")
+        if ev:
+            lines.append(f"  estimate vs truth (RMS): vehicle {_f(ev['vehicle_pos_rms_mm'], '.1f')} mm, object "
+                         f"{_f(ev['object_pos_rms_mm'], '.1f')} mm, relative P {_f(ev['relative_pos_rms_mm'], '.1f')} mm")
+    states = ", ".join(f"{k} {v:.1f} s" for k, v in m.get("states_s", {}).items())
+    lines.append(f"  states: {states}")
+    eps = m.get("failsafe_episodes", [])
+    lines.append(f"  failsafe episodes: {len(eps)}")
+    for ep in eps:
+        lines.append(f"    at +{ep['since_start_s']:.2f} s for {ep['duration_s']:.2f} s: {ep['cause']}"
+                     f" (ended: {ep['ended_by'] or 'end of log'})")
+    rc = m.get("recorder")
+    if rc and rc.get("dropped"):
+        lines.append(f"  recorder dropped {rc['dropped']} records: {rc['dropped_by_topic']}")
+    return "\n".join(lines)

@@ -1,0 +1,60 @@
+"""The tick record of the MCAP log ("/relsvc/tick"), built in one place for every writer.
+
+The daemon (relsvc/service.py) and the offline runner's recorder (sim/logrun.py) describe a
+tick with the same function, so the analysis and the replay read one format whoever wrote the
+log, and the replay can rebuild the deterministic part of a record from its own step outputs
+and compare it field by field with the logged one.
+
+A record: seq, t_ns, deadline_ns, state, reason, reset (the controller state was replaced by
+`disengaged_state` before this tick's step), inputs (the StepInputs given to step; encoded by
+the recorder's writer thread with relsvc.records.encode), reference, tau_req, tau_applied,
+timing, and when present error_C (the controller's view), commands, estimate. Arrays stay
+numpy arrays here: the recorder converts them on its own thread, off the control loop.
+"""
+from __future__ import annotations
+
+import math
+
+from relsvc.core.so3 import R_to_quat
+
+TICK_TOPIC = "/relsvc/tick"
+
+
+def timing_record(now: float, deadline: float, t_computed: float, sent_at: float | None,
+                  sample_t: float | None) -> dict:
+    """Loop timing of one tick [us]: lateness of the start against its deadline, compute time,
+    tick start to the command's send, and the age of the newest telemetry sample."""
+    return {"lateness_us": (now - deadline) * 1e6, "compute_us": (t_computed - now) * 1e6,
+            "to_send_us": None if sent_at is None else (sent_at - now) * 1e6,
+            "sample_age_us": None if sample_t is None else (now - sample_t) * 1e6}
+
+
+def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: str, reset: bool,
+                inputs, out, sent, sent_ok: bool, timing: dict) -> tuple[dict, list]:
+    """(record, transforms): the tick record and the /tf transforms to write with it, each as
+    (t_ns, parent, child, p, q_wxyz) for Recorder.record_tf."""
+    rec = {"seq": seq, "t_ns": t_ns, "deadline_ns": deadline_ns, "state": state,
+           "reason": reason, "reset": reset, "inputs": inputs,
+           "reference": {"t_ref": inputs.t_ref, "P_d": out.ref.P_d, "R_d": out.ref.R_d,
+                         "v_d": out.ref.v_d},
+           "tau_req": out.tau_req, "tau_applied": out.tau_applied, "timing": timing}
+    tfs = []
+    if out.terms is not None:
+        rec["error_C"] = {"Cx_e": out.terms.Cx_e, "Cxdot_e": out.terms.Cxdot_e, "P": out.rel.P,
+                          "R_CB": out.rel.R_CB}
+    if out.commands is not None:
+        c = out.commands
+        rec["commands"] = {"manual": c.manual, "rc_pwm": c.rc_pwm, "motor_pwm": c.motor_pwm,
+                           "saturated": c.saturated, "sent": sent, "sent_ok": sent_ok}
+    est = out.estimate
+    if est is not None:
+        e = {"ready": est.ready,
+             "pose_age_s": est.pose_age_s if math.isfinite(est.pose_age_s) else None,
+             "pose_stale": est.pose_stale, "sigma_p_m": est.sigma_p_m}
+        if est.ready:
+            e.update(p_WB=est.p_WB, q_WB=R_to_quat(est.R_WB), nu=est.nu, p_WC=est.obj.p_WC,
+                     q_WC=R_to_quat(est.obj.R_WC), v_WC=est.obj.v_WC, w_WC=est.obj.w_WC)
+            tfs.append((t_ns, "world", "body", est.p_WB, e["q_WB"]))
+            tfs.append((t_ns, "world", "object", est.obj.p_WC, e["q_WC"]))
+        rec["estimate"] = e
+    return rec, tfs
