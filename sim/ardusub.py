@@ -117,6 +117,10 @@ class SimConfig:
     thrust_lag_s: float = 0.08
     battery_v: float = 16.0
     noise: bool = False             # telemetry and object pose through sim/sensors.py
+    # Hold the vehicle at its start and the object's clock at 0 until the first arming: the
+    # mission then starts from the offline runner's initial conditions (sim/runner.py), so a
+    # dry run and an offline run of the same chain are comparable. Not ArduSub behaviour.
+    freeze_until_armed: bool = False
     seed: int = 1
     pose_hz: float = 15.0
     pose_frame: str = "body"
@@ -270,6 +274,7 @@ class SimArduSub:
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
         self._next_truth = 0.0
+        self._t_armed = None            # sim time of the first arming (freeze_until_armed)
 
     def _open(self):
         for spec in self.cfg.listen:
@@ -619,7 +624,13 @@ class SimArduSub:
         if self.pilot.events:
             self._flush_events()
         self.servo_pwm = self.chain.pwm
-        self.plant.advance(tau, h)
+        if self.cfg.freeze_until_armed and self._t_armed is None:
+            if not self.pilot.armed:
+                self.stats["frozen_steps"] = self.stats.get("frozen_steps", 0) + 1
+            else:
+                self._t_armed = t
+        if not (self.cfg.freeze_until_armed and self._t_armed is None):
+            self.plant.advance(tau, h)
         self.stats["steps"] += 1
         self._meas = None
         self._object(t, now)
@@ -631,7 +642,7 @@ class SimArduSub:
         """The true state at sim time t for the dry run's error measurement (relsvc.analysis
         TRUTH_SCHEMA): t_ns on the monotonic clock, which every process on the machine shares."""
         pl = self.plant
-        om = self.cfg.obj.motion(t)
+        om = self.cfg.obj.motion(self._obj_time(t))
         rec = {"t_ns": int(round((self.t_boot + t) * 1e9)), "p_WB": [float(v) for v in pl.x[0:3]],
                "q_WB": [float(v) for v in pl.x[3:7]], "nu": [float(v) for v in pl.x[7:13]],
                "p_WC": [float(v) for v in om.p_WC], "q_WC": [float(v) for v in R_to_quat(om.R_WC)]}
@@ -665,12 +676,18 @@ class SimArduSub:
                       tuple(float(x) for x in v_W), tuple(float(x) for x in R_to_euler(R)))
         return self._meas
 
+    def _obj_time(self, t: float) -> float:
+        """The object's clock: sim time, or with freeze_until_armed time since the first arm."""
+        if not self.cfg.freeze_until_armed:
+            return t
+        return 0.0 if self._t_armed is None else t - self._t_armed
+
     def _object(self, t: float, now: float):
         if self.pose_sink is None:
             return
         if t >= self._next_pose:
             self._next_pose = max(self._next_pose + 1.0 / self.cfg.pose_hz, t)
-            om = self.cfg.obj.motion(t)
+            om = self.cfg.obj.motion(self._obj_time(t))
             pl = self.plant
             if self.pose_sensor is not None:
                 for s in self.pose_sensor.observe(t, pl.p_WB, pl.R_WB, om.p_WC, om.R_WC):
@@ -797,6 +814,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--pose-hz", type=float, default=d.pose_hz)
     ap.add_argument("--pose-frame", choices=("body", "world"), default=d.pose_frame)
+    ap.add_argument("--freeze-until-armed", action="store_true",
+                    help="hold the vehicle at its start and the object's clock at 0 until the first arming "
+                         "(for comparisons with the offline runner; not ArduSub behaviour)")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     ap.add_argument("--loop-hz", type=float, default=d.loop_hz)
     return ap
@@ -806,7 +826,7 @@ def config_from_args(args) -> SimConfig:
     return SimConfig(listen=tuple(args.listen) if args.listen else SimConfig().listen, sysid=args.sysid,
                      gcs_sysid=args.gcs_sysid, gcs_sysid_hi=args.gcs_sysid_hi, frame=args.frame, js_gain_default=args.gain,
                      fs_pilot_input=args.fs_pilot_input, fs_pilot_timeout_s=args.fs_pilot_timeout,
-                     noise=args.noise, seed=args.seed, pose_hz=args.pose_hz, pose_frame=args.pose_frame,
+                     noise=args.noise, seed=args.seed, freeze_until_armed=args.freeze_until_armed, pose_hz=args.pose_hz, pose_frame=args.pose_frame,
                      loop_hz=args.loop_hz)
 
 

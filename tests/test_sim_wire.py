@@ -427,3 +427,21 @@ def test_truth_sink_at_100_hz_on_the_monotonic_clock():
     np.testing.assert_allclose(np.median(d), 0.01, atol=1e-6)
     np.testing.assert_allclose(got[0]["p_WB"], [5.0, 0.0, 1.0], atol=1e-3)
     np.testing.assert_allclose(got[0]["p_WC"], [0.0, 0.0, 2.0], atol=1e-3)
+
+
+def test_freeze_until_armed_holds_vehicle_and_object_clock(make_sim, peers):
+    truth = []
+    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",), freeze_until_armed=True), truth_sink=truth.append).start()
+    try:
+        gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+        assert recv(gcs, "HEARTBEAT") is not None
+        time.sleep(0.3)
+        frozen = list(truth)
+        assert all(r["p_WB"] == [5.0, 0.0, 1.0] and r["p_WC"] == frozen[0]["p_WC"] for r in frozen)
+        assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+        time.sleep(0.3)
+        after = truth[len(frozen):]
+        assert after and after[-1]["p_WC"] != frozen[0]["p_WC"]     # the object moves from its start
+        assert after[-1]["p_WB"] != [5.0, 0.0, 1.0]                 # so does the vehicle (+2 N buoyancy)
+    finally:
+        sim.close()
