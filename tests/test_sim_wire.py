@@ -274,26 +274,35 @@ def test_garbage_and_foreign_commands_do_not_stop_the_vehicle(make_sim, peers):
     assert ack is not None and ack.result == 0
 
 
-def test_link_over_udp_and_telemetry_matches_the_plant(make_sim):
-    sim = make_sim(listen=("udp:127.0.0.1:0",))
-    with MavlinkLink(LinkSettings(connection=f"udpout:127.0.0.1:{sim.ports[0]}")) as link:
-        assert link.wait_autopilot(3)
-        res = link.wait_intervals(3)
-        assert res == dict.fromkeys(("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW"),
-                                    "ACCEPTED")
-        assert wait_for(lambda: link.position is not None and link.attitude is not None and
-                        link.pilot_gain is not None)
-        a, p = link.attitude, link.position
-        # the vehicle barely moves at rest (+2 N buoyancy): telemetry equals the plant within 1 cm
-        np.testing.assert_allclose(p.p_W, sim.plant.p_WB, atol=0.01)
-        R = quat_to_R(a.q_WB)
-        np.testing.assert_allclose(R, sim.plant.R_WB, atol=1e-3)
-        assert 0 <= a.t_rx - a.t < 0.05 and link.pilot_gain.value == 0.5
-        n0 = link.received.get("ATTITUDE_QUATERNION", 0)
-        time.sleep(0.5)
-        rate = (link.received.get("ATTITUDE_QUATERNION", 0) - n0) / 0.5
-        print(f"\nATTITUDE_QUATERNION over UDP: {rate:.0f} Hz (100 requested)")
-        assert rate > 40
+def test_link_over_udp_and_telemetry_matches_the_truth():
+    truth = []
+    sim = SimArduSub(SimConfig(listen=("udp:127.0.0.1:0",)), truth_sink=truth.append).start()
+    try:
+        with MavlinkLink(LinkSettings(connection=f"udpout:127.0.0.1:{sim.ports[0]}")) as link:
+            assert link.wait_autopilot(3)
+            res = link.wait_intervals(3)
+            assert res == dict.fromkeys(("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
+                                         "SERVO_OUTPUT_RAW"), "ACCEPTED")
+            assert wait_for(lambda: link.position is not None and link.attitude is not None and
+                            link.pilot_gain is not None)
+            time.sleep(0.2)
+            a, p = link.attitude, link.position
+            n0 = link.received.get("ATTITUDE_QUATERNION", 0)
+            time.sleep(0.5)
+            rate = (link.received.get("ATTITUDE_QUATERNION", 0) - n0) / 0.5
+    finally:
+        sim.close()
+    print(f"\nATTITUDE_QUATERNION over UDP: {rate:.0f} Hz (100 requested)")
+    assert rate > 40
+    assert 0 <= a.t_rx - a.t < 0.05 and link.pilot_gain.value == 0.5
+    # the sample against the true state at its own stamp (time_boot_ms through the link's clock
+    # rule; truth on the monotonic clock at 100 Hz, so within 5 ms)
+    ts = np.array([r["t_ns"] for r in truth]) * 1e-9
+    g = truth[int(np.argmin(abs(ts - p.t)))]
+    np.testing.assert_allclose(p.p_W, g["p_WB"], atol=0.005)
+    g = truth[int(np.argmin(abs(ts - a.t)))]
+    np.testing.assert_allclose(quat_to_R(a.q_WB), quat_to_R(g["q_WB"]), atol=0.005)
+    np.testing.assert_allclose(a.w_B, g["nu"][3:], atol=0.02)
 
 
 def test_noise_option_uses_the_sensor_models(make_sim):
