@@ -306,7 +306,7 @@ class ReferenceConfig:
 class VehicleConfig:
     frame: str = choice("vectored", ("vectored", "vectored_6dof"))
     battery_voltage_v: float = num(16.0, positive=True, max=30.0)
-    thrust_lag_s: float = num(0.05, min=0.0, max=1.0)
+    thrust_lag_s: float = num(0.08, min=0.0, max=1.0)    # T200 first-order lag (von Benzon: ~0.076 s dominant)
     # "read": use the PilotGain ArduSub reports (NAMED_VALUE_FLOAT) and scale commands by it;
     # "assume": trust pilot_gain below (JS_GAIN_DEFAULT applies only after a reboot, so a
     # changed parameter is not proof of the gain in force).

@@ -115,6 +115,7 @@ class Service:
         self._sent_count = 0
         self._neutral_sent = 0
         self._nonfinite_blocked = 0
+        self.errors = 0                             # ticks that raised (logged, counted)
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
         self.cpu_s = 0.0
@@ -144,7 +145,7 @@ class Service:
                        "position": None if pos is None else now - pos.t_rx,
                        "object": None if est is None or not math.isfinite(est.pose_age_s) else est.pose_age_s},
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
-            "nonfinite_blocked": self._nonfinite_blocked,
+            "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
             "loop": self.figures.summary(),
             "mavlink": self.link.report(),
             "zenoh": self.zlink.counters() if self.zlink is not None else None,
@@ -354,7 +355,10 @@ class Service:
                     time.sleep(deadline - spin - now)
                 while (now := self.clock()) < deadline:
                     pass
-                self.tick(now, deadline)
+                try:
+                    self.tick(now, deadline)
+                except Exception as e:          # a bug must not leave thrusters running
+                    self._tick_failed(now, e)
                 if on_tick is not None:
                     on_tick(self, now)
                 k += 1
@@ -370,6 +374,21 @@ class Service:
             self.cpu_s = time.process_time() - cpu0
             self.shutdown()
         return self.figures.summary()
+
+    def _tick_failed(self, now: float, e: Exception) -> None:
+        self.errors += 1
+        if self.errors <= 3 or self.errors % 1000 == 0:
+            log.exception("tick %d failed", self.seq)
+            self._event(now, "error", f"tick {self.seq} failed ({self.errors} so far): {type(e).__name__}: {e}")
+        if self.mode in (ENGAGED, FAILSAFE):
+            self._set_mode(now, FAILSAFE, f"controller error: {type(e).__name__}: {e}")
+            try:
+                self._send(NEUTRAL_MANUAL if self._manual() else NEUTRAL_RC)
+                self._neutral_sent += 1
+            except Exception:
+                log.exception("neutral command failed")
+        self.state = disengaged_state(self.params, self.state)
+        self.seq += 1
 
     def shutdown(self) -> None:
         """Neutral commands if we were flying, then stop. The log is closed by the owner."""

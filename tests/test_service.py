@@ -126,3 +126,22 @@ def test_every_tick_is_logged_and_the_log_reads_back(tmp_path):
     assert len(eng) > 80
     assert all(math.isfinite(v) for t in eng for v in t["tau_req"])
     assert eng[-1]["commands"]["sent_ok"]
+
+
+class _Exploding:
+    """A reference whose sample raises: stands for any bug inside the controller."""
+    def sample(self, t):
+        raise RuntimeError("boom")
+
+
+def test_a_controller_error_means_neutral_and_the_loop_goes_on(rig):
+    from dataclasses import replace
+    rig.arm_and_engage()
+    rig.svc.params = replace(rig.svc.params, reference=_Exploding())
+    wait_for(lambda: rig.svc.mode == "failsafe", 2.0, "failsafe")
+    assert "controller error" in rig.svc.reason and "boom" in rig.svc.reason
+    seq = rig.svc.seq
+    time.sleep(0.3)
+    assert rig.svc.seq - seq > 20                   # still ticking
+    assert rig.link.last_command.values == NEUTRAL_MANUAL
+    assert rig.svc.errors > 20
