@@ -31,9 +31,12 @@ What it does, and where each behaviour comes from:
 - Paced in real time on absolute deadlines (400 Hz, ArduSub's main loop); the plant
   (sim/vehicle.py) and the thrusters' lag step once per loop. Telemetry optionally through
   sim/sensors.py's noise models (`noise=True`).
+- PARAM_REQUEST_READ / _LIST for a few read-only parameters (4.7 names: MAV_SYSID,
+  MAV_GCS_SYSID, MAV_GCS_SYSID_HI, FRAME_CONFIG, JS_GAIN_DEFAULT, JS_THR_GAIN, FS_PILOT_INPUT,
+  FS_PILOT_TIMEOUT, RC_OVERRIDE_TIME); no PARAM_SET.
 - Not modelled: the attitude/depth controllers of STABILIZE, ALT_HOLD, POSHOLD (every mode mixes
   the channels as MANUAL does; the daemon only flies MANUAL), the ALT_HOLD->MANUAL throttle
-  filter, the GCS heartbeat failsafe, parameters (no PARAM_* protocol), the EKF's 40 s wait
+  filter, the GCS heartbeat failsafe, setting parameters, the EKF's 40 s wait
   before LOCAL_POSITION_NED, the sensors of RAW_SENS / EXTRA3.
 - The drifting object (sim/ocean.py) is measured at 15 Hz (sim/sensors.py PoseSensor with
   noise, the truth otherwise) and handed to `pose_sink(t_ns, frame, p, q)` at its delivery
@@ -530,9 +533,40 @@ class SimArduSub:
                 res = self._set_mode(m.custom_mode) if m.base_mode & 1 else M.MAV_RESULT_UNSUPPORTED
                 cl.send(M.MAVLink_command_ack_message(M.MAVLINK_MSG_ID_SET_MODE, res, 0, 0,
                                                       m.get_srcSystem(), m.get_srcComponent()))
+        elif typ == "PARAM_REQUEST_READ":
+            if self._for_us(m.target_system, m.target_component):
+                self._param_read(cl, m.param_id, m.param_index)
+        elif typ == "PARAM_REQUEST_LIST":
+            if self._for_us(m.target_system, m.target_component):
+                for i in range(len(self._params())):
+                    self._param_read(cl, "", i)
         elif typ == "REQUEST_DATA_STREAM":
             if self._for_us(m.target_system, m.target_component):
                 self._request_stream(cl, m.req_stream_id, m.req_message_rate if m.start_stop else 0)
+
+    def _params(self) -> list:
+        """The few parameters a GCS or the daemon checks, under ArduSub 4.7's names (sec. 1:
+        SYSID_THISMAV -> MAV_SYSID, SYSID_MYGCS -> MAV_GCS_SYSID), read-only: no PARAM_SET
+        (JS_GAIN_DEFAULT would only apply after a reboot anyway, sec. 8)."""
+        c = self.cfg
+        i16, i8, f32 = M.MAV_PARAM_TYPE_INT16, M.MAV_PARAM_TYPE_INT8, M.MAV_PARAM_TYPE_REAL32
+        return [("MAV_SYSID", c.sysid, i16), ("MAV_GCS_SYSID", c.gcs_sysid, i16),
+                ("MAV_GCS_SYSID_HI", c.gcs_sysid_hi, i16),
+                ("FRAME_CONFIG", 2 if c.frame == "vectored_6dof" else 1, i8),
+                ("JS_GAIN_DEFAULT", c.js_gain_default, f32), ("JS_THR_GAIN", c.js_thr_gain, f32),
+                ("FS_PILOT_INPUT", c.fs_pilot_input, i8), ("FS_PILOT_TIMEOUT", c.fs_pilot_timeout_s, f32),
+                ("RC_OVERRIDE_TIME", c.rc_override_time_s, f32)]
+
+    def _param_read(self, cl: _Client, name, index: int):
+        table = self._params()
+        name = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
+        name = name.rstrip("\x00")
+        for i, (n, v, typ) in enumerate(table):
+            if (name and n == name) or (not name and i == index):
+                # ArduPilot puts the value itself in the float (not its bytes)
+                cl.send(M.MAVLink_param_value_message(n.encode(), float(v), typ, len(table), i))
+                return
+        # an unknown name gets no answer, as ArduPilot does
 
     def _pilot_input(self, accepted: bool):
         self.stats["pilot_accepted" if accepted else "pilot_ignored"] += 1

@@ -410,3 +410,28 @@ def test_autopilot_reboot_restarts_the_clock_and_the_requests(udp_pair):
     assert wait_for(lambda: link.attitude.t > t_before - 1.0 and link.attitude.t <= link.attitude.t_rx)
     assert answer_all(3) == 4                                             # asked again
     assert any("rebooted" in t for _, t in link.diagnostics)
+
+
+def test_sender_checked_against_the_46_parameter_names(udp_pair):
+    """ArduSub up to 4.6 names them SYSID_MYGCS / SYSID_THISMAV; the 4.7 names get no answer."""
+    link, peer = udp_pair
+    peer.heartbeat()
+    asked = set()
+    end = time.monotonic() + 5
+    while time.monotonic() < end and link.sender_problem is None:
+        peer.pump(0.02)
+        for m in peer.got:
+            if m.get_type() == "COMMAND_LONG":
+                peer.conn.mav.command_ack_send(m.command, 0, 0, 0, 200, 191)
+            if m.get_type() == "PARAM_REQUEST_READ":
+                name = m.param_id
+                asked.add(name)
+                vals = {"SYSID_MYGCS": 255.0, "SYSID_THISMAV": 1.0, "JS_GAIN_DEFAULT": 0.5}
+                if name in vals:
+                    peer.conn.mav.param_value_send(name.encode(), vals[name], 4, 3, 0)
+        peer.got = []
+    assert link.sender_problem is not None
+    assert "SYSID_MYGCS is 255" in link.sender_problem and "system 200" in link.sender_problem
+    assert {"MAV_GCS_SYSID", "SYSID_MYGCS"} <= asked
+    assert link.params == {"SYSID_MYGCS": 255.0, "SYSID_THISMAV": 1.0, "JS_GAIN_DEFAULT": 0.5}
+    assert link.report()["sender_problem"] == link.sender_problem

@@ -203,6 +203,10 @@ def test_foreign_sysid_pilot_input_is_ignored_and_the_link_says_so(make_sim):
     try:
         assert bad.wait_autopilot(3)
         bad.wait_intervals(3)
+        # known before arming, from the parameters (4.7 names in the sim)
+        assert wait_for(lambda: bad.sender_problem is not None)
+        assert "MAV_GCS_SYSID is 255" in bad.sender_problem and "200" in bad.sender_problem
+        assert bad.params["MAV_SYSID"] == 1 and bad.params["JS_GAIN_DEFAULT"] == 0.5
         bad.arm()
         end = time.monotonic() + 3
         while time.monotonic() < end and bad.input_ignored is None:
@@ -221,6 +225,7 @@ def test_foreign_sysid_pilot_input_is_ignored_and_the_link_says_so(make_sim):
     try:
         assert good.wait_autopilot(3)
         good.wait_intervals(3)
+        assert wait_for(lambda: "MAV_GCS_SYSID" in good.params) and good.sender_problem is None
         end = time.monotonic() + 1.5
         while time.monotonic() < end:
             good.send_manual_control(0, 0, 800, 0)

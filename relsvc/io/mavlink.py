@@ -80,6 +80,12 @@ UINT32 = 1 << 32
 # left out because the standard BlueROV2 (vectored, 6 motors) has no pitch thruster (sec. 8)
 _RC_ACTIVE_CHANNELS = (1, 2, 3, 4, 5)      # 0-based: roll, throttle, yaw, forward, lateral
 
+# read once the autopilot is found, to say before arming whether ArduSub will take our input
+# (sec. 1: 4.7 names first; SYSID_MYGCS up to 4.6; a firmware has one or the other)
+CHECKED_PARAMS = ("MAV_GCS_SYSID", "MAV_GCS_SYSID_HI", "SYSID_MYGCS", "MAV_SYSID", "SYSID_THISMAV",
+                  "JS_GAIN_DEFAULT", "FS_PILOT_INPUT", "FS_PILOT_TIMEOUT")
+PARAM_ATTEMPTS = 3
+
 
 class LinkError(RuntimeError):
     """A helper (arm, set_mode, ...) could not do what was asked; the message says why."""
@@ -558,6 +564,10 @@ class MavlinkLink:
         self.diagnostics: deque = deque(maxlen=32)      # (t, text): things a user should read
         self._said: set = set()
         self._other_senders: dict = {}                  # sysid -> last MANUAL_CONTROL/RC override seen
+        self.params: dict = {}                           # name -> value read from the autopilot
+        self._param_tries: dict = dict.fromkeys(CHECKED_PARAMS, 0)
+        self._param_next = 0.0
+        self.sender_problem: str | None = None          # known before arming, from the parameters
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> "MavlinkLink":
@@ -629,6 +639,8 @@ class MavlinkLink:
                 "pilot_gain": None if self.pilot_gain is None else self.pilot_gain.value,
                 "intervals": dict(self.interval_results),
                 "input_ignored": self.input_ignored,
+                "sender_problem": self.sender_problem,
+                "params": dict(self.params),
                 "diagnostics": [t for _, t in self.diagnostics],
                 "counters": self.counters()}
 
@@ -1015,8 +1027,9 @@ class MavlinkLink:
         self._count(self.received, "SERVO_OUTPUT_RAW")
         self.servo = ServoSample(t, t_rx, pwm)
         tol = self.settings.servo_neutral_tol_us
-        # motors 1-6 exist on both frames and between them respond to every axis but pitch
-        if any(p != 0 and abs(p - 1500) > tol for p in pwm[:6]):
+        # motors 1-8: between them every axis but pitch on the 6-motor frame; an output 7/8
+        # used for something else (lights) can only hide the symptom, never fake it
+        if any(p != 0 and abs(p - 1500) > tol for p in pwm[:8]):
             self._servo_nonneutral_t = t_rx
         if self._active_since is not None and t_rx > self._active_since:
             self._servo_count_since_active += 1
@@ -1050,6 +1063,60 @@ class MavlinkLink:
         del self._pending[m.command]
         pend.event.set()
 
+    def _on_param_value(self, m, t_rx):
+        self._count(self.received, "PARAM_VALUE")
+        name = m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+        name = name.rstrip("\x00")
+        if not math.isfinite(m.param_value):
+            return self._reject("non_finite")
+        self.params[name] = float(m.param_value)
+        self._check_sender_params()
+
+    def _check_sender_params(self) -> None:
+        """Would ArduSub take pilot input from our source system? (GCS::sysid_is_gcs, sec. 1)"""
+        p, s = self.params, self.settings
+        if "MAV_GCS_SYSID" in p:
+            lo, name = int(p["MAV_GCS_SYSID"]), "MAV_GCS_SYSID"
+            hi = int(p.get("MAV_GCS_SYSID_HI", 0))
+        elif "SYSID_MYGCS" in p:
+            lo, hi, name = int(p["SYSID_MYGCS"]), 0, "SYSID_MYGCS"
+        else:
+            return
+        ok = lo <= s.source_system <= hi if hi > lo else s.source_system == lo
+        me = int(p.get("MAV_SYSID", p.get("SYSID_THISMAV", s.target_system)))
+        problems = []
+        if not ok:
+            ids = f"{lo}..{hi}" if hi > lo else f"{lo}"
+            problems.append(f"the vehicle's {name} is {ids} but we send as system {s.source_system}: ArduSub "
+                            f"will ignore our pilot input. Set {name} to {s.source_system}"
+                            f"{' (or a range with MAV_GCS_SYSID_HI)' if name == 'MAV_GCS_SYSID' else ''}, or "
+                            f"mavlink.source_system to {lo}")
+        if me != s.target_system:
+            problems.append(f"the vehicle's {'MAV_SYSID' if 'MAV_SYSID' in p else 'SYSID_THISMAV'} is {me} "
+                            f"but MANUAL_CONTROL targets {s.target_system}: set mavlink.target_system to {me}")
+        text = "; ".join(problems) or None
+        if text is not None and text != self.sender_problem:
+            self.diagnostics.append((self.clock(), text))
+        self.sender_problem = text
+
+    def _request_params(self, now: float) -> None:
+        if self.autopilot_found_t is None or now < self._param_next:
+            return
+        self._param_next = now + 1.0
+        s = self.settings
+        for name, n in self._param_tries.items():
+            if name in self.params or n >= PARAM_ATTEMPTS:
+                continue
+            # a firmware has only one of each renamed pair: stop asking for the other
+            if (name == "SYSID_MYGCS" and "MAV_GCS_SYSID" in self.params) or \
+                    (name in ("MAV_GCS_SYSID", "MAV_GCS_SYSID_HI") and "SYSID_MYGCS" in self.params) or \
+                    (name == "SYSID_THISMAV" and "MAV_SYSID" in self.params) or \
+                    (name == "MAV_SYSID" and "SYSID_THISMAV" in self.params):
+                continue
+            self._param_tries[name] = n + 1
+            self._send(mavlink2.MAVLink_param_request_read_message(s.target_system, s.target_component,
+                                                                   name.encode(), -1), "PARAM_REQUEST_READ")
+
     def _on_sys_status(self, m, t_rx):
         self._count(self.received, "SYS_STATUS")
         self.sys_status = m
@@ -1061,6 +1128,8 @@ class MavlinkLink:
             if self.send_heartbeat() is None and not self.connected:
                 self._next_hb = now + 0.05      # the first one goes out as soon as TCP is up
         self._next_request(now)
+        if self._req_pending is None and not self._requests:
+            self._request_params(now)       # after the intervals: their ACKs come first
         self._check_input_ignored(now)
 
     def _next_request(self, now: float) -> None:
@@ -1099,7 +1168,7 @@ class MavlinkLink:
     def _check_input_ignored(self, now: float) -> None:
         """Sec. 1 / 8: ArduSub drops pilot input from a sysid that is not its GCS id, silently.
         Symptom: armed, our deflected commands flowing for a window, and every SERVO_OUTPUT_RAW
-        since then neutral on motors 1-6."""
+        since then neutral on motors 1-8."""
         s = self.settings
         st = self.status
         active = (self._active_since is not None and now - self._last_active_send < 0.5
@@ -1139,4 +1208,5 @@ _HANDLERS = {
     "STATUSTEXT": MavlinkLink._on_statustext,
     "COMMAND_ACK": MavlinkLink._on_command_ack,
     "SYS_STATUS": MavlinkLink._on_sys_status,
+    "PARAM_VALUE": MavlinkLink._on_param_value,
 }
