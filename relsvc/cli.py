@@ -17,7 +17,7 @@ def _cmd_run(a) -> int:
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, install_signal_handlers, try_realtime
+    from relsvc.service import TICK_TOPIC, Service, install_signal_handlers, tune_process
 
     try:
         cfg = config_mod.load(a.config)
@@ -36,8 +36,8 @@ def _cmd_run(a) -> int:
         print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
     service = Service(cfg, step_params(cfg), link, zlink, recorder)
     install_signal_handlers(service)
-    rt = try_realtime(cfg.controller.realtime_priority)
-    print(f"relsvc run: {cfg.mavlink.connection}, scheduling {rt}; engage with a query on "
+    rt = tune_process(cfg.controller.realtime_priority)
+    print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
     try:
         figures = service.run(duration_s=a.duration)
@@ -148,12 +148,22 @@ def build_parser() -> argparse.ArgumentParser:
     csub = p.add_subparsers(dest="config_cmd", required=True)
     c = csub.add_parser("check", help="validate a file and print the Theorem 1 check")
     c.add_argument("file")
+    # analyze and replay parse their own arguments (relsvc analyze --help)
+    sub.add_parser("analyze", help="metrics and plots from MCAP logs (relsvc analyze --help)", add_help=False)
+    sub.add_parser("replay", help="replay a log through core.step, or what other gains would have "
+                   "commanded (relsvc replay --help)", add_help=False)
     return ap
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if argv and argv[0] == "analyze":
+        from relsvc.analysis import main as analyze_main
+        return analyze_main(argv[1:], prog="relsvc analyze")
+    if argv and argv[0] == "replay":
+        from relsvc.replay import main as replay_main
+        return replay_main(argv[1:], prog="relsvc replay")
     ap = build_parser()
     a, rest = ap.parse_known_args(argv)
     if a.cmd == "sim":

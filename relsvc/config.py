@@ -304,7 +304,8 @@ class ReferenceConfig:
 
 @dataclass(frozen=True)
 class VehicleConfig:
-    frame: str = choice("vectored", ("vectored", "vectored_6dof"))
+    # the Heavy flies the paper's 6-DOF mission (a standard BlueROV2, "vectored", has no pitch thrusters)
+    frame: str = choice("vectored_6dof", ("vectored", "vectored_6dof"))
     battery_voltage_v: float = num(16.0, positive=True, max=30.0)
     thrust_lag_s: float = num(0.08, min=0.0, max=1.0)    # T200 first-order lag (von Benzon: ~0.076 s dominant)
     # "read": use the PilotGain ArduSub reports (NAMED_VALUE_FLOAT) and scale commands by it;

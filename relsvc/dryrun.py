@@ -48,7 +48,7 @@ def start_sim(mav_port: int, zenoh_port: int, *, frame: str, noise: bool, seed: 
               extra: tuple = ()) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "relsvc.cli", "sim", "--listen", f"tcp:127.0.0.1:{mav_port}",
            "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--truth", "--frame", frame,
-           "--seed", str(seed), *(("--noise",) if noise else ()), *extra]
+           "--seed", str(seed), "--freeze-until-armed", *(("--noise",) if noise else ()), *extra]
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
 
@@ -120,7 +120,7 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, try_realtime
+    from relsvc.service import TICK_TOPIC, Service, tune_process
 
     base = config_mod.load(config_path)
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
@@ -157,8 +157,8 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         truth_sub = zlink.session.declare_subscriber(TRUTH_KEY, on_truth)
         params = step_params(cfg)
         service = Service(cfg, params, link, zlink, recorder)
-        rt = try_realtime(cfg.controller.realtime_priority if realtime else 0)
-        recorder.event("start", f"dry run: {duration_s:g} s, noise {noise}, seed {seed}, scheduling {rt}")
+        rt = tune_process(cfg.controller.realtime_priority if realtime else 0)
+        recorder.event("start", f"dry run: {duration_s:g} s, noise {noise}, seed {seed}, {rt}")
         pilot = Pilot(service, link, cfg, daemon_port)
         pilot.start()
         cpu = {}

@@ -27,7 +27,7 @@ def test_core_is_pure():
             assert not mod.startswith("relsvc.io"), f"{f.name} imports {mod}"
             assert top in {"numpy", "math", "dataclasses", "typing", "__future__", "relsvc",
                            "functools", "collections", "enum", "bisect", "itertools",
-                           "struct"}, f"{f.name} imports {mod}: not numpy or the standard library"
+                           "struct", "operator"}, f"{f.name} imports {mod}: not numpy or the standard library"
 
 
 def test_sim_does_not_import_the_daemon_io():
