@@ -13,7 +13,7 @@ from relsvc.core.metrics import orientation_errors, table1_metrics
 from relsvc.core.estimator import rejections
 from relsvc.core.relative import relative
 from relsvc.core.step import StepInputs, StepParams, VehicleState, initial_state, step
-from relsvc.core.so3 import euler_to_R
+from relsvc.core.so3 import euler_to_R, rotation_angle
 
 from .ocean import DriftingObject, current_toward
 from .sensors import Sensors
@@ -145,7 +145,9 @@ def _est_row(t, e, veh, obj, nu_last, dt):
             np.linalg.norm(o.a_WC - obj.a_WC), e.pose_age_s,
             np.linalg.norm(rel_hat.Cnu[:3] - rel_true.Cnu[:3]), np.linalg.norm(rel_hat.P - rel_true.P),
             np.linalg.norm(e.nu[:3] - veh.nu[:3]), np.linalg.norm(e.nu[3:] - veh.nu[3:]),
-            np.nan if nd is None or acc_true is None else np.linalg.norm(nd[:3] - acc_true[:3]))
+            np.nan if nd is None or acc_true is None else np.linalg.norm(nd[:3] - acc_true[:3]),
+            rotation_angle(o.R_WC @ obj.R_WC.T), rotation_angle(rel_hat.R_CB @ rel_true.R_CB.T),
+            rotation_angle(e.R_WB @ veh.R_WB.T))
 
 
 def _est_stats(rows) -> dict:
@@ -162,4 +164,6 @@ def _est_stats(rows) -> dict:
     return {"vel_rmse_m_s": rms(0), "angvel_rmse_rad_s": rms(1), "acc_rmse_m_s2": rms(2),
             "pose_age_p99_ms": float(np.percentile(A[:, 3], 99) * 1e3),
             "rel_vel_rmse_m_s": rms(4), "rel_pos_rmse_m": rms(5), "vehicle_vel_rmse_m_s": rms(6),
-            "vehicle_rate_rmse_rad_s": rms(7), "vehicle_acc_rmse_m_s2": rms(8), "ticks": len(rows)}
+            "vehicle_rate_rmse_rad_s": rms(7), "vehicle_acc_rmse_m_s2": rms(8),
+            "obj_att_rmse_rad": rms(9), "rel_att_rmse_rad": rms(10), "vehicle_att_rmse_rad": rms(11),
+            "ticks": len(rows)}

@@ -136,8 +136,8 @@ class PoseSensorConfig:
     position_noise_m: float = 0.01
     angle_noise_deg: float = 0.5
     drop_prob: float = 0.02
-    burst_rate_per_s: float = 1.0 / 30.0   # loss bursts start as a Poisson process
-    burst_len_s: tuple = (0.3, 1.0)        # uniform length of a burst
+    burst_rate_per_s: float = 1.0 / 45.0   # loss bursts start as a Poisson process
+    burst_len_s: tuple = (0.2, 0.6)        # uniform length of a burst (occlusion, turbidity)
 
     def __post_init__(self):
         if self.frame not in ("body", "world"):

@@ -77,20 +77,29 @@ class EstimatorParams:
     vehicle_model: str = "kf"           # "kf" | "raw" (newest telemetry, TDC differences it)
     object_model: str = "kf"            # "kf" | "poly" | "raw"
     L: float = 0.01                     # control period (= TdcGains.L) [s]
+    # the inertia the twist filter predicts with (diagonal, 6, rigid body + added mass); None:
+    # the law's Mbar. See the module docstring for why a model closer to M matters.
+    model_inertia: tuple | None = None
     # vehicle telemetry, as the filter assumes it (sim/sensors.py defaults)
     telemetry_rate_hz: float = 50.0
     velocity_noise_m_s: float = 0.02
     rate_noise_deg_s: float = 0.5
-    twist_bandwidth_rad_s: float = 10.0     # observer bandwidth for H (sets the random walk)
-    rot_bandwidth_rad_s: float = 10.0
-    attitude_tau_s: float = 1.0
+    twist_bandwidth_rad_s: float = 5.0     # observer bandwidth for H (sets the random walk)
+    rot_bandwidth_rad_s: float = 30.0
+    attitude_tau_s: float = 0.3
     position_tau_s: float = 2.0
     # object pose, as the filter assumes it
     pose_position_noise_m: float = 0.01
     pose_angle_noise_deg: float = 0.5
-    jerk_m_s3: float = 0.05             # white-jerk intensity [m/s^3/sqrt(Hz)] of the CA model
-    ang_jerk_rad_s3: float = 0.05
-    poly_window_s: float = 0.8
+    jerk_m_s3: float = 0.1             # white-jerk intensity [m/s^3/sqrt(Hz)] of the CA model
+    ang_jerk_rad_s3: float = 0.08
+    snap_m_s4: float = 0.05             # white-snap intensity of the constant-jerk model ("kf4")
+    ang_snap_rad_s4: float = 0.05
+    poly_window_s: float = 1.0
+    # output stage: the pose handed to the law follows the filter's with this time constant
+    # while its velocity is the pose's own derivative (see _follow); 0 disables it
+    output_tau_s: float = 0.4
+    output_tau_pos_s: float | None = 0.0    # the same for the position; None: output_tau_s
     poly_order: int = 2
     # validity
     max_pose_age_s: float = 0.5         # older poses are refused as stale
@@ -99,21 +108,33 @@ class EstimatorParams:
     quat_norm_tolerance: float = 0.01
     stale_after_s: float = 0.25         # pose_stale when the newest pose is older
     max_coast_s: float = 2.0            # the prediction stops advancing (pose_lost) after this
+    coast_accel_after_s: float = 0.15   # beyond this without a pose the acceleration decays
+    coast_accel_tau_s: float = 0.3
     history_s: float = 0.6
 
     def __post_init__(self):
         if self.vehicle_model not in ("kf", "raw"):
             raise ValueError(f"estimator.vehicle_model {self.vehicle_model!r}: 'kf' or 'raw'")
-        if self.object_model not in ("kf", "poly", "raw"):
-            raise ValueError(f"estimator.object_model {self.object_model!r}: 'kf', 'poly' or 'raw'")
+        if self.object_model not in ("kf", "kf4", "poly", "raw"):
+            raise ValueError(f"estimator.object_model {self.object_model!r}: 'kf', 'kf4', 'poly' or 'raw'")
         for k in ("L", "telemetry_rate_hz", "velocity_noise_m_s", "rate_noise_deg_s",
                   "twist_bandwidth_rad_s", "rot_bandwidth_rad_s", "attitude_tau_s",
                   "position_tau_s", "pose_position_noise_m", "pose_angle_noise_deg", "jerk_m_s3",
-                  "ang_jerk_rad_s3", "poly_window_s", "max_pose_age_s", "max_telemetry_age_s",
-                  "stale_after_s", "max_coast_s", "history_s", "quat_norm_tolerance"):
+                  "ang_jerk_rad_s3", "snap_m_s4", "ang_snap_rad_s4", "poly_window_s", "max_pose_age_s", "max_telemetry_age_s",
+                  "stale_after_s", "max_coast_s", "history_s", "quat_norm_tolerance",
+                  "coast_accel_after_s", "coast_accel_tau_s"):
+            if k == "output_tau_s":
+                continue
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
                 raise ValueError(f"estimator.{k} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.output_tau_s, (int, float)) and math.isfinite(self.output_tau_s)
+                and self.output_tau_s >= 0.0):
+            raise ValueError(f"estimator.output_tau_s must be a finite number >= 0, got {self.output_tau_s!r}")
+        if self.model_inertia is not None:
+            mi = tuple(self.model_inertia)
+            if len(mi) != 6 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in mi):
+                raise ValueError(f"estimator.model_inertia must be 6 finite numbers > 0, got {mi!r}")
         if self.poly_order not in (1, 2):
             raise ValueError(f"estimator.poly_order must be 1 or 2, got {self.poly_order!r}")
         if self.history_s < self.max_pose_age_s:
@@ -267,6 +288,7 @@ class EstimatorState(NamedTuple):
     accepted: tuple          # accepted samples per stream
     raw_att: object          # newest accepted samples (raw vehicle model)
     raw_pos: object
+    out: object = None       # (t, p, v, R, w): the output stage's pose and its rates
 
 
 class Estimate(NamedTuple):
@@ -545,42 +567,149 @@ def _kf_new(t, p, R, prm):
                     (ra, 0.0, 0.0, 0.09, 0.0, 0.09))
 
 
+def _coast(dt, prm):
+    """Gains (g0, g1, g2) of the acceleration in the predicted (a, v, p) over dt. Constant
+    acceleration for up to coast_accel_after_s (the normal sample spacing), then the
+    acceleration decays with coast_accel_tau_s (the mean of a Singer model): a noisy
+    acceleration estimate extrapolated quadratically through a 1 s gap put the angle off by
+    ~0.02 rad, i.e. 7 cm at the petal's 3.5 m, in the first runs."""
+    T0 = prm.coast_accel_after_s
+    if dt <= T0:
+        return 1.0, dt, 0.5 * dt * dt
+    tau = prm.coast_accel_tau_s
+    s_ = dt - T0
+    e = math.exp(-s_ / tau)
+    return e, T0 + tau * (1.0 - e), 0.5 * T0 * T0 + T0 * s_ + tau * s_ - tau * tau * (1.0 - e)
+
+
 def _kf_update(o: ObjectKF, t, p_m, R_m, prm) -> ObjectKF:
     dt_q = min(t - o.t, 60.0)
     dt = min(dt_q, prm.max_coast_s)
-    h = 0.5 * dt * dt
+    g0, g1, h = _coast(dt, prm)
     qp, qr = prm.jerk_m_s3 ** 2, prm.ang_jerk_rad_s3 ** 2
     # position
     p = tuple(o.p[i] + o.v[i] * dt + o.a[i] * h for i in range(3))
-    v = tuple(o.v[i] + o.a[i] * dt for i in range(3))
+    v = tuple(o.v[i] + o.a[i] * g1 for i in range(3))
     k, Pp = _ca_gain(_ca_predict_P(o.Pp, dt, dt_q, qp), prm.pose_position_noise_m ** 2)
     e = (p_m[0] - p[0], p_m[1] - p[1], p_m[2] - p[2])
     p = tuple(p[i] + k[0] * e[i] for i in range(3))
     v = tuple(v[i] + k[1] * e[i] for i in range(3))
-    a = tuple(o.a[i] + k[2] * e[i] for i in range(3))
+    a = tuple(o.a[i] * g0 + k[2] * e[i] for i in range(3))
     # attitude, left error R = exp(d) R_hat (eq. 5's wC_W lives in W too)
     ph = tuple(o.w[i] * dt + o.dw[i] * h for i in range(3))
     R = _mm(_exp(*ph), o.R)
-    w = tuple(o.w[i] + o.dw[i] * dt for i in range(3))
+    w = tuple(o.w[i] + o.dw[i] * g1 for i in range(3))
     k, PR = _ca_gain(_ca_predict_P(o.PR, dt, dt_q, qr), (prm.pose_angle_noise_deg * _DEG) ** 2)
     d = _log(_mmt(R_m, R))
     R = _ortho(_mm(_exp(k[0] * d[0], k[0] * d[1], k[0] * d[2]), R))
     w = tuple(w[i] + k[1] * d[i] for i in range(3))
-    dw = tuple(o.dw[i] + k[2] * d[i] for i in range(3))
+    dw = tuple(o.dw[i] * g0 + k[2] * d[i] for i in range(3))
     return ObjectKF(t, p, v, a, Pp, R, w, dw, PR)
 
 
 def _kf_predict(o: ObjectKF, t, prm):
     dt_q = max(0.0, t - o.t)
     dt = min(dt_q, prm.max_coast_s)
-    h = 0.5 * dt * dt
+    g0, g1, h = _coast(dt, prm)
     p = tuple(o.p[i] + o.v[i] * dt + o.a[i] * h for i in range(3))
-    v = tuple(o.v[i] + o.a[i] * dt for i in range(3))
+    v = tuple(o.v[i] + o.a[i] * g1 for i in range(3))
     R = _mm(_exp(*(o.w[i] * dt + o.dw[i] * h for i in range(3))), o.R)
-    w = tuple(o.w[i] + o.dw[i] * dt for i in range(3))
+    w = tuple(o.w[i] + o.dw[i] * g1 for i in range(3))
     sp = _ca_predict_P(o.Pp, dt, dt_q, prm.jerk_m_s3 ** 2)[0]
     sr = _ca_predict_P(o.PR, dt, dt_q, prm.ang_jerk_rad_s3 ** 2)[0]
-    return p, v, o.a, R, w, o.dw, math.sqrt(sp), math.sqrt(sr)
+    a = tuple(x * g0 for x in o.a)
+    dw = tuple(x * g0 for x in o.dw)
+    return p, v, a, R, w, dw, math.sqrt(sp), math.sqrt(sr)
+
+
+class ObjectKFn(NamedTuple):
+    """Order-n polynomial Kalman filter (n = 4: constant jerk, white snap): per axis the state is
+    the value and its first n-1 derivatives, with one n x n covariance shared by the three axes
+    (same model, same noise)."""
+    t: float
+    X: tuple                 # n 3-tuples: position and its derivatives
+    P: tuple                 # n x n, tuple of row tuples
+    R: tuple
+    XR: tuple                # n 3-tuples: (0, w, dw, ddw); the first is the error angle, reset to 0
+    PR: tuple
+
+
+def _Fn(n, dt):
+    return tuple(tuple(dt ** (j - i) / math.factorial(j - i) if j >= i else 0.0 for j in range(n))
+                 for i in range(n))
+
+
+def _Qn(n, dt, q):
+    """Continuous white noise of intensity q on the n-th derivative, integrated over dt."""
+    Q = []
+    for i in range(n):
+        a = n - 1 - i
+        Q.append(tuple(q * dt ** (a + (n - 1 - j) + 1) / ((a + (n - 1 - j) + 1) * math.factorial(a)
+                                                         * math.factorial(n - 1 - j)) for j in range(n)))
+    return tuple(Q)
+
+
+def _Pn_predict(P, dt, dt_q, q):
+    n = len(P)
+    F = _Fn(n, dt)
+    Q = _Qn(n, dt_q, q)
+    FP = [[sum(F[i][k] * P[k][j] for k in range(i, n)) for j in range(n)] for i in range(n)]
+    return tuple(tuple(sum(FP[i][k] * F[j][k] for k in range(j, n)) + Q[i][j] for j in range(n))
+                 for i in range(n))
+
+
+def _Xn_predict(X, dt):
+    n = len(X)
+    F = _Fn(n, dt)
+    return tuple(tuple(sum(F[i][k] * X[k][ax] for k in range(i, n)) for ax in range(3)) for i in range(n))
+
+
+def _Kn_update(P, r):
+    n = len(P)
+    S = P[0][0] + r
+    K = tuple(P[i][0] / S for i in range(n))
+    return K, tuple(tuple(P[i][j] - K[i] * P[0][j] for j in range(n)) for i in range(n))
+
+
+def _kfn_new(t, p, R, prm, n=4):
+    rp = prm.pose_position_noise_m ** 2
+    ra = (prm.pose_angle_noise_deg * _DEG) ** 2
+    # first sample: unknown motion, 1-sigma 0.5 m/s, 0.3 m/s^2, 0.3 m/s^3 (angles 0.3 rad/s, ...)
+    d = [rp, 0.25, 0.09, 0.09]
+    dr = [ra, 0.09, 0.09, 0.09]
+    P = tuple(tuple(d[i] if i == j else 0.0 for j in range(n)) for i in range(n))
+    PR = tuple(tuple(dr[i] if i == j else 0.0 for j in range(n)) for i in range(n))
+    Z = (_Z3,) * (n - 1)
+    return ObjectKFn(t, (p,) + Z, P, R, (_Z3,) + Z, PR)
+
+
+def _kfn_update(o: ObjectKFn, t, p_m, R_m, prm) -> ObjectKFn:
+    dt_q = min(t - o.t, 60.0)
+    dt = min(dt_q, prm.max_coast_s)
+    n = len(o.X)
+    X = _Xn_predict(o.X, dt)
+    K, P = _Kn_update(_Pn_predict(o.P, dt, dt_q, prm.snap_m_s4 ** 2), prm.pose_position_noise_m ** 2)
+    e = tuple(p_m[ax] - X[0][ax] for ax in range(3))
+    X = tuple(tuple(X[i][ax] + K[i] * e[ax] for ax in range(3)) for i in range(n))
+    XR = _Xn_predict(o.XR, dt)
+    R = _mm(_exp(*XR[0]), o.R)
+    K, PR = _Kn_update(_Pn_predict(o.PR, dt, dt_q, prm.ang_snap_rad_s4 ** 2),
+                       (prm.pose_angle_noise_deg * _DEG) ** 2)
+    d = _log(_mmt(R_m, R))
+    R = _ortho(_mm(_exp(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
+    XR = (_Z3,) + tuple(tuple(XR[i][ax] + K[i] * d[ax] for ax in range(3)) for i in range(1, n))
+    return ObjectKFn(t, X, P, R, XR, PR)
+
+
+def _kfn_predict(o: ObjectKFn, t, prm):
+    dt_q = max(0.0, t - o.t)
+    dt = min(dt_q, prm.max_coast_s)
+    X = _Xn_predict(o.X, dt)
+    XR = _Xn_predict(o.XR, dt)
+    R = _mm(_exp(*XR[0]), o.R)
+    sp = _Pn_predict(o.P, dt, dt_q, prm.snap_m_s4 ** 2)[0][0]
+    sr = _Pn_predict(o.PR, dt, dt_q, prm.ang_snap_rad_s4 ** 2)[0][0]
+    return X[0], X[1], X[2], R, XR[1], XR[2], math.sqrt(sp), math.sqrt(sr)
 
 
 def _poly_fit(buf, prm):
@@ -667,7 +796,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     acc = list(state.accepted)
     t = float(t)
     tau = tuple(float(x) for x in tau_prev)
-    Mb = tuple(float(x) for x in Mbar)
+    Mb = tuple(float(x) for x in (Mbar if prm.model_inertia is None else prm.model_inertia))
     veh, hist, obj, t_pose = state.veh, state.hist, state.obj, state.t_pose
     raw_att, raw_pos = state.raw_att, state.raw_pos
     Ts = 1.0 / prm.telemetry_rate_hz
@@ -751,25 +880,35 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             Rw = R_m
         if prm.object_model == "kf":
             obj = _kf_new(t_m, pw, Rw, prm) if obj is None else _kf_update(obj, t_m, pw, Rw, prm)
+        elif prm.object_model == "kf4":
+            obj = _kfn_new(t_m, pw, Rw, prm) if obj is None else _kfn_update(obj, t_m, pw, Rw, prm)
         elif prm.object_model == "poly":
             obj = _poly_update(obj, t_m, pw, Rw, prm)
         else:
             obj = _raw_update(obj, t_m, pw, Rw)
         t_pose = t_m
 
-    new_state = EstimatorState(t, veh, hist, obj, t_pose, tuple(counts), tuple(acc), raw_att, raw_pos)
+    new_state = EstimatorState(t, veh, hist, obj, t_pose, tuple(counts), tuple(acc), raw_att, raw_pos,
+                               state.out)
     age = t - t_pose
     if not (v_ready and obj is not None):
         return new_state, Estimate(False, None, None, None, None, None, age, True, age > prm.max_coast_s,
                                    math.inf, math.inf, None)
     if prm.object_model == "kf":
         p, v, a, R, w, dw, sp, sr = _kf_predict(obj, t, prm)
+    elif prm.object_model == "kf4":
+        p, v, a, R, w, dw, sp, sr = _kfn_predict(obj, t, prm)
     elif prm.object_model == "poly":
         p, v, a, R, w, dw, sp, sr = _poly_predict(obj, t, prm)
     else:
         p, v, a, R, w, dw = obj.p, obj.v, obj.a, obj.R, obj.w, obj.dw
         sp = prm.pose_position_noise_m
         sr = prm.pose_angle_noise_deg * _DEG
+    if prm.object_model != "raw" and (prm.output_tau_s > 0.0 or (prm.output_tau_pos_s or 0.0) > 0.0):
+        tp = prm.output_tau_s if prm.output_tau_pos_s is None else prm.output_tau_pos_s
+        out = _follow(state.out, t, p, v, R, w, prm.output_tau_s, tp)
+        new_state = new_state._replace(out=out)
+        _, p, v, R, w = out
     om = ObjectMotion(np.array((p[0] + off[0], p[1] + off[1], p[2] + off[2])), _np3(R),
                       np.array(v), np.array(a), np.array(w), np.array(dw))
     nd = np.array(veh.nu_dot) if veh is not None else None
@@ -777,6 +916,41 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     return new_state, Estimate(True, np.array((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])),
                                _np3(RW), np.array(nu), nd, om, age, age > prm.stale_after_s,
                                age > prm.max_coast_s, sp, sr, Hb)
+
+
+def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):
+    """The output stage. A filter corrects its pose in jumps at each measurement, and its
+    velocity is not the derivative of the pose it reports; the law (eq. 27) then sees a
+    velocity error that is not the rate of its position error, and with KP = 9, KD = 12 a slow
+    velocity error e_v leaves KD/KP e_v = 1.33 s * e_v of position error. With noise-free 15 Hz
+    poses the CA filter's angular-velocity lag alone gave 17/12/23 mm (x/y/z) this way while
+    its pose was within 3 mm. So the law gets a pose that is integrated from the velocity it
+    also gets (forward Euler at the tick, as the law's own discretisation), steered to the
+    filter's pose with time constant tau:
+        p_o(t) = p_o(t-dt) + dt v_o(t-dt),   v_o(t) = v_f(t) + (p_f(t) - p_o(t)) / tau
+        R_o(t) = exp(dt w_o(t-dt)) R_o(t-dt), w_o(t) = w_f(t) + log(R_f(t) R_o(t)^T) / tau
+    """
+    if out is None or not t > out[0]:
+        if out is not None and t == out[0]:
+            return out
+        return (t, p_f, v_f, R_f, w_f)
+    t0, p0, v0, R0, w0 = out
+    dt = t - t0
+    if dt > 4.0 * max(tau, tau_p):       # a long stall of the loop: restart on the filter
+        return (t, p_f, v_f, R_f, w_f)
+    if tau_p > 0.0:
+        po = (p0[0] + dt * v0[0], p0[1] + dt * v0[1], p0[2] + dt * v0[2])
+        k = 1.0 / tau_p
+        vo = (v_f[0] + k * (p_f[0] - po[0]), v_f[1] + k * (p_f[1] - po[1]), v_f[2] + k * (p_f[2] - po[2]))
+    else:
+        po, vo = p_f, v_f
+    if not tau > 0.0:
+        return (t, po, vo, R_f, w_f)
+    Ro = _mm(_exp(dt * w0[0], dt * w0[1], dt * w0[2]), R0)
+    k = 1.0 / tau
+    d = _log(_mmt(R_f, Ro))
+    wo = (w_f[0] + k * d[0], w_f[1] + k * d[1], w_f[2] + k * d[2])
+    return (t, po, vo, _ortho(Ro), wo)
 
 
 def _stamp(s):
