@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from operator import mul as _mul
+_mul = float.__mul__     # sum(map(_mul, a, b)): a dot product of short float rows, fast
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -662,7 +662,8 @@ class Allocation:
         if self.limits:     # norm_input is constrained to -1..1 (an RC override may exceed)
             offs = [o if -400 <= o <= 400 else (400 if o > 0 else -400) for o in offs]
         if self.quantize and self.limits:
-            ys = [sum(map(_mul, row, offs)) for row in fac]
+            o0, o1, o2, o3, o4, o5 = offs
+            ys = [r[0] * o0 + r[1] * o1 + r[2] * o2 + r[3] * o3 + r[4] * o4 + r[5] * o5 for r in fac]
             clip = any(abs(v) > 400 for v in ys)
             if self.frame == FRAME_VECTORED:
                 lim = 400.0 - self.fv_cplng_k * abs(offs[THR])
