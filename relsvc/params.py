@@ -27,7 +27,7 @@ def actuation(cfg):
 
 
 def estimator(cfg) -> EstimatorParams:
-    return EstimatorParams(L=float(cfg.controller.L_s), model_inertia=tuple(cfg.model.M))
+    return EstimatorParams(L=float(cfg.controller.L_s))
 
 
 def step_params(cfg) -> StepParams:

@@ -1,0 +1,122 @@
+"""`relsvc run` as a process: SIGTERM sends neutral and closes the log; SIGKILL leaves a log
+readable up to its last second; a bad configuration names the bad key."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import pytest
+
+from relsvc.io.recorder import LogReader
+from relsvc.io.zenoh import open_session
+from tests.rig import SimSide, rig_config, send_command, wait_for
+
+
+def write_config(path, cfg, log_dir) -> None:
+    z = cfg.zenoh
+    path.write_text(f"""
+[mavlink]
+connection = "{cfg.mavlink.connection}"
+[zenoh]
+listen = {json.dumps(list(z.listen))}
+connect = {json.dumps(list(z.connect))}
+[vehicle]
+frame = "{cfg.vehicle.frame}"
+[log]
+directory = "{log_dir}"
+flush_interval_s = 0.5
+""")
+
+
+class Daemon:
+    def __init__(self, tmp_path):
+        self.cfg, (mav, simz, self.dz) = rig_config()
+        self.side = SimSide(self.cfg, mav, simz)
+        self.log_dir = tmp_path / "logs"
+        cfg_path = tmp_path / "relsvc.toml"
+        write_config(cfg_path, self.cfg, self.log_dir)
+        self.proc = subprocess.Popen([sys.executable, "-m", "relsvc.cli", "run", "--config", str(cfg_path)],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+        self.status = {}
+        self.session = open_session(replace(self.cfg.zenoh, listen=(), connect=(f"tcp/127.0.0.1:{self.dz}",)))
+        self.sub = self.session.declare_subscriber(self.cfg.zenoh.status_key, self._on_status)
+
+    def _on_status(self, sample):
+        self.status = json.loads(sample.payload.to_bytes())
+
+    def engage(self):
+        wait_for(lambda: self.status.get("state") == "ready" and self.status["ages_s"]["object"] is not None,
+                 15.0, "the daemon ready with an object estimate")
+        self.side.sim.pilot.arm(time.monotonic() - self.side.sim.t_boot)   # the pilot arms
+        # the daemon learns it from the next HEARTBEAT (1 Hz)
+        wait_for(lambda: self.status["mavlink"]["armed"], 3.0, "the daemon to see the vehicle armed")
+        reply = send_command(self.cfg, self.dz, {"cmd": "engage"})
+        assert reply["accepted"], reply
+        wait_for(lambda: self.status.get("state") == "engaged", 5.0, f"engaged ({self.status.get('events')})")
+
+    def log(self):
+        logs = sorted(self.log_dir.glob("*.mcap"))
+        assert len(logs) == 1, logs
+        return logs[0]
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.sub.undeclare()
+        self.session.close()
+        self.side.close()
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    d = Daemon(tmp_path)
+    yield d
+    d.close()
+
+
+def test_sigterm_sends_neutral_and_closes_the_log(daemon):
+    daemon.engage()
+    time.sleep(1.0)
+    pilot = daemon.side.sim.pilot
+    assert pilot.radio_in[4] != 1500 or pilot.radio_in[5] != 1500 or pilot.radio_in[2] != 1500
+    daemon.proc.send_signal(signal.SIGTERM)
+    assert daemon.proc.wait(10.0) == 0, daemon.proc.stderr.read()
+    time.sleep(0.1)                           # one 50 Hz RC read after the last command
+    assert list(pilot.radio_in[:6]) == [1500] * 6       # neutral on every axis
+    rd = LogReader(daemon.log())
+    topics = rd.by_topic()
+    assert rd.complete, rd.error
+    assert "shutdown" in [e["kind"] for e in topics["/relsvc/event"]]
+    assert any(t["state"] == "engaged" for t in topics["/relsvc/tick"])
+
+
+def test_sigkill_leaves_a_log_readable_up_to_its_last_second(daemon):
+    daemon.engage()
+    time.sleep(2.0)
+    t_kill = time.monotonic()
+    daemon.proc.send_signal(signal.SIGKILL)
+    daemon.proc.wait(5.0)
+    rd = LogReader(daemon.log())
+    ticks = rd.read("/relsvc/tick")
+    assert rd.complete is False
+    assert len(ticks) > 100
+    last = ticks[-1]["t_ns"] * 1e-9
+    assert t_kill - last < 1.0 + 0.3, t_kill - last   # flush every 0.5 s, chunk written by then
+
+
+def test_a_bad_config_names_the_bad_key(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[controller]\nKD = [1, 2]\n")
+    r = subprocess.run([sys.executable, "-m", "relsvc.cli", "run", "--config", str(p)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "controller.KD" in r.stderr
+    p.write_text("[controler]\nKD = [1, 1, 1, 1, 1, 1]\n")
+    r = subprocess.run([sys.executable, "-m", "relsvc.cli", "config", "check", str(p)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "controler" in (r.stdout + r.stderr)
