@@ -145,3 +145,22 @@ def test_a_controller_error_means_neutral_and_the_loop_goes_on(rig):
     assert rig.svc.seq - seq > 20                   # still ticking
     assert rig.link.last_command.values == NEUTRAL_MANUAL
     assert rig.svc.errors > 20
+
+
+def test_foreign_sysid_is_ignored_by_the_vehicle_and_the_daemon_says_which_parameter(tmp_path):
+    from dataclasses import replace
+    r = Rig(tmp_path, record=False,
+            cfg_changes=lambda c: replace(c, mavlink=replace(c.mavlink, source_system=200)))
+    try:
+        r.arm_and_engage()
+        wait_for(lambda: r.link.input_ignored, 6.0, "the link to notice ArduSub ignores us")
+        assert r.sim.stats["pilot_accepted"] == 0 and r.sim.stats["pilot_ignored"] > 50
+        text = r.svc.status(time.monotonic())["mavlink"]["input_ignored"]
+        assert "200" in text and ("MAV_GCS_SYSID" in text or "SYSID_MYGCS" in text), text
+        # a new engage is refused with the same words
+        r.command({"cmd": "disengage"})
+        wait_for(lambda: r.svc.mode == "ready", 2.0, "disengaged")
+        r.command({"cmd": "engage"})
+        wait_for(lambda: any("refused" in m and "200" in m for _, _, m in r.svc.events), 2.0, "a refusal")
+    finally:
+        r.close()
