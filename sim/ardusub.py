@@ -65,7 +65,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 from relsvc.core.so3 import R_to_euler, R_to_quat, euler_to_R, quat_to_R  # noqa: E402
 
 from . import thrusters as thr  # noqa: E402
-from .pilot import Pilot, PilotParams  # noqa: E402
+from .pilot import Pilot, PilotParams, accept_manual_control, accept_rc_override  # noqa: E402
 from .ocean import DriftingObject, current_toward  # noqa: E402
 from .vehicle import Plant, VehicleParams  # noqa: E402
 
@@ -265,7 +265,8 @@ class SimArduSub:
                                        rc_receiver=False))
         # the same chain object the offline runner steps (sim/thrusters.py), fed by the wire
         # instead of its queue: 50 Hz read, remix on change, T200s with lag, body wrench
-        self.chain = thr.ActuatorChain(self.pilot, self.motors, self.bank, 0.0)
+        self.chain = thr.ActuatorChain(self.pilot, self.motors, self.bank, 0.0, sysid=c.gcs_sysid)
+        self._t_last = 0.0              # end of the last loop = when the vehicle takes new input
         self.telemetry = self.pose_sensor = None
         if c.noise:
             from . import sensors
@@ -516,15 +517,23 @@ class SimArduSub:
 
     def _handle(self, cl: _Client, m, now: float):
         typ = m.get_type()
+        # Pilot input is handed to the chain's queue, stamped with the loop boundary at which
+        # the vehicle takes it (ArduSub reads MAVLink in its 400 Hz loop): the chain delivers it
+        # at the start of the next loop, before that loop's 50 Hz read, exactly as the offline
+        # runner does. (Handing it to the pilot mid-loop would let a read run inside the
+        # delivery, whose channel change the chain would then never remix.) The sender rules
+        # are sim/pilot.py's; the chain re-checks them with the GCS id it is given.
         if typ == "MANUAL_CONTROL":
-            buttons = int(m.buttons) | (int(getattr(m, "buttons2", 0)) << 16)
-            self._pilot_input(self.pilot.manual_control(now - self.t_boot, m.get_srcSystem(), m.target, m.x, m.y,
-                                                        m.z, m.r, m.s, m.t, buttons))
-            self._flush_events()
+            ok = accept_manual_control(self.pilot.params, m.get_srcSystem(), m.target)
+            if ok:
+                buttons = int(m.buttons) | (int(getattr(m, "buttons2", 0)) << 16)
+                self.chain.send_manual_control(self._t_last, m.x, m.y, m.z, m.r, m.s, m.t, buttons)
+            self._pilot_input(ok)
         elif typ == "RC_CHANNELS_OVERRIDE":
-            ch = [getattr(m, f"chan{i}_raw") for i in range(1, 19)]
-            self._pilot_input(self.pilot.rc_channels_override(now - self.t_boot, m.get_srcSystem(),
-                                                              m.target_system, ch))
+            ok = accept_rc_override(self.pilot.params, m.get_srcSystem(), m.target_system)
+            if ok:
+                self.chain.send_rc_override(self._t_last, [getattr(m, f"chan{i}_raw") for i in range(1, 19)])
+            self._pilot_input(ok)
         elif typ == "COMMAND_LONG":
             if self._for_us(m.target_system, m.target_component):
                 self._command(cl, m, now)
@@ -595,12 +604,12 @@ class SimArduSub:
 
     def _arm(self, now: float) -> int:
         if not self.armed:          # ArduSub arms in every mode (sec. 5)
-            self.pilot.arm(now - self.t_boot)
+            self.pilot.arm(self._t_last)
             self._flush_events()
         return M.MAV_RESULT_ACCEPTED
 
     def _disarm(self, now: float) -> int:
-        self.pilot.disarm(now - self.t_boot)
+        self.pilot.disarm(self._t_last)
         self._flush_events()
         return M.MAV_RESULT_ACCEPTED
 
@@ -658,6 +667,7 @@ class SimArduSub:
         if self.pilot.events:
             self._flush_events()
         self.servo_pwm = self.chain.pwm
+        self._t_last = t
         if self.cfg.freeze_until_armed and self._t_armed is None:
             if not self.pilot.armed:
                 self.stats["frozen_steps"] = self.stats.get("frozen_steps", 0) + 1

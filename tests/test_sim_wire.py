@@ -206,6 +206,7 @@ def test_foreign_sysid_pilot_input_is_ignored_and_the_link_says_so(make_sim):
         # known before arming, from the parameters (4.7 names in the sim)
         assert wait_for(lambda: bad.sender_problem is not None)
         assert "MAV_GCS_SYSID is 255" in bad.sender_problem and "200" in bad.sender_problem
+        assert wait_for(lambda: {"MAV_SYSID", "JS_GAIN_DEFAULT"} <= set(bad.params))
         assert bad.params["MAV_SYSID"] == 1 and bad.params["JS_GAIN_DEFAULT"] == 0.5
         bad.arm()
         end = time.monotonic() + 3
