@@ -19,7 +19,22 @@ PAPER = {
     "compared": {"x_mm": 219.3, "y_mm": 220.4, "z_mm": 220.0, "roll_deg": 3.898, "pitch_deg": 4.911,
                  "yaw_deg": 3.729},
 }
-CHAINS = ("ideal", "actuators")
+CHAINS = ("ideal", "actuators", "sensing", "full")
+SENSED_CHAINS = ("sensing", "full")       # chains that see samples (sim/sensors.py) through the estimator
+ESTIMATORS = ("kf", "kf4", "poly", "raw")
+
+
+def estimator_for(chain: str, kind: str, sc):
+    """The estimator for a sensed chain (None: the controller sees the truth). The twist
+    filter predicts with the vehicle's rigid-body + added-mass diagonal (what a config's
+    vehicle model gives the daemon); the issue's raw mode is newest samples, differences."""
+    if chain not in SENSED_CHAINS:
+        return None
+    import numpy as np
+    from relsvc.core.estimator import EstimatorParams
+    if kind == "raw":
+        return EstimatorParams.raw()
+    return EstimatorParams(object_model=kind, model_inertia=tuple(float(v) for v in np.diag(sc.vehicle.M())))
 ACTUATED_CHAINS = ("actuators", "full")   # chains that run the ArduSub actuator chain
 
 
@@ -41,15 +56,29 @@ def actuation_for(spec):
 AXES = ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")
 
 
-def run_table(chain: str = "ideal", duration_s: float = 120.0) -> dict:
+def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str = "kf") -> dict:
     if chain not in CHAINS:
         raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
+    if estimator not in ESTIMATORS:
+        raise SystemExit(f"unknown estimator {estimator!r}; choose from {', '.join(ESTIMATORS)}")
     spec = actuator_spec(chain)
-    sc = Scenario(duration_s=duration_s, actuators=spec)
+    sensing = None
+    if chain in SENSED_CHAINS:
+        from sim.sensors import SensingConfig
+        sensing = SensingConfig()
+    sc = Scenario(duration_s=duration_s, actuators=spec, sensing=sensing)
+    est = estimator_for(chain, estimator, sc)
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
+    if est is not None:
+        result["estimator_mode"] = estimator
     for name, moving in (("proposed", True), ("compared", False)):
-        log = run(sc, StepParams(moving_object=moving, actuation=actuation_for(spec)))
+        # the compared controller gets the same sensing and estimator (it ignores the motion)
+        log = run(sc, StepParams(moving_object=moving, actuation=actuation_for(spec), estimator=est))
         result["controllers"][name] = log.metrics(sc.control_dt_s)
+        if log.estimator is not None:
+            result["controllers"][name]["estimator"] = log.estimator
+            if name == "proposed":
+                result["estimator"] = log.estimator
         if log.saturated is not None:
             # share of ticks in which the allocation reduced any axis' request
             frac = float(log.saturated.mean())
@@ -62,8 +91,9 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0) -> dict:
 
 
 def format_table(res: dict) -> str:
-    lines = [f"Table 1 (RMSE in {{C}}), chain '{res['chain']}', {res['duration_s']:.0f} s, "
-             f"{res['realtime_factor']:.0f}x real time",
+    lines = [f"Table 1 (RMSE in {{C}}), chain '{res['chain']}'"
+             + (f", estimator '{res['estimator_mode']}'" if "estimator_mode" in res else "")
+             + f", {res['duration_s']:.0f} s, {res['realtime_factor']:.0f}x real time",
              f"{'controller':<18}" + "".join(f"{a:>11}" for a in AXES)]
     for name in ("proposed", "compared"):
         r = res["controllers"][name]["rmse"]
@@ -75,6 +105,12 @@ def format_table(res: dict) -> str:
     lines.append(f"{'metric':<18}{'proposed':>12}{'compared':>12}")
     for k in ("mae_pos_m", "mae_ori_deg", "mai_pos_N", "mai_ori_Nm", "mti_pos_N_per_s", "mti_ori_Nm_per_s"):
         lines.append(f"{k:<18}{res['controllers']['proposed'][k]:>12.4f}{res['controllers']['compared'][k]:>12.4f}")
+    if "estimator" in res:
+        e = res["estimator"]
+        lines.append("")
+        lines.append("estimator (proposed run, errors against the truth): " + ", ".join(
+            f"{k} {e[k]:.4g}" for k in ("vel_rmse_m_s", "angvel_rmse_rad_s", "acc_rmse_m_s2", "pose_age_p99_ms",
+                                        "rel_vel_rmse_m_s", "rel_pos_rmse_m") if e.get(k) is not None))
     return "\n".join(lines)
 
 
@@ -83,8 +119,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--chain", default="ideal", choices=CHAINS, help="actuation/sensing chain")
     ap.add_argument("--duration", type=float, default=120.0, help="mission length [s]")
+    ap.add_argument("--estimator", default="kf", choices=ESTIMATORS,
+                    help="object estimator on the sensed chains (raw: newest samples, differences)")
     a = ap.parse_args(argv)
-    res = run_table(a.chain, a.duration)
+    res = run_table(a.chain, a.duration, a.estimator)
     print(json.dumps(res) if a.json else format_table(res))
     return 0
 

@@ -92,13 +92,13 @@ class EstimatorParams:
     pose_position_noise_m: float = 0.01
     pose_angle_noise_deg: float = 0.5
     jerk_m_s3: float = 0.1             # white-jerk intensity [m/s^3/sqrt(Hz)] of the CA model
-    ang_jerk_rad_s3: float = 0.08
+    ang_jerk_rad_s3: float = 0.07
     snap_m_s4: float = 0.05             # white-snap intensity of the constant-jerk model ("kf4")
     ang_snap_rad_s4: float = 0.05
     poly_window_s: float = 1.0
     # output stage: the pose handed to the law follows the filter's with this time constant
     # while its velocity is the pose's own derivative (see _follow); 0 disables it
-    output_tau_s: float = 0.4
+    output_tau_s: float = 0.45
     output_tau_pos_s: float | None = 0.0    # the same for the position; None: output_tau_s
     poly_order: int = 2
     # validity
@@ -892,8 +892,14 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
                                state.out)
     age = t - t_pose
     if not (v_ready and obj is not None):
-        return new_state, Estimate(False, None, None, None, None, None, age, True, age > prm.max_coast_s,
-                                   math.inf, math.inf, None)
+        # the vehicle alone may be ready (no pose yet): say what is known
+        if v_ready:
+            vp = (np.array((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])), _np3(RW), np.array(nu),
+                  None if veh is None else np.array(veh.nu_dot))
+        else:
+            vp = (None, None, None, None)
+        return new_state, Estimate(False, *vp, None, age, True, age > prm.max_coast_s,
+                                   math.inf, math.inf, None if veh is None or not v_ready else np.array(veh.H))
     if prm.object_model == "kf":
         p, v, a, R, w, dw, sp, sr = _kf_predict(obj, t, prm)
     elif prm.object_model == "kf4":
