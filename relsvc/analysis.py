@@ -65,19 +65,109 @@ class LogData:
         return str(self.config.get("controller", {}).get("variant", "?"))
 
 
+def _json_loads():
+    """orjson when installed (4-5x faster on these float-heavy records, and exact: it parses
+    a float's shortest repr back to the same double), else the standard library's."""
+    try:
+        import orjson
+        return orjson.loads
+    except ImportError:
+        import json
+        return json.loads
+
+
+def _decompress(chunk) -> bytes:
+    import zlib
+    if chunk.compression == "zstd":
+        import zstandard
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch (damaged data)")
+    return data
+
+
+def _read_topics(path: Path, want: tuple) -> tuple[dict, bool | None, str | None]:
+    """The decoded JSON messages of the wanted topics, in file order, and (complete, error)
+    with LogReader's meaning. Same records as LogReader.messages, read faster: mcap's
+    StreamReader hands over whole chunks (CRC checked), and their records are walked with
+    struct offsets, decoding only the wanted messages; per record that is a few microseconds
+    instead of tens (a 10-minute log has 240 000 records)."""
+    import struct
+    from mcap.stream_reader import StreamReader
+    loads = _json_loads()
+    out: dict[str, list] = {t: [] for t in want}
+    channels: dict[int, str | None] = {}
+    complete, error = None, None
+    u16, u32, u64 = struct.Struct("<H").unpack_from, struct.Struct("<I").unpack_from, struct.Struct("<Q").unpack_from
+
+    def channel(cid, topic, enc):
+        channels[cid] = topic if (topic in out and enc == "json") else None
+
+    def message(cid, payload):
+        topic = channels.get(cid)
+        if topic is not None:
+            try:
+                out[topic].append(loads(payload))
+            except ValueError:
+                pass                # cannot happen with our writer; not data either way
+
+    with open(path, "rb") as f:
+        it = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=1 << 28).records
+        while True:
+            try:
+                rec = next(it)
+                name = type(rec).__name__
+                if name == "Chunk":
+                    data = _decompress(rec)
+                    pos, n = 0, len(data)
+                    while pos < n:
+                        op = data[pos]
+                        (ln,) = u64(data, pos + 1)
+                        body, pos = pos + 9, pos + 9 + ln
+                        if pos > n:
+                            raise ValueError("record runs past the end of its chunk")
+                        if op == 0x05:
+                            message(u16(data, body)[0], data[body + 22:pos])
+                        elif op == 0x04:
+                            cid = u16(data, body)[0]
+                            (tl,) = u32(data, body + 4)
+                            topic = data[body + 8:body + 8 + tl].decode()
+                            (el,) = u32(data, body + 8 + tl)
+                            enc = data[body + 12 + tl:body + 12 + tl + el].decode()
+                            channel(cid, topic, enc)
+                elif name == "Channel":
+                    channel(rec.id, rec.topic, rec.message_encoding)
+                elif name == "Message":
+                    message(rec.channel_id, rec.data)
+                elif name == "Footer":
+                    complete, error = True, None
+            except StopIteration:
+                break
+            except Exception as e:  # EndOfFile, CRC, zstd, struct errors: a torn or damaged log
+                complete = False
+                error = f"log ends early (killed writer or damaged file): {type(e).__name__} at byte {f.tell()}: {e}"
+                break
+    return out, complete, error
+
+
 def load(path: str | Path) -> LogData:
     """Read a log (raises relsvc.io.recorder.LogError with a clear message if it cannot)."""
     from relsvc.io.recorder import LogReader
-    reader = LogReader(path)
+    reader = LogReader(path)        # refuses what it cannot read: not MCAP, not relsvc, too new
     want = (TICK_TOPIC, TRUTH_TOPIC, EVENT_TOPIC, RECORDER_TOPIC)
-    out: dict[str, list] = {t: [] for t in want}
-    for r in reader.messages(want):
-        if isinstance(r.data, dict):
-            out[r.topic].append(r.data)
+    out, complete, error = _read_topics(Path(path), want)
+    out = {k: [r for r in v if isinstance(r, dict)] for k, v in out.items()}
     # a record without the fields every tick has is damage, not data
     ticks = [r for r in out[TICK_TOPIC] if "t_ns" in r and "state" in r and "deadline_ns" in r]
     return LogData(Path(path), ticks, out[TRUTH_TOPIC], out[EVENT_TOPIC], out[RECORDER_TOPIC],
-                   reader.config, reader.metadata, reader.schema_version, reader.complete, reader.error,
+                   reader.config, reader.metadata, reader.schema_version, complete, error,
                    label=Path(path).stem)
 
 
@@ -166,13 +256,25 @@ def truth_at(tr: dict, t: np.ndarray) -> dict:
 # -- columns ------------------------------------------------------------------------------------
 
 def _col(rows, get, n: int) -> np.ndarray:
-    """A float array (len(rows), n) of get(row); None (a non-finite value in the log) -> NaN."""
+    """A float array (len(rows), n) of get(row), a list of n numbers or a 3x3 nested list
+    (n = 9); None (a non-finite value in the log, or a missing field) -> NaN. Flattened with
+    itertools and np.fromiter: several times faster than np.array on nested lists."""
+    from itertools import chain
     vals = [get(r) for r in rows]
+    flat = chain.from_iterable(chain.from_iterable(vals)) if n == 9 else chain.from_iterable(vals)
     try:
-        return np.array(vals, float).reshape(len(rows), n)
+        return np.fromiter(flat, float, count=len(rows) * n).reshape(len(rows), n)
     except (TypeError, ValueError):
-        return np.array([[math.nan if x is None else x for x in v] if v is not None else [math.nan] * n
-                         for v in vals], float).reshape(len(rows), n)
+        return np.array([_row(v, n) for v in vals], float).reshape(len(rows), n)
+
+
+def _row(v, n):
+    if not isinstance(v, list):
+        return [math.nan] * n
+    if n == 9:
+        v = [x for r in v for x in (r if isinstance(r, list) else [math.nan] * 3)]
+    v = [x if isinstance(x, (int, float)) else math.nan for x in v]
+    return v if len(v) == n else [math.nan] * n
 
 
 def engaged_ticks(ticks: list) -> list:
@@ -199,8 +301,18 @@ def tracking_columns(eng: list, tr: dict | None) -> dict:
 
 # -- metrics ------------------------------------------------------------------------------------
 
+def _fcol(dicts, key) -> np.ndarray:
+    """d[key] of each dict as floats; None or missing -> NaN (numpy converts None itself)."""
+    try:
+        return np.array([d.get(key) for d in dicts], dtype=float)
+    except (TypeError, ValueError):
+        return np.array([_num(d.get(key)) for d in dicts], dtype=float)
+
+
 def _pct(a, q):
-    a = np.asarray([v for v in a if v is not None and isinstance(v, (int, float)) and math.isfinite(v)], float)
+    """Percentile q of the finite values of a (list or array); None when there are none."""
+    a = a if isinstance(a, np.ndarray) else _fcol([{"v": v} for v in a], "v")
+    a = a[np.isfinite(a)]
     return float(np.percentile(a, q)) if a.size else None
 
 
@@ -242,8 +354,8 @@ def failsafe_episodes(ticks: list) -> list:
 
 
 def _loop_figures(ticks: list, dt: float) -> dict:
-    lat = np.array([_num(r.get("timing", {}).get("lateness_us")) for r in ticks], float)
-    comp = np.array([_num(r.get("timing", {}).get("compute_us")) for r in ticks], float)
+    tim = [r.get("timing") or {} for r in ticks]
+    lat, comp = _fcol(tim, "lateness_us"), _fcol(tim, "compute_us")
     dl = np.array([r["deadline_ns"] for r in ticks], np.int64)
     misses = int(np.sum(np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0))) if len(dl) > 1 else 0
     seq = np.array([r.get("seq", -1) for r in ticks], np.int64)
@@ -263,7 +375,7 @@ def _loop_figures(ticks: list, dt: float) -> dict:
 
 
 def _num(v):
-    return v if isinstance(v, (int, float)) and v is not None else math.nan
+    return v if isinstance(v, (int, float)) else math.nan
 
 
 def _npct(a: np.ndarray, q):
@@ -281,9 +393,9 @@ def _estimator_figures(ticks: list, tr: dict | None) -> dict:
     ready = [r for r in with_est if r["estimate"].get("ready")]
     out = {"ticks": len(with_est), "not_ready_ticks": len(with_est) - len(ready),
            "pose_stale_fraction": float(np.mean([bool(r["estimate"].get("pose_stale")) for r in with_est])),
-           "pose_age_max_ms": _ms(_pct([r["estimate"].get("pose_age_s") for r in with_est], 100), 1e3),
-           "sigma_p_p50_mm": _ms(_pct([r["estimate"].get("sigma_p_m") for r in ready], 50), 1e3),
-           "sigma_p_p99_mm": _ms(_pct([r["estimate"].get("sigma_p_m") for r in ready], 99), 1e3)}
+           "pose_age_max_ms": _ms(_pct(_fcol([r["estimate"] for r in with_est], "pose_age_s"), 100), 1e3),
+           "sigma_p_p50_mm": _ms(_pct(_fcol([r["estimate"] for r in ready], "sigma_p_m"), 50), 1e3),
+           "sigma_p_p99_mm": _ms(_pct(_fcol([r["estimate"] for r in ready], "sigma_p_m"), 99), 1e3)}
     if len(ready) < 2:
         return out
     t = np.array([r["t_ns"] for r in ready], float) * 1e-9
@@ -368,10 +480,11 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
         m["saturated_by_axis"] = {a: float(v) for a, v in zip(AXES, s.mean(axis=0))}
     # loop figures over every tick the daemon ran
     m["loop"] = _loop_figures(ticks, dt)
-    m["latency_ms"] = {"tick_to_send_p99": _ms(_pct([r["timing"].get("to_send_us") for r in eng], 99)),
-                       "sample_age_p50": _ms(_pct([r["timing"].get("sample_age_us") for r in eng], 50)),
-                       "sample_age_p99": _ms(_pct([r["timing"].get("sample_age_us") for r in eng], 99))}
-    ages = [r["estimate"].get("pose_age_s") for r in eng if r.get("estimate")]
+    tim = [r.get("timing") or {} for r in eng]
+    age = _fcol(tim, "sample_age_us")
+    m["latency_ms"] = {"tick_to_send_p99": _ms(_pct(_fcol(tim, "to_send_us"), 99)),
+                       "sample_age_p50": _ms(_pct(age, 50)), "sample_age_p99": _ms(_pct(age, 99))}
+    ages = _fcol([r["estimate"] for r in eng if r.get("estimate")], "pose_age_s")
     m["object_pose_age_ms"] = {"p50": _ms(_pct(ages, 50), 1e3), "p99": _ms(_pct(ages, 99), 1e3)}
     m["failsafe_episodes"] = failsafe_episodes(ticks)
     if events is not None:
@@ -454,3 +567,63 @@ def format_report(m: dict) -> str:
     if rc and rc.get("dropped"):
         lines.append(f"  recorder dropped {rc['dropped']} records: {rc['dropped_by_topic']}")
     return "\n".join(lines)
+
+
+# -- command line -------------------------------------------------------------------------------
+
+def main(argv=None, prog: str = "analyze") -> int:
+    """`analyze LOG [LOG ...] [--json] [--plots DIR]`: the metrics of each log; exit status 2
+    if a log could not be read or measured (the others are still reported)."""
+    import argparse
+    import json
+    import sys
+    from relsvc.io.recorder import LogError
+    ap = argparse.ArgumentParser(prog=prog, description="Mission metrics (the paper's Table 1 and the "
+                                 "operator's figures) from relsvc MCAP logs.")
+    ap.add_argument("logs", nargs="+", metavar="LOG")
+    ap.add_argument("--json", action="store_true", help="one JSON object per log, one per line")
+    ap.add_argument("--plots", metavar="DIR", help="write the paper's Figures 4-9 (and Table 1 for two "
+                    "or more logs) as PNG files into DIR")
+    a = ap.parse_args(argv)
+    status = 0
+    datas, metrics = [], []
+    for path in a.logs:
+        try:
+            d = load(path)
+            m = mission_metrics(d.ticks, d.truth, d.events, d.recorder)
+        except LogError as e:
+            print(f"{prog}: {e}", file=sys.stderr)
+            status = 2
+            continue
+        except ValueError as e:
+            print(f"{prog}: {path}: {e}", file=sys.stderr)
+            status = 2
+            continue
+        except Exception as e:      # damaged content a reader let through: say so, no traceback
+            print(f"{prog}: {path}: cannot analyse this log ({type(e).__name__}: {e})", file=sys.stderr)
+            status = 2
+            continue
+        m["log"], m["controller"], m["complete"] = str(d.path), d.controller, d.complete
+        if d.complete is False:
+            m["read_error"] = d.error
+            print(f"{prog}: {path}: partial read, analysed up to the last complete chunk "
+                  f"({len(d.ticks)} ticks; {d.error})", file=sys.stderr)
+        datas.append(d)
+        metrics.append(m)
+        print(json.dumps(m) if a.json else format_report(m), flush=True)
+    if len(metrics) >= 2 and not a.json:
+        from relsvc.plots import _labels, table1_text
+        print("\n" + table1_text(metrics, _labels(datas)))
+    if a.plots and datas:
+        from relsvc.plots import PlotsUnavailable, plot_logs
+        try:
+            files = plot_logs(datas, metrics, a.plots)
+        except PlotsUnavailable as e:
+            print(f"{prog}: {e}", file=sys.stderr)
+            return 2
+        print(f"{prog}: wrote {', '.join(str(f) for f in files)}", file=sys.stderr)
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -74,6 +74,10 @@ def diff(logged, replayed) -> float:
     return 0.0 if logged == replayed else math.inf
 
 
+class ReplayError(RuntimeError):
+    pass
+
+
 def _reference_events(events: list) -> list:
     """Accepted reference commands, (t_ns, kind, params), in time order. A refused command's
     event has no kind in its detail."""
@@ -99,12 +103,15 @@ def _drive(data, cfg, on_tick) -> None:
             _, kind, overrides = refs[ie]
             params = replace(params, reference=cfg.reference.build(kind, overrides or None))
             ie += 1
-        inputs = decode(r["inputs"])
-        engage = (prev is not None and r["state"] == "engaged"
-                  and (prev[0] != "engaged" or inputs.t_ref < prev[1]))
-        if r.get("reset") or engage:
-            state = disengaged_state(params, state)
-        state, out = step(params, state, inputs)
+        try:
+            inputs = decode(r["inputs"])
+            engage = (prev is not None and r["state"] == "engaged"
+                      and (prev[0] != "engaged" or inputs.t_ref < prev[1]))
+            if r.get("reset") or engage:
+                state = disengaged_state(params, state)
+            state, out = step(params, state, inputs)
+        except Exception as e:      # a record this version cannot step: say which, stop there
+            raise ReplayError(f"tick {k} (seq {r.get('seq')}): cannot replay: {type(e).__name__}: {e}") from e
         on_tick(k, r, inputs, out)
         prev = (r["state"], inputs.t_ref)
 
@@ -274,6 +281,9 @@ def main(argv=None, prog: str = "replay") -> int:
             res = replay(a.log, data=d)
     except config_mod.ConfigError as e:
         print(f"{prog}: configuration: {e}", file=sys.stderr)
+        return 2
+    except ReplayError as e:
+        print(f"{prog}: {a.log}: {e}", file=sys.stderr)
         return 2
     if d.complete is False:
         print(f"{prog}: {a.log}: partial read, replayed up to the last complete chunk ({d.error})",
