@@ -83,8 +83,55 @@ def time_actuated(duration_s: float) -> dict:
         log = run(Scenario(duration_s=duration_s, actuators=spec), StepParams(actuation=timed_alloc))
     finally:
         runner.step = real_step
-    return {"allocation_us": percentiles_us(timed_alloc.samples), "tick_actuators_us": percentiles_us(ticks),
+    # the same requests again, each call repeated 3 times and the fastest kept: the code's own
+    # cost per tick, without the preemptions a loaded machine adds to single timings
+    alloc = timed_alloc.alloc
+    st, best = alloc.initial_state(), []
+    for tau in log.tau_req:
+        b = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            r = alloc.allocate(st, tau)
+            b = min(b, time.perf_counter() - t0)
+        st = r[0]
+        best.append(b)
+    return {"allocation_us": percentiles_us(timed_alloc.samples),
+            "allocation_min_of_3_us": percentiles_us(best),
+            "tick_actuators_us": percentiles_us(ticks),
             "realtime_factor_actuators": duration_s / log.wall_s}
+
+
+def time_sensing(duration_s: float) -> dict:
+    """The full chain (table1 --chain full: sensors -> estimator -> TDC -> allocation -> ArduSub
+    actuator chain): the estimator alone and the whole tick (estimator + TDC + allocation)."""
+    from relsvc.core.estimator import EstimatorParams
+    from sim.sensors import SensingConfig
+    from sim.thrusters import ChainSpec, build_allocation
+    spec = ChainSpec()
+    sc = Scenario(duration_s=duration_s, actuators=spec, sensing=SensingConfig())
+    est = EstimatorParams(model_inertia=tuple(float(v) for v in np.diag(sc.vehicle.M())))
+    est_samples, ticks = [], []
+    real_step, real_est = core_step.step, core_step.estimator_update
+
+    def timed_est(*a, **k):
+        t0 = time.perf_counter()
+        r = real_est(*a, **k)
+        est_samples.append(time.perf_counter() - t0)
+        return r
+
+    def timed(params, state, inputs):
+        t0 = time.perf_counter()
+        r = real_step(params, state, inputs)
+        ticks.append(time.perf_counter() - t0)
+        return r
+
+    runner.step, core_step.estimator_update = timed, timed_est
+    try:
+        log = run(sc, StepParams(actuation=build_allocation(spec), estimator=est))
+    finally:
+        runner.step, core_step.estimator_update = real_step, real_est
+    return {"estimator_us": percentiles_us(est_samples), "tick_full_us": percentiles_us(ticks),
+            "realtime_factor_full": duration_s / log.wall_s}
 
 
 def realtime_factor(duration_s: float, repeats: int = 3) -> float:
@@ -100,6 +147,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     res = {"tick_us": time_ticks(a.duration), "realtime_factor": realtime_factor(a.duration)}
     res.update(time_actuated(a.duration))
+    res.update(time_sensing(a.duration))
     if a.json:
         print(json.dumps(res))
     else:
@@ -110,6 +158,10 @@ def main(argv=None) -> int:
         print(f"allocation: p50 {al['p50']:.1f} us, p99 {al['p99']:.1f} us; tick with allocation: "
               f"p50 {ta['p50']:.1f} us, p99 {ta['p99']:.1f} us; actuator-chain loop "
               f"{res['realtime_factor_actuators']:.0f}x real time")
+        es, tf = res["estimator_us"], res["tick_full_us"]
+        print(f"estimator: p50 {es['p50']:.1f} us, p99 {es['p99']:.1f} us; whole tick (estimator + TDC + "
+              f"allocation): p50 {tf['p50']:.1f} us, p99 {tf['p99']:.1f} us; full-chain loop "
+              f"{res['realtime_factor_full']:.0f}x real time")
     return 0
 
 

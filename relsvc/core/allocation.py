@@ -427,19 +427,33 @@ class Allocation:
         within +-1 (no clipping, no 6DOF normalisation), pilot inputs within their range."""
         if not self.limits:
             return 0.0
-        r = max(abs(v) for v in y)
-        for j, a in enumerate(g.inputs):
-            v = u[j] * 400.0
+        r = max(max(y), -min(y))
+        for a, v in zip(g.inputs, u):
+            v *= 400.0
             if v > 0.0:
-                r = max(r, v / hi[a]) if hi[a] > 0 else math.inf
+                h = hi[a]
+                q = v / h if h > 0 else math.inf
             elif v < 0.0:
-                r = max(r, v / lo[a]) if lo[a] < 0 else math.inf
+                h = lo[a]
+                q = v / h if h < 0 else math.inf
+            else:
+                continue
+            if q > r:
+                r = q
         return r
 
     def _scaled_solve(self, g, base, offset, lam0, lo, hi, extra=None):
         """Largest s in [0, 1] with the group request s * base - offset within limits (extra:
         an additional limit function of u, returning an excess ratio). Returns
         (s, F, y, u, lam) or None if even s = 0 is outside."""
+        # the common case first: the request itself is within limits
+        sol1 = self._solve_group(g, [b - o for b, o in zip(base, offset)], lam0)
+        e1 = self._excess(g, sol1[1], sol1[2], lo, hi)
+        if extra is not None:
+            e1 = max(e1, extra(sol1[2]))
+        if e1 <= 1.0:
+            return 1.0, sol1
+
         def at(s):
             tg = [s * b - o for b, o in zip(base, offset)]
             F, y, u, lam = self._solve_group(g, tg, lam0)
@@ -448,9 +462,6 @@ class Allocation:
                 e = max(e, extra(u))
             return e, (F, y, u, lam)
 
-        e1, sol1 = at(1.0)
-        if e1 <= 1.0:
-            return 1.0, sol1
         e0, sol0 = at(0.0)
         if e0 > 1.0:
             return None
@@ -815,8 +826,8 @@ class Allocation:
         if not state.announced and self._c["unactuated"]:
             notice = (f"FRAME_CONFIG {self.frame}: axis {', '.join(self.unactuated_axes)} is not "
                       "actuated; requests on it are ignored and it takes what the other axes produce")
-        cmds = ActuationCommands(manual, rc, tuple(1500 + offs[CHANNEL_OF.index(ch)] for ch in range(1, 7)),
-                                 pwms, np.array(target), sat, scales, notice)
+        cmds = ActuationCommands(manual, rc, tuple(rc[:6]), pwms, np.array(target), sat, scales,
+                                 notice)
         new_state = AllocState(state.k + 1, tuple(F), in_force, sp, tuple(queue), lams,
                                state.tables, True)
         return new_state, cmds, tau_applied
