@@ -179,7 +179,7 @@ def _mtv(A, v):
 def _exp(x, y, z):
     """Rodrigues, R = I + a [v]x + b [v]x^2 with [v]x^2 = v v^T - |v|^2 I."""
     t2 = x * x + y * y + z * z
-    if t2 < 1e-10:
+    if t2 < 1e-5:       # series: the dropped terms are below t2^2/120 = 1e-12
         a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
     else:
         th = math.sqrt(t2)
@@ -413,10 +413,10 @@ def _veh_noise(prm: EstimatorParams, Mbar):
     Ts = 1.0 / prm.telemetry_rate_hz
     rv = prm.velocity_noise_m_s ** 2
     rw = (prm.rate_noise_deg_s * _DEG) ** 2
-    r = (rv, rv, rv, rw, rw, rw)
-    om = (prm.twist_bandwidth_rad_s,) * 3 + (prm.rot_bandwidth_rad_s,) * 3
-    qH = tuple(om[i] ** 4 * Mbar[i] ** 2 * r[i] * Ts for i in range(6))
-    return r, qH
+    kv = prm.twist_bandwidth_rad_s ** 4 * rv * Ts
+    kw = prm.rot_bandwidth_rad_s ** 4 * rw * Ts
+    return (rv, rv, rv, rw, rw, rw), (kv * Mbar[0] * Mbar[0], kv * Mbar[1] * Mbar[1], kv * Mbar[2] * Mbar[2],
+                                      kw * Mbar[3] * Mbar[3], kw * Mbar[4] * Mbar[4], kw * Mbar[5] * Mbar[5])
 
 
 def _veh_predict(vf: VehicleFilter, t: float, tau, Mbar, qH) -> VehicleFilter:
@@ -425,8 +425,8 @@ def _veh_predict(vf: VehicleFilter, t: float, tau, Mbar, qH) -> VehicleFilter:
         return vf
     dt = min(dt, 0.5)   # a stalled loop must not integrate a stale wrench for long
     nu, H, P = vf.nu, vf.H, vf.P
-    acc = tuple((tau[i] - H[i]) / Mbar[i] for i in range(6))
-    nu_n = tuple(nu[i] + acc[i] * dt for i in range(6))
+    acc = tuple([(tau[i] - H[i]) / Mbar[i] for i in range(6)])
+    nu_n = tuple([nu[i] + acc[i] * dt for i in range(6)])
     Pn = []
     for i in range(6):
         pnn, pnh, phh = P[i]
@@ -550,6 +550,15 @@ def _ca_predict_P(P, dt, dt_q, q):
     return (a00 + Q[0], a01 + Q[1], a02 + Q[2], a11 + Q[3], a12 + Q[4], p22 + Q[5])
 
 
+def _ca_var0(P, dt, dt_q, q):
+    """The (0, 0) element of _ca_predict_P: the predicted variance of the value itself."""
+    p00, p01, p02, p11, p12, p22 = P
+    h = 0.5 * dt * dt
+    d5 = dt_q ** 5
+    return (p00 + 2 * dt * p01 + 2 * h * p02 + dt * dt * p11 + 2 * dt * h * p12 + h * h * p22
+            + q * d5 / 20.0)
+
+
 def _ca_gain(P, r):
     S = P[0] + r
     k = (P[0] / S, P[1] / S, P[2] / S)
@@ -611,15 +620,17 @@ def _kf_predict(o: ObjectKF, t, prm):
     dt_q = max(0.0, t - o.t)
     dt = min(dt_q, prm.max_coast_s)
     g0, g1, h = _coast(dt, prm)
-    p = tuple(o.p[i] + o.v[i] * dt + o.a[i] * h for i in range(3))
-    v = tuple(o.v[i] + o.a[i] * g1 for i in range(3))
-    R = _mm(_exp(*(o.w[i] * dt + o.dw[i] * h for i in range(3))), o.R)
-    w = tuple(o.w[i] + o.dw[i] * g1 for i in range(3))
-    sp = _ca_predict_P(o.Pp, dt, dt_q, prm.jerk_m_s3 ** 2)[0]
-    sr = _ca_predict_P(o.PR, dt, dt_q, prm.ang_jerk_rad_s3 ** 2)[0]
-    a = tuple(x * g0 for x in o.a)
-    dw = tuple(x * g0 for x in o.dw)
-    return p, v, a, R, w, dw, math.sqrt(sp), math.sqrt(sr)
+    op, ov, oa, ow, odw = o.p, o.v, o.a, o.w, o.dw
+    p = (op[0] + ov[0] * dt + oa[0] * h, op[1] + ov[1] * dt + oa[1] * h, op[2] + ov[2] * dt + oa[2] * h)
+    v = (ov[0] + oa[0] * g1, ov[1] + oa[1] * g1, ov[2] + oa[2] * g1)
+    R = _mm(_exp(ow[0] * dt + odw[0] * h, ow[1] * dt + odw[1] * h, ow[2] * dt + odw[2] * h), o.R)
+    w = (ow[0] + odw[0] * g1, ow[1] + odw[1] * g1, ow[2] + odw[2] * g1)
+    sp = _ca_var0(o.Pp, dt, dt_q, prm.jerk_m_s3 ** 2)
+    sr = _ca_var0(o.PR, dt, dt_q, prm.ang_jerk_rad_s3 ** 2)
+    if g0 != 1.0:
+        oa = (oa[0] * g0, oa[1] * g0, oa[2] * g0)
+        odw = (odw[0] * g0, odw[1] * g0, odw[2] * g0)
+    return p, v, oa, R, w, odw, math.sqrt(sp), math.sqrt(sr)
 
 
 class ObjectKFn(NamedTuple):
@@ -795,8 +806,8 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     counts = list(state.counts)
     acc = list(state.accepted)
     t = float(t)
-    tau = tuple(float(x) for x in tau_prev)
-    Mb = tuple(float(x) for x in (Mbar if prm.model_inertia is None else prm.model_inertia))
+    tau = tuple(map(float, tau_prev))
+    Mb = tuple(map(float, Mbar if prm.model_inertia is None else prm.model_inertia))
     veh, hist, obj, t_pose = state.veh, state.hist, state.obj, state.t_pose
     raw_att, raw_pos = state.raw_att, state.raw_pos
     Ts = 1.0 / prm.telemetry_rate_hz
@@ -807,9 +818,10 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         if veh is None:
             veh = _new_vehicle(t)
         veh = _veh_predict(veh, t, tau, Mb, qH)
-        veh = veh._replace(t=t)
+        if veh.t != t:
+            veh = veh._replace(t=t)
     t_last = veh.t_att if veh is not None else (raw_att[0] if raw_att else -math.inf)
-    for s in sorted(attitude, key=_stamp):
+    for s in (sorted(attitude, key=_stamp) if attitude else ()):
         r, f = _parse_att(s, t, t_last, prm)
         if r >= 0:
             counts[0 * _NR + r] += 1
@@ -823,7 +835,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             raw_att = f
         t_last = t_s
     t_last = veh.t_pos if veh is not None else (raw_pos[0] if raw_pos else -math.inf)
-    for s in sorted(position, key=_stamp):
+    for s in (sorted(position, key=_stamp) if position else ()):
         r, f = _parse_pos(s, t, t_last, prm)
         if r >= 0:
             counts[1 * _NR + r] += 1
@@ -841,8 +853,11 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         v_ready = veh.have_att and veh.have_vel
         if v_ready:
             # eq. (25)'s acceleration: the model's, with the H that includes this tick's data
-            nd = tuple((tau[i] - veh.H[i]) / Mb[i] for i in range(6))
-            veh = veh._replace(nu_dot=nd)
+            Hv = veh.H
+            nd = ((tau[0] - Hv[0]) / Mb[0], (tau[1] - Hv[1]) / Mb[1], (tau[2] - Hv[2]) / Mb[2],
+                  (tau[3] - Hv[3]) / Mb[3], (tau[4] - Hv[4]) / Mb[4], (tau[5] - Hv[5]) / Mb[5])
+            if nd != veh.nu_dot:
+                veh = veh._replace(nu_dot=nd)
             pW, RW, nu = veh.p_odo, veh.R, veh.nu
             nmax = max(2, int(round(prm.history_s / prm.L)) + 1)
             hist = (hist + ((t, pW, RW, nu),))[-nmax:]
@@ -856,7 +871,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             off = _Z3
 
     # ---- object ---------------------------------------------------------------------------
-    for s in sorted(poses, key=_stamp):
+    for s in (sorted(poses, key=_stamp) if poses else ()):
         r, f = _parse_pose(s, t, t_pose, prm)
         if r >= 0:
             counts[2 * _NR + r] += 1
