@@ -169,7 +169,9 @@ class MavlinkConfig:
     target_system: int = integer(1, min=1, max=255)
     target_component: int = integer(1, min=0, max=255)
     command: str = choice("manual_control", ("manual_control", "rc_override"))
-    attitude_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
+    # ATTITUDE carries the same estimate as ATTITUDE_QUATERNION (the link keeps the newer):
+    # at the GCS rate it costs little; the loop's attitude comes from the quaternion at 100 Hz
+    attitude_hz: float = num(10.0, positive=True, max=_MAX_MSG_HZ)
     attitude_quaternion_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
     local_position_ned_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
     servo_output_raw_hz: float = num(50.0, positive=True, max=_MAX_MSG_HZ)

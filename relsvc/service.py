@@ -73,9 +73,17 @@ class LoopFigures:
         self.sample_age_s[i] = sample_age
         self.n += 1
 
-    def summary(self) -> dict:
+    def summary(self, window: int | None = None) -> dict:
+        """Percentiles over every kept tick, or over the newest `window` ticks (the status does
+        that 10 times a second: cheap, and it shows the present rather than the whole run)."""
+        m = min(self.n, self.capacity)
+        if window is not None and window < m:
+            idx = (np.arange(self.n - window, self.n)) % self.capacity
+        else:
+            idx = slice(0, m)
+
         def pct(a, q, scale):
-            a = a[: min(self.n, self.capacity)]
+            a = a[idx]
             a = a[np.isfinite(a)]
             return float(np.percentile(a, q) * scale) if a.size else None
         return {"ticks": self.n, "deadline_misses": self.deadline_misses,
@@ -146,7 +154,7 @@ class Service:
                        "object": None if est is None or not math.isfinite(est.pose_age_s) else est.pose_age_s},
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
-            "loop": self.figures.summary(),
+            "loop": self.figures.summary(window=500),
             "mavlink": self.link.report(),
             "zenoh": self.zlink.counters() if self.zlink is not None else None,
             "recorder": None if self.recorder is None else self.recorder.stats(),
