@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+import relsvc as _relsvc
+
 FRAME_VECTORED = 1          # FRAME_CONFIG 1: SUB_FRAME_VECTORED, BlueROV2 (6 thrusters)
 FRAME_VECTORED_6DOF = 2     # FRAME_CONFIG 2: SUB_FRAME_VECTORED_6DOF, BlueROV2 Heavy (8 thrusters)
 
@@ -87,7 +89,8 @@ def allocation_matrix(positions, directions) -> np.ndarray:
 # T200 thrust table
 # ------------------------------------------------------------------------------------------
 KGF_TO_N = 9.80665
-T200_CSV = Path(__file__).resolve().parent.parent / "relsvc" / "data" / "t200_thrust_kgf.csv"
+# shipped with the relsvc package (the daemon's allocation needs the same table)
+T200_CSV = Path(_relsvc.__file__).resolve().parent / "data" / "t200_thrust_kgf.csv"
 
 
 def load_t200_table(path=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
