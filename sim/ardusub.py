@@ -120,10 +120,12 @@ class SimConfig:
     thrust_lag_s: float = 0.08
     battery_v: float = 16.0
     noise: bool = False             # telemetry and object pose through sim/sensors.py
-    # Hold the vehicle at its start and the object's clock at 0 until the first arming: the
-    # mission then starts from the offline runner's initial conditions (sim/runner.py), so a
-    # dry run and an offline run of the same chain are comparable. Not ArduSub behaviour.
-    freeze_until_armed: bool = False
+    # Hold the vehicle at its start and the object's clock at 0 until the motors first turn
+    # (armed and a servo off 1500, i.e. the controller's first command): the mission then starts
+    # from the offline runner's initial conditions (sim/runner.py), so a dry run and an offline
+    # run of the same chain are comparable. Not ArduSub behaviour.
+    hold_until_thrust: bool = False
+    freeze_until_armed: bool = False    # the same hold, released at the first arming instead
     seed: int = 1
     pose_hz: float = 15.0
     pose_frame: str = "body"
@@ -278,7 +280,7 @@ class SimArduSub:
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
         self._next_truth = 0.0
-        self._t_armed = None            # sim time of the first arming (freeze_until_armed)
+        self._t_release = None          # sim time the motors first turned (hold_until_thrust)
 
     def _open(self):
         for spec in self.cfg.listen:
@@ -668,12 +670,12 @@ class SimArduSub:
             self._flush_events()
         self.servo_pwm = self.chain.pwm
         self._t_last = t
-        if self.cfg.freeze_until_armed and self._t_armed is None:
-            if not self.pilot.armed:
-                self.stats["frozen_steps"] = self.stats.get("frozen_steps", 0) + 1
+        if self._holding():
+            if self.pilot.armed and (self.cfg.freeze_until_armed or any(p != 1500 for p in self.servo_pwm)):
+                self._t_release = t - h         # this loop's thrust is the first that acts
             else:
-                self._t_armed = t
-        if not (self.cfg.freeze_until_armed and self._t_armed is None):
+                self.stats["held_steps"] = self.stats.get("held_steps", 0) + 1
+        if not self._holding():
             self.plant.advance(tau, h)
         self.stats["steps"] += 1
         self._meas = None
@@ -720,11 +722,14 @@ class SimArduSub:
                       tuple(float(x) for x in v_W), tuple(float(x) for x in R_to_euler(R)))
         return self._meas
 
+    def _holding(self) -> bool:
+        return (self.cfg.hold_until_thrust or self.cfg.freeze_until_armed) and self._t_release is None
+
     def _obj_time(self, t: float) -> float:
-        """The object's clock: sim time, or with freeze_until_armed time since the first arm."""
-        if not self.cfg.freeze_until_armed:
+        """The object's clock: sim time, or with a hold the time since the release."""
+        if not (self.cfg.hold_until_thrust or self.cfg.freeze_until_armed):
             return t
-        return 0.0 if self._t_armed is None else t - self._t_armed
+        return 0.0 if self._t_release is None else t - self._t_release
 
     def _object(self, t: float, now: float):
         if self.pose_sink is None:
@@ -858,9 +863,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--pose-hz", type=float, default=d.pose_hz)
     ap.add_argument("--pose-frame", choices=("body", "world"), default=d.pose_frame)
+    ap.add_argument("--hold-until-thrust", action="store_true",
+                    help="hold the vehicle at its start and the object's clock at 0 until the motors first turn "
+                         "(dry runs comparable with the offline runner; not ArduSub behaviour)")
     ap.add_argument("--freeze-until-armed", action="store_true",
-                    help="hold the vehicle at its start and the object's clock at 0 until the first arming "
-                         "(for comparisons with the offline runner; not ArduSub behaviour)")
+                    help="the same hold, released at the first arming (the vehicle then drifts until engaged)")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     ap.add_argument("--loop-hz", type=float, default=d.loop_hz)
     return ap
@@ -870,7 +877,9 @@ def config_from_args(args) -> SimConfig:
     return SimConfig(listen=tuple(args.listen) if args.listen else SimConfig().listen, sysid=args.sysid,
                      gcs_sysid=args.gcs_sysid, gcs_sysid_hi=args.gcs_sysid_hi, frame=args.frame, js_gain_default=args.gain,
                      fs_pilot_input=args.fs_pilot_input, fs_pilot_timeout_s=args.fs_pilot_timeout,
-                     noise=args.noise, seed=args.seed, freeze_until_armed=args.freeze_until_armed, pose_hz=args.pose_hz, pose_frame=args.pose_frame,
+                     noise=args.noise, seed=args.seed, hold_until_thrust=args.hold_until_thrust,
+                     freeze_until_armed=args.freeze_until_armed,
+                     pose_hz=args.pose_hz, pose_frame=args.pose_frame,
                      loop_hz=args.loop_hz)
 
 

@@ -223,11 +223,11 @@ def test_garbage_bytes_are_counted_and_the_link_keeps_running(udp_pair):
         sock.sendto(junk[:7] + buf[:-3], peer.conn.destination_addr)
         peer.conn.mav.attitude_quaternion_send(1000 + k, 1, 0, 0, 0, 0, 0, k * 0.01)
         good += 1
-    assert wait_for(lambda: link.received.get("ATTITUDE_QUATERNION", 0) >= good - 2, timeout=3)
+    assert wait_for(lambda: link.attitude is not None and abs(link.attitude.w_B[2] - 0.49) < 1e-6, timeout=3)
+    assert link.received["ATTITUDE_QUATERNION"] >= good - 2     # UDP may lose a few under load
     c = link.counters()
     assert c["garbage_bytes"] > 1000 and c["rejected"].get("bad_data", 0) > 10
     assert link._thread.is_alive()
-    assert abs(link.attitude.w_B[2] - 0.49) < 1e-6       # the last good sample is the newest
     peer.heartbeat(armed=True)
     assert wait_for(lambda: link.status.armed)
 

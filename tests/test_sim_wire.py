@@ -444,19 +444,40 @@ def test_truth_sink_at_100_hz_on_the_monotonic_clock():
     np.testing.assert_allclose(got[0]["p_WC"], [0.0, 0.0, 2.0], atol=1e-3)
 
 
-def test_freeze_until_armed_holds_vehicle_and_object_clock(make_sim, peers):
+def test_hold_until_thrust_holds_vehicle_and_object_clock(make_sim, peers):
+    truth = []
+    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",), hold_until_thrust=True), truth_sink=truth.append).start()
+    try:
+        gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+        assert recv(gcs, "HEARTBEAT") is not None
+        assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+        for _ in range(20):                      # armed, neutral input: still held
+            gcs.mav.manual_control_send(1, 0, 0, 500, 0, 0)
+            time.sleep(0.01)
+        held = list(truth)
+        assert len(held) > 10
+        assert all(r["p_WB"] == [5.0, 0.0, 1.0] and r["p_WC"] == held[0]["p_WC"] for r in held)
+        for _ in range(20):
+            gcs.mav.manual_control_send(1, 0, 0, 700, 0, 0)
+            time.sleep(0.01)
+        after = truth[len(held):]
+        assert after and after[-1]["p_WC"] != held[0]["p_WC"]      # the object's clock runs
+        assert after[-1]["p_WB"][2] < 1.0                           # the vehicle climbs
+    finally:
+        sim.close()
+
+
+def test_freeze_until_armed_releases_at_arming(make_sim, peers):
     truth = []
     sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",), freeze_until_armed=True), truth_sink=truth.append).start()
     try:
         gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
         assert recv(gcs, "HEARTBEAT") is not None
-        time.sleep(0.3)
-        frozen = list(truth)
-        assert all(r["p_WB"] == [5.0, 0.0, 1.0] and r["p_WC"] == frozen[0]["p_WC"] for r in frozen)
+        time.sleep(0.2)
+        held = list(truth)
+        assert all(r["p_WB"] == [5.0, 0.0, 1.0] and r["p_WC"] == held[0]["p_WC"] for r in held)
         assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
-        time.sleep(0.3)
-        after = truth[len(frozen):]
-        assert after and after[-1]["p_WC"] != frozen[0]["p_WC"]     # the object moves from its start
-        assert after[-1]["p_WB"] != [5.0, 0.0, 1.0]                 # so does the vehicle (+2 N buoyancy)
+        time.sleep(0.2)
+        assert truth[-1]["p_WC"] != held[0]["p_WC"] and truth[-1]["p_WB"] != [5.0, 0.0, 1.0]
     finally:
         sim.close()

@@ -557,8 +557,7 @@ class MavlinkLink:
         self._active_since: float | None = None
         self._last_active_send = 0.0
         self._armed_since: float | None = None
-        self._servo_nonneutral_t: float | None = None
-        self._servo_count_since_active = 0
+        self._servo_recent: deque = deque(maxlen=512)   # (t, any motor off neutral), by sample time
         self.input_ignored: str | None = None           # the report, while it holds
         self.input_ignored_events = 0
         self.diagnostics: deque = deque(maxlen=32)      # (t, text): things a user should read
@@ -738,7 +737,6 @@ class MavlinkLink:
         if active:
             if self._active_since is None or t_sent - self._last_active_send > 0.5:
                 self._active_since = t_sent
-                self._servo_count_since_active = 0
             self._last_active_send = t_sent
         else:
             self._active_since = None
@@ -1029,10 +1027,7 @@ class MavlinkLink:
         tol = self.settings.servo_neutral_tol_us
         # motors 1-8: between them every axis but pitch on the 6-motor frame; an output 7/8
         # used for something else (lights) can only hide the symptom, never fake it
-        if any(p != 0 and abs(p - 1500) > tol for p in pwm[:8]):
-            self._servo_nonneutral_t = t_rx
-        if self._active_since is not None and t_rx > self._active_since:
-            self._servo_count_since_active += 1
+        self._servo_recent.append((t, any(p != 0 and abs(p - 1500) > tol for p in pwm[:8])))
 
     def _on_named_value_float(self, m, t_rx):
         name = m.name.decode(errors="replace") if isinstance(m.name, bytes) else str(m.name)
@@ -1176,13 +1171,16 @@ class MavlinkLink:
         if not active:
             return
         since = max(self._active_since, self._armed_since)
-        responded = self._servo_nonneutral_t is not None and self._servo_nonneutral_t > since
-        if responded:
+        # only servo samples *measured* (autopilot stamp, through the clock rule) after our
+        # commands had time to act: sec. 8 saw 6-22 ms; 0.1 s leaves room. A slow or starved
+        # autopilot then delays the verdict instead of faking one.
+        after = [nn for t, nn in self._servo_recent if t > since + 0.1]
+        if any(after):
             if self.input_ignored is not None:
                 self.diagnostics.append((now, "pilot input is reaching the motors again"))
             self.input_ignored = None
             return
-        if now - since < s.ignored_input_window_s or self._servo_count_since_active < 2:
+        if now - since < s.ignored_input_window_s or len(after) < 5:
             return
         if self.input_ignored is None:
             self.input_ignored_events += 1
