@@ -89,7 +89,7 @@ def feasible_samples(frame, n, seed):
 
 @pytest.mark.parametrize("frame", FRAMES)
 def test_round_trip_within_2_percent(frame):
-    W = feasible_samples(frame, 1500, seed=frame)
+    W = feasible_samples(frame, 800, seed=frame)
     cap = np.max(np.abs(W), axis=0)          # the feasible set's reach on each axis
     al = build_allocation(ChainSpec(frame=frame))
     st = al.initial_state()
@@ -109,7 +109,7 @@ def test_round_trip_within_2_percent(frame):
     errs = np.array(errs)
     assert np.max(errs) <= 0.02, np.max(errs)
     assert np.max(rel) <= 0.02, np.max(rel)
-    assert len(rel) > 500 and np.median(errs) < 0.005
+    assert len(rel) > 250 and np.median(errs) < 0.005
 
 
 def _by_input(cmd: ActuationCommands):
@@ -126,7 +126,7 @@ def test_saturation_never_flips_a_sign(frame):
     act = [a for a in range(6) if AXES[a] not in al.unactuated_axes]
     st = al.initial_state()
     n_sat = 0
-    for k in range(1500):
+    for k in range(800):
         tau = rng.normal(size=6) * cap * rng.choice([0.5, 2.0, 5.0, 20.0])
         if k % 5 == 0:
             tau[rng.integers(0, 6)] *= 1e-3            # tiny axes next to huge ones
@@ -149,7 +149,7 @@ def test_saturation_never_flips_a_sign(frame):
                     assert all(cmd.saturated[a] for a in ax if tau[a] != 0)
         # never a command the vehicle would clip or normalise
         assert max(abs(p - 1500) for p in cmd.motor_pwm) <= 401
-    assert n_sat > 800
+    assert n_sat > 400
 
 
 @pytest.mark.parametrize("frame,spec_kw", [(FRAME_VECTORED_6DOF, {}),

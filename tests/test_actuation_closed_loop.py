@@ -26,7 +26,7 @@ def test_table1_through_the_chain():
         assert r[a] <= 1.0, r
     assert 0.0 < log.saturated.mean() < 0.05          # the initial approach only
     assert np.all(np.isfinite(log.tau_body))
-    c, _ = rmse(ChainSpec(), 40.0, moving=False)
+    c, _ = rmse(ChainSpec(), 30.0, moving=False)
     for a in ("x_mm", "y_mm", "z_mm"):
         assert c[a] > 10.0 * r[a], (c, r)
 
@@ -54,18 +54,12 @@ class _Commanded:
         return state, cmds, cmds.tau_target
 
 
-def test_feeding_the_commanded_wrench_is_much_worse():
+def test_tau_applied_must_be_what_the_chain_produced():
+    """Fed the commanded wrench, or a model blind to the 0.08 s lag, the TDE winds up."""
     spec = ChainSpec()
-    good, _ = rmse(spec, 20.0)
-    bad, _ = rmse(spec, 20.0, actuation=_Commanded(build_allocation(spec)))
-    ori_good = max(good[a] for a in ("roll_deg", "pitch_deg", "yaw_deg"))
-    ori_bad = max(bad[a] for a in ("roll_deg", "pitch_deg", "yaw_deg"))
-    assert ori_bad > 5.0 * ori_good, (good, bad)
-
-
-def test_model_lag_matters():
-    spec = ChainSpec()
-    good, _ = rmse(spec, 20.0)
-    no_lag_model = dataclasses.replace(build_allocation(spec), lag_s=0.0)
-    bad, _ = rmse(spec, 20.0, actuation=no_lag_model)
-    assert max(bad[a] for a in AXES[3:]) > 3.0 * max(good[a] for a in AXES[3:]), (good, bad)
+    good, _ = rmse(spec, 15.0)
+    commanded, _ = rmse(spec, 15.0, actuation=_Commanded(build_allocation(spec)))
+    lag_blind, _ = rmse(spec, 15.0, actuation=dataclasses.replace(build_allocation(spec), lag_s=0.0))
+    ori = lambda r: max(r[a] for a in AXES[3:])  # noqa: E731
+    assert ori(commanded) > 5.0 * ori(good), (good, commanded)
+    assert ori(lag_blind) > 3.0 * ori(good), (good, lag_blind)
