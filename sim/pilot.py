@@ -18,11 +18,20 @@ than MANUAL. Time is passed in explicitly (seconds); nothing here reads a clock.
 """
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 
 import numpy as np
 
 _f32 = np.float32
+_S32 = struct.Struct("<f")
+
+
+def r32(x: float) -> float:
+    """x rounded to the nearest float32. Each C float operation done in float64 and rounded
+    this way gives the float32 result exactly (for + - * / double rounding is innocuous since
+    53 >= 2*24 + 2); plain floats are several times faster than numpy scalars."""
+    return _S32.unpack(_S32.pack(x))[0]
 
 # RC channel map (ArduSub/radio.cpp init_rc_in; ardusub.md section 2), 1-based
 CH_PITCH, CH_ROLL, CH_THROTTLE, CH_YAW, CH_FORWARD, CH_LATERAL = 1, 2, 3, 4, 5, 6
@@ -133,17 +142,18 @@ def manual_control_channels(gain: float, thr_gain: float, x: int, y: int, z: int
                 CH_THROTTLE: z * ts + (1500.0 - 500.0 * ts),
                 CH_YAW: r * rs + 1500.0, CH_FORWARD: x * rs + 1500.0, CH_LATERAL: y * rs + 1500.0}
         return {k: (min(max(v, RC_MIN), RC_MAX) if limits else v) for k, v in vals.items()}
-    rpy_scale = _f32(0.4 * float(_f32(gain)))                 # double product stored to float
-    thr_scale = _f32(0.8 * float(_f32(gain)) * float(_f32(thr_gain)))
-    thr_base = _to_int16(_f32(1500) - _f32(500) * thr_scale)   # int16_t throttleBase
+    g = r32(gain)
+    rpy_scale = r32(0.4 * g)                                   # double product stored to float
+    thr_scale = r32(0.8 * g * r32(thr_gain))
+    thr_base = _to_int16(r32(1500.0 - r32(500.0 * thr_scale)))  # int16_t throttleBase
     c = lambda v: _constrain_int16(v, limits=limits)            # noqa: E731
     return {
         CH_PITCH: c(s + 0 + 1500),            # int arithmetic, then int16 (wraps for huge s)
         CH_ROLL: c(t + 0 + 1500),
-        CH_THROTTLE: c(_f32(z) * thr_scale + _f32(thr_base)),
-        CH_YAW: c(_f32(r) * rpy_scale + _f32(1500)),
-        CH_FORWARD: c(_f32(x) * rpy_scale + _f32(1500)),
-        CH_LATERAL: c(_f32(y) * rpy_scale + _f32(1500)),
+        CH_THROTTLE: c(r32(r32(z * thr_scale) + thr_base)),
+        CH_YAW: c(r32(r32(r * rpy_scale) + 1500.0)),
+        CH_FORWARD: c(r32(r32(x * rpy_scale) + 1500.0)),
+        CH_LATERAL: c(r32(r32(y * rpy_scale) + 1500.0)),
     }
 
 
@@ -151,10 +161,10 @@ def norm_input(pwm, trim=RC_TRIM, lo=RC_MIN, hi=RC_MAX, *, limits: bool = True):
     """RC_Channel::norm_input (float32, no dead zone): (pwm - trim)/(max - trim) above trim,
     (pwm - trim)/(trim - min) below, constrained to -1..1."""
     if pwm < trim:
-        v = _f32(pwm - trim) / _f32(trim - lo)
+        v = r32(r32(pwm - trim) / (trim - lo))
     else:
-        v = _f32(pwm - trim) / _f32(hi - trim)
-    return min(max(v, _f32(-1.0)), _f32(1.0)) if limits else v
+        v = r32(r32(pwm - trim) / (hi - trim))
+    return min(max(v, -1.0), 1.0) if limits else v
 
 
 def manual_mode_inputs(radio_in, acro_yaw_p: float = ACRO_YAW_P_DEFAULT, *, limits: bool = True) -> tuple:
@@ -162,9 +172,9 @@ def manual_mode_inputs(radio_in, acro_yaw_p: float = ACRO_YAW_P_DEFAULT, *, limi
     motor library, float32. Throttle is set as (norm + 1)/2 and read back bidirectionally as
     2 (throttle - 0.5) (no throttle filter: plain arming in MANUAL has none, section 8)."""
     n = lambda ch: norm_input(radio_in[ch - 1], limits=limits)  # noqa: E731
-    yaw = n(CH_YAW) * _f32(acro_yaw_p) / _f32(ACRO_YAW_P_DEFAULT)
-    thr_in = (n(CH_THROTTLE) + _f32(1.0)) / _f32(2.0)
-    thr = _f32(2.0) * (thr_in - _f32(0.5))
+    yaw = r32(r32(n(CH_YAW) * r32(acro_yaw_p)) / ACRO_YAW_P_DEFAULT)
+    thr_in = r32(r32(n(CH_THROTTLE) + 1.0) / 2.0)
+    thr = r32(2.0 * r32(thr_in - 0.5))
     return (n(CH_ROLL), n(CH_PITCH), yaw, thr, n(CH_FORWARD), n(CH_LATERAL))
 
 

@@ -23,6 +23,8 @@ import numpy as np
 
 import relsvc as _relsvc
 
+from .pilot import r32
+
 FRAME_VECTORED = 1          # FRAME_CONFIG 1: SUB_FRAME_VECTORED, BlueROV2 (6 thrusters)
 FRAME_VECTORED_6DOF = 2     # FRAME_CONFIG 2: SUB_FRAME_VECTORED_6DOF, BlueROV2 Heavy (8 thrusters)
 
@@ -162,7 +164,16 @@ class T200:
             pwm, F = close_dead_band(pwm, F)
         return T200(tuple(float(p) for p in pwm), tuple(float(f) for f in F), limits)
 
+    def __post_init__(self):
+        # thrust at every integer PWM 1100..1900 (the outputs are integers): one list lookup
+        object.__setattr__(self, "_int", tuple(self._interp(float(q)) for q in range(1100, 1901)))
+
     def thrust(self, pwm: float) -> float:
+        if pwm.__class__ is int and 1100 <= pwm <= 1900:
+            return self._int[pwm - 1100]
+        return self._interp(pwm)
+
+    def _interp(self, pwm: float) -> float:
         p, F = self.pwm_us, self.thrust_N
         if pwm <= p[0] or pwm >= p[-1]:
             if self.limits:
@@ -184,9 +195,6 @@ class T200:
 # ------------------------------------------------------------------------------------------
 # AP_Motors6DOF (MANUAL mode)
 # ------------------------------------------------------------------------------------------
-_f32 = np.float32
-
-
 @dataclass(frozen=True)
 class Motors6DOF:
     """AP_Motors6DOF::output_armed_stabilizing_vectored[_6dof] and output_to_motors, in float32.
@@ -214,54 +222,62 @@ class Motors6DOF:
         if len(dirs) != n or any(d not in (1, -1) for d in dirs):
             raise ValueError(f"MOT_n_DIRECTION must be {n} values of +1/-1, got {dirs!r}")
         object.__setattr__(self, "directions", tuple(int(d) for d in dirs))
-        f = np.array(FACTORS[self.frame], dtype=np.float32)
-        object.__setattr__(self, "_fac", tuple(f[:, j].copy() for j in range(6)))
+        object.__setattr__(self, "_fac", FACTORS[self.frame])
+
+    @property
+    def _rows(self):
+        return self._fac
 
     @property
     def n_motors(self) -> int:
         return len(self.directions)
 
-    def mix(self, roll, pitch, yaw, throttle, forward, lateral) -> np.ndarray:
-        """_thrust_rpyt_out (float32, one per motor)."""
-        Rf, Pf, Yf, Tf, Ff, Lf = self._fac
-        r, p, y = _f32(roll), _f32(pitch), _f32(yaw)
-        thr, fwd, lat = _f32(throttle), _f32(forward), _f32(lateral)
-        one = _f32(1.0)
-        if self.limits:   # "sanity check throttle": |thr| <= _throttle_thrust_max (= 1)
-            thr = min(max(thr, -one), one)
-        rev = np.array(self.directions, dtype=np.float32)
+    def mix(self, roll, pitch, yaw, throttle, forward, lateral) -> list:
+        """_thrust_rpyt_out (one per motor): every float operation rounded to float32 as the
+        C++ does (plain floats and r32, several times faster than numpy scalars)."""
+        fac = self._rows
+        r, p, y = float(roll), float(pitch), float(yaw)
+        thr, fwd, lat = float(throttle), float(forward), float(lateral)
+        lim_on = self.limits
+        if lim_on:   # "sanity check throttle": |thr| <= _throttle_thrust_max (= 1)
+            thr = -1.0 if thr < -1.0 else (1.0 if thr > 1.0 else thr)
+        rev = self.directions
+        out = []
         if self.frame == FRAME_VECTORED_6DOF:
-            rpt = r * Rf + p * Pf + thr * Tf
-            yfl = y * Yf + fwd * Ff + lat * Lf
-            if self.limits:
-                rpt_max = max(one, _f32(np.max(np.abs(rpt))))
-                yfl_max = max(one, _f32(np.max(np.abs(yfl))))
-                out = rev * (rpt / rpt_max + yfl / yfl_max)
-                return np.clip(out, -one, one)
-            return rev * (rpt + yfl)
+            # factors are 0/+-1, so the products are exact; the sums are rounded left to right
+            rpt = [r32(r32(r * f[0] + p * f[1]) + thr * f[3]) for f in fac]
+            yfl = [r32(r32(y * f[2] + fwd * f[4]) + lat * f[5]) for f in fac]
+            if not lim_on:
+                return [r32(d * r32(a + b)) for d, a, b in zip(rev, rpt, yfl)]
+            rm = max(1.0, max(abs(v) for v in rpt))
+            ym = max(1.0, max(abs(v) for v in yfl))
+            for d, a, b in zip(rev, rpt, yfl):
+                o = r32(d * r32(r32(a / rm) + r32(b / ym)))
+                out.append(-1.0 if o < -1.0 else (1.0 if o > 1.0 else o))
+            return out
         # SUB_FRAME_VECTORED: forward/vertical coupling limit, then clip (no normalisation)
-        rpy = r * Rf + p * Pf + y * Yf
-        lim = one - _f32(self.fv_cplng_k) * _f32(abs(thr))
-        if lim < 0:
-            lim = _f32(0.0)
-        fwd_i = np.full(len(rpy), fwd, dtype=np.float32)
-        if fwd != 0 and self.limits:
-            for i in range(len(rpy)):
-                cd = _FWD_COUPLING_DIRECTION[i]
-                if cd != 0 and (fwd < 0) == (cd < 0):
-                    fwd_i[i] = min(max(fwd, -lim), lim)
-        lin = thr * Tf + fwd_i * Ff + lat * Lf
-        out = rev * (rpy + lin)
-        return np.clip(out, -one, one) if self.limits else out
+        lim = r32(1.0 - r32(r32(self.fv_cplng_k) * abs(thr)))
+        if lim < 0.0:
+            lim = 0.0
+        for i, f in enumerate(fac):
+            rpy = r32(r32(r * f[0] + p * f[1]) + y * f[2])
+            fw = fwd
+            cd = _FWD_COUPLING_DIRECTION[i]
+            if lim_on and fwd != 0.0 and cd != 0 and (fwd < 0) == (cd < 0):
+                fw = -lim if fwd < -lim else (lim if fwd > lim else fwd)
+            lin = r32(r32(thr * f[3] + fw * f[4]) + lat * f[5])
+            o = r32(rev[i] * r32(rpy + lin))
+            if lim_on:
+                o = -1.0 if o < -1.0 else (1.0 if o > 1.0 else o)
+            out.append(o)
+        return out
 
     def pwm(self, out) -> list:
         """calc_thrust_to_pwm: 1500 + out * (MAX - 1500 or 1500 - MIN), truncated toward zero."""
-        up, dn = _f32(self.pwm_max - 1500), _f32(1500 - self.pwm_min)
-        res = []
-        for o in np.asarray(out, dtype=np.float32):
-            v = _f32(1500) + o * (up if o > 0 else dn)
-            res.append(int(v) if self.truncate else float(v))
-        return res
+        up, dn = float(self.pwm_max - 1500), float(1500 - self.pwm_min)
+        if self.truncate:
+            return [int(r32(1500.0 + r32(o * (up if o > 0 else dn)))) for o in out]
+        return [r32(1500.0 + r32(o * (up if o > 0 else dn))) for o in out]
 
     def neutral_pwm(self) -> list:
         """Disarmed (SHUT_DOWN / GROUND_IDLE with no spin-up idle): 1500 on every motor."""
