@@ -98,63 +98,77 @@ def _read_topics(path: Path, want: tuple) -> tuple[dict, bool | None, str | None
     with LogReader's meaning. Same records as LogReader.messages, read faster: mcap's
     StreamReader hands over whole chunks (CRC checked), and their records are walked with
     struct offsets, decoding only the wanted messages; per record that is a few microseconds
-    instead of tens (a 10-minute log has 240 000 records)."""
-    import struct
-    from mcap.stream_reader import StreamReader
-    loads = _json_loads()
-    out: dict[str, list] = {t: [] for t in want}
-    channels: dict[int, str | None] = {}
-    complete, error = None, None
-    u16, u32, u64 = struct.Struct("<H").unpack_from, struct.Struct("<I").unpack_from, struct.Struct("<Q").unpack_from
+    instead of tens (a 10-minute log has 240 000 records).
 
-    def channel(cid, topic, enc):
-        channels[cid] = topic if (topic in out and enc == "json") else None
+    The decoded records are millions of small objects without cycles: with the cyclic
+    collector on, its passes over the growing heap cost more than the decoding itself (a
+    10-minute log: 14 s of 18 s), so it is off while reading and restored after."""
+    return _without_gc(_TopicReader(want).read)(path)
 
-    def message(cid, payload):
-        topic = channels.get(cid)
+
+class _TopicReader:
+    def __init__(self, want: tuple):
+        import struct
+        self.loads = _json_loads()
+        self.out: dict[str, list] = {t: [] for t in want}
+        self.channels: dict[int, str | None] = {}
+        self.u16 = struct.Struct("<H").unpack_from
+        self.u32 = struct.Struct("<I").unpack_from
+        self.u64 = struct.Struct("<Q").unpack_from
+
+    def channel(self, cid: int, topic: str, enc: str) -> None:
+        self.channels[cid] = topic if (topic in self.out and enc == "json") else None
+
+    def message(self, cid: int, payload) -> None:
+        topic = self.channels.get(cid)
         if topic is not None:
             try:
-                out[topic].append(loads(payload))
+                self.out[topic].append(self.loads(payload))
             except ValueError:
                 pass                # cannot happen with our writer; not data either way
 
-    with open(path, "rb") as f:
-        it = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=1 << 28).records
-        while True:
-            try:
-                rec = next(it)
-                name = type(rec).__name__
-                if name == "Chunk":
-                    data = _decompress(rec)
-                    pos, n = 0, len(data)
-                    while pos < n:
-                        op = data[pos]
-                        (ln,) = u64(data, pos + 1)
-                        body, pos = pos + 9, pos + 9 + ln
-                        if pos > n:
-                            raise ValueError("record runs past the end of its chunk")
-                        if op == 0x05:
-                            message(u16(data, body)[0], data[body + 22:pos])
-                        elif op == 0x04:
-                            cid = u16(data, body)[0]
-                            (tl,) = u32(data, body + 4)
-                            topic = data[body + 8:body + 8 + tl].decode()
-                            (el,) = u32(data, body + 8 + tl)
-                            enc = data[body + 12 + tl:body + 12 + tl + el].decode()
-                            channel(cid, topic, enc)
-                elif name == "Channel":
-                    channel(rec.id, rec.topic, rec.message_encoding)
-                elif name == "Message":
-                    message(rec.channel_id, rec.data)
-                elif name == "Footer":
-                    complete, error = True, None
-            except StopIteration:
-                break
-            except Exception as e:  # EndOfFile, CRC, zstd, struct errors: a torn or damaged log
-                complete = False
-                error = f"log ends early (killed writer or damaged file): {type(e).__name__} at byte {f.tell()}: {e}"
-                break
-    return out, complete, error
+    def chunk(self, data: bytes) -> None:
+        u16, u32, u64 = self.u16, self.u32, self.u64
+        pos, n = 0, len(data)
+        while pos < n:
+            op = data[pos]
+            (ln,) = u64(data, pos + 1)
+            body, pos = pos + 9, pos + 9 + ln
+            if pos > n:
+                raise ValueError("record runs past the end of its chunk")
+            if op == 0x05:              # Message: channel u16, sequence u32, 2 x time u64, data
+                self.message(u16(data, body)[0], data[body + 22:pos])
+            elif op == 0x04:            # Channel: id u16, schema u16, topic, encoding, metadata
+                (tl,) = u32(data, body + 4)
+                (el,) = u32(data, body + 8 + tl)
+                self.channel(u16(data, body)[0], data[body + 8:body + 8 + tl].decode(),
+                             data[body + 12 + tl:body + 12 + tl + el].decode())
+
+    def read(self, path: Path):
+        from mcap.stream_reader import StreamReader
+        complete, error = None, None
+        with open(path, "rb") as f:
+            it = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=1 << 28).records
+            while True:
+                try:
+                    rec = next(it)
+                    name = type(rec).__name__
+                    if name == "Chunk":
+                        self.chunk(_decompress(rec))
+                    elif name == "Channel":
+                        self.channel(rec.id, rec.topic, rec.message_encoding)
+                    elif name == "Message":
+                        self.message(rec.channel_id, rec.data)
+                    elif name == "Footer":
+                        complete, error = True, None
+                except StopIteration:
+                    break
+                except Exception as e:  # EndOfFile, CRC, zstd, struct errors: torn or damaged
+                    complete = False
+                    error = (f"log ends early (killed writer or damaged file): {type(e).__name__} "
+                             f"at byte {f.tell()}: {e}")
+                    break
+        return self.out, complete, error
 
 
 def load(path: str | Path) -> LogData:
@@ -460,6 +474,26 @@ def _innov(d: np.ndarray) -> dict:
             "norm_max": float(n.max())}
 
 
+def _without_gc(f):
+    """Run f with the cyclic garbage collector off: the analysis builds hundreds of thousands
+    of short lists without cycles, and the collector's passes over a heap that holds a whole
+    decoded log cost as much as the work (reference counting still frees everything)."""
+    import functools
+    import gc
+
+    @functools.wraps(f)
+    def wrapper(*a, **kw):
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            return f(*a, **kw)
+        finally:
+            if enabled:
+                gc.enable()
+    return wrapper
+
+
+@_without_gc
 def mission_metrics(ticks: list, truth: list | None = None, events: list | None = None,
                     recorder: list | None = None) -> dict:
     """Table 1's record M over the engaged ticks plus the operator's figures."""

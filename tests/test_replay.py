@@ -15,6 +15,28 @@ from relsvc.io.recorder import TICK_SCHEMA, Recorder
 GOLDEN = Path(__file__).parent / "data" / "golden.mcap"
 
 
+def _make_golden():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("make_golden", GOLDEN.parent / "make_golden.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory):
+    """A log like the golden one, written by the code under test: the replay machinery is
+    tested on it, so that an intended change of the controller's numerics fails only the
+    golden test (which says how to regenerate)."""
+    from relsvc.config import Config
+    from sim.logrun import recorded_run
+    g = _make_golden()
+    p = tmp_path_factory.mktemp("fresh") / "fresh.mcap"
+    recorded_run(Config(), p, duration_s=g.DURATION_S, engage_at_s=g.ENGAGE_AT_S,
+                 reference_change=g.REFERENCE_CHANGE, chunk_size=1 << 15)
+    return p
+
+
 def rewrite(src, dst, edit_tick=None, drop_event=None, chunk_size=1 << 20):
     """Copy a log record by record through the Recorder (a real MCAP written and read back),
     optionally changing one tick or dropping events."""
@@ -51,22 +73,32 @@ def test_golden_log_is_small_and_covers_every_case():
 def test_golden_log_replays_bit_for_bit(capsys):
     rc = R.main([str(GOLDEN), "--json"])
     res = json.loads(capsys.readouterr().out)
-    assert rc == 0
     assert res["ticks"] == len(A.load(GOLDEN).ticks) == 200
-    assert res["max_abs_diff"] == 0.0 and res["first_mismatch_tick"] is None
+    assert rc == 0 and res["max_abs_diff"] == 0.0 and res["first_mismatch_tick"] is None, (
+        f"the committed golden log no longer replays bit for bit ({res}): the controller's numerics "
+        "(core/, params.py, estimator, allocation) changed. If that was intended, regenerate it with "
+        "`.venv/bin/python tests/data/make_golden.py` and commit it; test_fresh_log_replays_bit_for_bit "
+        "tells whether the replay itself still works")
     assert all(v == 0.0 for v in res["fields"].values())
 
 
-def test_the_replay_notices_what_the_daemon_did(tmp_path):
-    d = A.load(GOLDEN)
+def test_fresh_log_replays_bit_for_bit(fresh, capsys):
+    rc = R.main([str(fresh), "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert rc == 0 and res["ticks"] == 200
+    assert res["max_abs_diff"] == 0.0 and res["first_mismatch_tick"] is None
+
+
+def test_the_replay_notices_what_the_daemon_did(fresh, tmp_path):
+    d = A.load(fresh)
     i_engage = [r["state"] for r in d.ticks].index("engaged")
     # a reset the daemon did not do (flag set on a later engaged tick): mismatch from there
     k_bad = i_engage + 50
-    p = rewrite(GOLDEN, tmp_path / "reset.mcap", edit_tick=lambda k, r: {**r, "reset": True} if k == k_bad else r)
+    p = rewrite(fresh, tmp_path / "reset.mcap", edit_tick=lambda k, r: {**r, "reset": True} if k == k_bad else r)
     res = R.replay(p)
     assert res["first_mismatch_tick"] == k_bad and res["max_abs_diff"] > 0
     # the reference command lost: the reference differs from its time on
-    p = rewrite(GOLDEN, tmp_path / "noref.mcap", drop_event=lambda e: e["kind"] == "command")
+    p = rewrite(fresh, tmp_path / "noref.mcap", drop_event=lambda e: e["kind"] == "command")
     res = R.replay(p)
     t_cmd = next(e["t_ns"] for e in d.events if e["kind"] == "command")
     k_cmd = next(k for k, r in enumerate(d.ticks) if r["t_ns"] >= t_cmd)
@@ -78,13 +110,13 @@ def test_the_replay_notices_what_the_daemon_did(tmp_path):
         tau = list(r["tau_req"])
         tau[2] = math.nextafter(tau[2], math.inf)
         return {**r, "tau_req": tau}
-    res = R.replay(rewrite(GOLDEN, tmp_path / "ulp.mcap", edit_tick=nudge))
+    res = R.replay(rewrite(fresh, tmp_path / "ulp.mcap", edit_tick=nudge))
     assert res["first_mismatch_tick"] == i_engage + 10
     assert 0 < res["max_abs_diff"] < 1e-12 and res["fields"]["commands"] == 0.0
 
 
-def test_torn_log_replays_up_to_its_last_chunk(tmp_path, capsys):
-    data = GOLDEN.read_bytes()
+def test_torn_log_replays_up_to_its_last_chunk(fresh, tmp_path, capsys):
+    data = fresh.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.6)])
     rc = R.main([str(cut), "--json"])
@@ -103,37 +135,37 @@ def test_unreadable_logs_are_refused_clearly(tmp_path, capsys):
         assert rc == 2 and str(p) in err and "Traceback" not in err
 
 
-def test_what_if_same_configuration_is_zero_and_other_gains_differ(tmp_path, capsys):
-    d = A.load(GOLDEN)
+def test_what_if_same_configuration_is_zero_and_other_gains_differ(fresh, tmp_path, capsys):
+    d = A.load(fresh)
     kd = d.config["controller"]["KD"]
-    rc = R.main([str(GOLDEN), "--json", "--set", f"controller.KD={json.dumps(kd)}"])
+    rc = R.main([str(fresh), "--json", "--set", f"controller.KD={json.dumps(kd)}"])
     same = json.loads(capsys.readouterr().out)
     assert rc == 0 and same["open_loop"] and same["ticks"] == 140
     assert all(v["max"] == 0.0 for key in ("tau_req", "tau_applied", "manual", "motor_pwm")
                for v in same[key].values())
-    rc = R.main([str(GOLDEN), "--json", "--set", "controller.KD=[6,6,6,6,6,6]"])
+    rc = R.main([str(fresh), "--json", "--set", "controller.KD=[6,6,6,6,6,6]"])
     other = json.loads(capsys.readouterr().out)
     assert rc == 0 and other["tau_req"]["X"]["rms"] > 0.01 and other["manual"]["x"]["max"] > 0
     # a configuration file: the compared controller
     f = tmp_path / "c.toml"
     f.write_text('[controller]\nvariant = "compared"\n')
-    rc = R.main([str(GOLDEN), "--config", str(f)])
+    rc = R.main([str(fresh), "--config", str(f)])
     out = capsys.readouterr().out
     assert rc == 0 and "open loop over 140 engaged ticks" in out
     # a bad key or value is named
-    rc = R.main([str(GOLDEN), "--set", "controller.KD=[1,2]"])
+    rc = R.main([str(fresh), "--set", "controller.KD=[1,2]"])
     assert rc == 2 and "controller.KD" in capsys.readouterr().err
-    rc = R.main([str(GOLDEN), "--set", "controller.nope=1"])
+    rc = R.main([str(fresh), "--set", "controller.nope=1"])
     assert rc == 2 and "controller.nope" in capsys.readouterr().err
 
 
-def test_what_if_known_answer_for_the_proportional_gain(tmp_path):
+def test_what_if_known_answer_for_the_proportional_gain(fresh, tmp_path):
     """On the tick right after the engage the TDE is unprimed (tau(t-L) = 0 after the reset) and
     the estimate is the logged one, so eq. (26) is linear in KP there: doubling KP changes the
     requested wrench by Mbar KP e_x exactly, which the replay must report."""
     from relsvc import config as config_mod
     from relsvc.records import decode
-    d = A.load(GOLDEN)
+    d = A.load(fresh)
     i = [r["state"] for r in d.ticks].index("engaged")
     r = d.ticks[i]
     cfg = config_mod.from_dict(d.config)
@@ -155,7 +187,7 @@ def test_what_if_known_answer_for_the_proportional_gain(tmp_path):
     assert got["tau"] == pytest.approx(expected, rel=1e-9, abs=1e-9)
 
 
-def test_record_builder_matches_the_daemons_record():
+def test_record_builder_matches_the_daemons_record(fresh):
     """relsvc.tickrecord builds the same record as Service._record (until the daemon calls it
     itself), on real step outputs."""
     from relsvc import config as config_mod
@@ -181,7 +213,7 @@ def test_record_builder_matches_the_daemons_record():
     class Link:
         attitude = Att()
 
-    d = A.load(GOLDEN)
+    d = A.load(fresh)
     cfg = config_mod.from_dict(d.config)
     params = step_params(cfg)
     state = initial_state(params)
