@@ -225,3 +225,50 @@ def test_bad_inputs_are_errors():
     tilted[4] = (0.3, 0.0, 0.95)            # a vertical that also pushes forward
     with pytest.raises(ValueError):
         Allocation.from_layout(2, pos, tilted, al.curve_pwm_us, al.curve_thrust_N)
+
+
+def test_reversed_motors_round_trip():
+    """MOT_n_DIRECTION = -1 on a motor whose thruster is mounted the other way: the same wrench
+    comes out, through the mirrored (weaker-forward) curve of that motor."""
+    d = (1, -1, 1, 1, -1, 1, 1, 1)
+    spec = ChainSpec(directions=d)
+    al = build_allocation(spec)
+    chain = build_chain(spec, 0.0025)
+    plain = build_allocation(ChainSpec())
+    rng = np.random.default_rng(5)
+    st = al.initial_state()
+    for _ in range(200):
+        tau = rng.normal(size=6) * np.array([6, 6, 6, 0.6, 0.6, 0.6])
+        st, cmd, _ = al.allocate(st, tau)
+        fwd = al.forward_static(cmd)
+        assert np.all(np.abs(fwd - tau) <= 0.02 * np.array([60, 60, 90, 35, 20, 16])), (tau, fwd)
+        # the vehicle's mixer with those directions gives the PWMs the model predicts
+        m = chain.motors
+        offs = tuple(c - 1500 for c in _by_input(cmd))
+        r, p, y, t, f, l = offs
+        radio = [1500 + p, 1500 + r, 1500 + t, 1500 + y, 1500 + f, 1500 + l] + [1500] * 10
+        assert tuple(m.pwm(m.mix(*manual_mode_inputs(radio)))) == cmd.motor_pwm
+        # a reversed motor runs mirrored around 1500 compared with the plain vehicle (up to
+        # the asymmetric curve's different inverse)
+        _, c0, _ = plain.allocate(plain.initial_state(), tau)
+        assert np.sign(cmd.motor_pwm[1] - 1500) * np.sign(c0.motor_pwm[1] - 1500) <= 0
+
+
+def test_uniform_fallback_when_coupling_alone_is_out_of_reach():
+    """Verticals with almost no roll lever arm cannot cancel the roll moment of large lateral
+    forces from the horizontals 8.5 cm below the centre: then one factor scales everything."""
+    pos, dirs = thruster_layout(2)
+    pos = list(pos)
+    for i in range(4, 8):
+        x, y, z = pos[i]
+        pos[i] = (x, 0.004 * np.sign(y), z)
+    base = build_allocation(ChainSpec())
+    al = Allocation.from_layout(2, pos, dirs, base.curve_pwm_us, base.curve_thrust_N)
+    st = al.initial_state()
+    tau = np.array([0.0, 40.0, 5.0, 0.0, 0.0, 0.0])
+    st, cmd, _ = al.allocate(st, tau)
+    assert cmd.scale[0] == cmd.scale[1] < 1.0
+    tgt, fwd = cmd.tau_target, al.forward_static(cmd)
+    np.testing.assert_allclose(tgt, cmd.scale[0] * tau, atol=1e-9)
+    assert fwd[1] > 0 and fwd[2] > 0
+    np.testing.assert_allclose(fwd, tgt, atol=0.3)
