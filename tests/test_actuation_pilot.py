@@ -247,3 +247,14 @@ def test_sitl_receiver_case_override_expires_no_failsafe():
     assert p.radio_in[4] == 1580
     p.update(4.0)
     assert p.radio_in[4] == 1500 and p.armed and not p.failsafe_pilot_input
+
+
+def test_r32_is_float32_rounding():
+    import numpy as np
+    from sim.pilot import r32
+    rng = np.random.default_rng(0)
+    for x in np.concatenate((rng.normal(size=2000) * 1e3, rng.integers(-400, 401, 500) / 400.0)):
+        assert r32(float(x)) == float(np.float32(x))
+    # one float32 operation emulated: 0.1f * 3 in float32 differs from the float64 product
+    a = r32(0.1)
+    assert r32(a * 3.0) == float(np.float32(a) * np.float32(3.0)) != a * 3.0
