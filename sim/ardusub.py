@@ -120,12 +120,15 @@ class SimConfig:
     thrust_lag_s: float = 0.08
     battery_v: float = 16.0
     noise: bool = False             # telemetry and object pose through sim/sensors.py
-    # Hold the vehicle at its start and the object's clock at 0 until the motors first turn
-    # (armed and a servo off 1500, i.e. the controller's first command): the mission then starts
-    # from the offline runner's initial conditions (sim/runner.py), so a dry run and an offline
-    # run of the same chain are comparable. Not ArduSub behaviour.
+    # Until the motors first turn (armed and a servo off 1500: the controller's first command)
+    # carry the vehicle rigidly with the object at the relative pose it starts in, so the
+    # mission starts from the offline runner's relative initial condition (sim/runner.py) while
+    # the object moves all along (the daemon's estimator sees a moving object from the start,
+    # not one that jumps into motion). Not ArduSub behaviour; for comparisons.
     hold_until_thrust: bool = False
-    freeze_until_armed: bool = False    # the same hold, released at the first arming instead
+    # Hold the vehicle at its start and the object's clock at 0 until the first arming (the
+    # vehicle then drifts until the controller engages). Not ArduSub behaviour.
+    freeze_until_armed: bool = False
     seed: int = 1
     pose_hz: float = 15.0
     pose_frame: str = "body"
@@ -275,12 +278,16 @@ class SimArduSub:
             # every call yields a sample: the wire decides the rates, the model only adds noise
             self.telemetry = sensors.VehicleTelemetry(sensors.TelemetryConfig(rate_hz=1e6, latency_s=0.0), seed=c.seed)
             self.pose_sensor = sensors.PoseSensor(sensors.PoseSensorConfig(frame=c.pose_frame, rate_hz=c.pose_hz),
-                                                  seed=c.seed + 1)
+                                                  seed=c.seed)   # as the offline Sensors seeds it
         self._meas = None               # (t, p, q, v_W, w_B) measured this loop
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
         self._next_truth = 0.0
-        self._t_release = None          # sim time the motors first turned (hold_until_thrust)
+        self._t_release = None          # sim time of the release (hold_until_thrust, freeze_until_armed)
+        om0 = c.obj.motion(0.0)
+        self._rel0 = (om0.R_WC.T @ (self.plant.p_WB - om0.p_WC), om0.R_WC.T @ self.plant.R_WB)
+        if c.hold_until_thrust:
+            self._carry(0.0)
 
     def _open(self):
         for spec in self.cfg.listen:
@@ -677,6 +684,8 @@ class SimArduSub:
                 self.stats["held_steps"] = self.stats.get("held_steps", 0) + 1
         if not self._holding():
             self.plant.advance(tau, h)
+        elif self.cfg.hold_until_thrust:
+            self._carry(t)
         self.stats["steps"] += 1
         self._meas = None
         self._object(t, now)
@@ -722,12 +731,21 @@ class SimArduSub:
                       tuple(float(x) for x in v_W), tuple(float(x) for x in R_to_euler(R)))
         return self._meas
 
+    def _carry(self, t: float):
+        """The vehicle at its initial pose relative to the object, moving rigidly with it."""
+        om = self.cfg.obj.motion(t)
+        P0, R_CB0 = self._rel0
+        r = om.R_WC @ P0
+        R_WB = om.R_WC @ R_CB0
+        v_W = om.v_WC + np.cross(om.w_WC, r)
+        self.plant.set_state(om.p_WC + r, R_WB, np.concatenate((R_WB.T @ v_W, R_WB.T @ om.w_WC)))
+
     def _holding(self) -> bool:
         return (self.cfg.hold_until_thrust or self.cfg.freeze_until_armed) and self._t_release is None
 
     def _obj_time(self, t: float) -> float:
-        """The object's clock: sim time, or with a hold the time since the release."""
-        if not (self.cfg.hold_until_thrust or self.cfg.freeze_until_armed):
+        """The object's clock: sim time, or with freeze_until_armed the time since the release."""
+        if not self.cfg.freeze_until_armed:
             return t
         return 0.0 if self._t_release is None else t - self._t_release
 
@@ -864,8 +882,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--pose-hz", type=float, default=d.pose_hz)
     ap.add_argument("--pose-frame", choices=("body", "world"), default=d.pose_frame)
     ap.add_argument("--hold-until-thrust", action="store_true",
-                    help="hold the vehicle at its start and the object's clock at 0 until the motors first turn "
-                         "(dry runs comparable with the offline runner; not ArduSub behaviour)")
+                    help="carry the vehicle with the object at its starting relative pose until the motors first "
+                         "turn (dry runs comparable with the offline runner; not ArduSub behaviour)")
     ap.add_argument("--freeze-until-armed", action="store_true",
                     help="the same hold, released at the first arming (the vehicle then drifts until engaged)")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")

@@ -444,25 +444,34 @@ def test_truth_sink_at_100_hz_on_the_monotonic_clock():
     np.testing.assert_allclose(got[0]["p_WC"], [0.0, 0.0, 2.0], atol=1e-3)
 
 
-def test_hold_until_thrust_holds_vehicle_and_object_clock(make_sim, peers):
+def test_hold_until_thrust_carries_the_vehicle_with_the_object(make_sim, peers):
+    from relsvc.core.so3 import quat_to_R
     truth = []
     sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",), hold_until_thrust=True), truth_sink=truth.append).start()
+
+    def rel(r):
+        R_WC = quat_to_R(r["q_WC"])
+        return R_WC.T @ (np.array(r["p_WB"]) - r["p_WC"]), R_WC.T @ quat_to_R(r["q_WB"])
     try:
         gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
         assert recv(gcs, "HEARTBEAT") is not None
         assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
-        for _ in range(20):                      # armed, neutral input: still held
+        for _ in range(20):                      # armed, neutral input: still carried
             gcs.mav.manual_control_send(1, 0, 0, 500, 0, 0)
             time.sleep(0.01)
         held = list(truth)
-        assert len(held) > 10
-        assert all(r["p_WB"] == [5.0, 0.0, 1.0] and r["p_WC"] == held[0]["p_WC"] for r in held)
-        for _ in range(20):
-            gcs.mav.manual_control_send(1, 0, 0, 700, 0, 0)
+        assert len(held) > 10 and held[-1]["p_WC"] != held[0]["p_WC"]     # the object moves
+        P0, R0 = rel(held[0])
+        for r in held:                                                   # the relative pose does not
+            P, R = rel(r)
+            np.testing.assert_allclose(P, P0, atol=1e-9)
+            np.testing.assert_allclose(R, R0, atol=1e-9)
+        np.testing.assert_allclose(P0, [0.0, -5.0, -1.0], atol=1e-9)   # the paper's start, in C
+        for _ in range(30):
+            gcs.mav.manual_control_send(1, 0, 0, 800, 0, 0)
             time.sleep(0.01)
-        after = truth[len(held):]
-        assert after and after[-1]["p_WC"] != held[0]["p_WC"]      # the object's clock runs
-        assert after[-1]["p_WB"][2] < 1.0                           # the vehicle climbs
+        P, _ = rel(truth[-1])
+        assert np.linalg.norm(P - P0) > 0.01                            # released: it flies on its own
     finally:
         sim.close()
 
