@@ -50,6 +50,7 @@ class RunLog:
     wall_s: float
     estimator: dict | None = None   # estimator error statistics (sensing chain), see _est_stats
     saturated: np.ndarray | None = None     # (N,) actuator chain: any axis saturated this tick
+    diverged_s: float | None = None  # set when the plant's state blew up: the run stopped there
 
     def metrics(self, dt: float) -> dict:
         eul, ang = orientation_errors(self.R_CB, self.R_d)
@@ -79,8 +80,12 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
         h_sub = dt / n_sub
         sat = []
     t0 = time.perf_counter()
+    diverged = None
     for k in range(n):
         t = k * dt
+        if not all(map(math.isfinite, plant.x)) or abs(plant.x[0]) + abs(plant.x[1]) + abs(plant.x[2]) > 1e4:
+            diverged = t        # the loop went unstable (e.g. the raw estimator): stop, say when
+            break
         obj = sc.obj.motion(t)
         veh = VehicleState(plant.p_WB, plant.R_WB, plant.nu)
         if sensors is None:
@@ -127,9 +132,12 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
         stats = _est_stats(est_rows)
         stats["pose_dropped"] = sensors.pose.dropped
         stats["rejections"] = {k: v for k, v in rejections(state.estimator).items() if v}
-    return RunLog(np.arange(n) * dt, a["pos_err"], a["R_CB"], a["R_d"], a["tau_req"], a["tau_body"],
+    n = len(a["pos_err"])
+    log = RunLog(np.arange(n) * dt, a["pos_err"], a["R_CB"], a["R_d"], a["tau_req"], a["tau_body"],
                   a["p_WB"], a["p_WC"], a["P_d"], wall, stats,
                   None if chain is None else np.array(sat, dtype=bool))
+    log.diverged_s = diverged
+    return log
 
 
 def _est_row(t, e, veh, obj, nu_last, dt):

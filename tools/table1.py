@@ -75,6 +75,9 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str = 
         # the compared controller gets the same sensing and estimator (it ignores the motion)
         log = run(sc, StepParams(moving_object=moving, actuation=actuation_for(spec), estimator=est))
         result["controllers"][name] = log.metrics(sc.control_dt_s)
+        if getattr(log, "diverged_s", None) is not None:
+            # metrics above cover only the ticks before the plant's state blew up
+            result["controllers"][name]["diverged_s"] = log.diverged_s
         if log.estimator is not None:
             result["controllers"][name]["estimator"] = log.estimator
             if name == "proposed":
@@ -97,7 +100,9 @@ def format_table(res: dict) -> str:
              f"{'controller':<18}" + "".join(f"{a:>11}" for a in AXES)]
     for name in ("proposed", "compared"):
         r = res["controllers"][name]["rmse"]
-        lines.append(f"{name + ' (ours)':<18}" + "".join(f"{r[a]:>11.3f}" for a in AXES))
+        lines.append(f"{name + ' (ours)':<18}" + "".join(f"{r[a]:>11.3f}" for a in AXES)
+                     + (f"   DIVERGED at {res['controllers'][name]['diverged_s']:.2f} s"
+                        if res["controllers"][name].get("diverged_s") is not None else ""))
         lines.append(f"{name + ' (paper)':<18}" + "".join(f"{PAPER[name][a]:>11.3f}" for a in AXES))
     p, c = res["controllers"]["proposed"]["rmse"], res["controllers"]["compared"]["rmse"]
     lines.append(f"{'ours 1/2 x 100 %':<18}" + "".join(f"{100 * p[a] / c[a]:>11.2f}" for a in AXES))

@@ -77,15 +77,17 @@ class EstimatorParams:
     vehicle_model: str = "kf"           # "kf" | "raw" (newest telemetry, TDC differences it)
     object_model: str = "kf"            # "kf" | "poly" | "raw"
     L: float = 0.01                     # control period (= TdcGains.L) [s]
-    # the inertia the twist filter predicts with (diagonal, 6, rigid body + added mass); None:
-    # the law's Mbar. See the module docstring for why a model closer to M matters.
-    model_inertia: tuple | None = None
+    # the inertia the twist filter predicts with (diagonal, 6: rigid body + added mass). The
+    # default is the BlueROV2 Heavy of Wu 2018 (shared/reference/bluerov2.md 1a: m 11.5 kg,
+    # I 0.16 kg m^2, added mass 5.5/12.7/14.57 kg, 0.12 kg m^2); None: the law's Mbar, which
+    # the module docstring shows to be far too small for this filter.
+    model_inertia: tuple | None = (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)
     # vehicle telemetry, as the filter assumes it (sim/sensors.py defaults)
     telemetry_rate_hz: float = 50.0
     velocity_noise_m_s: float = 0.02
     rate_noise_deg_s: float = 0.5
     twist_bandwidth_rad_s: float = 5.0     # observer bandwidth for H (sets the random walk)
-    rot_bandwidth_rad_s: float = 30.0
+    rot_bandwidth_rad_s: float = 120.0
     attitude_tau_s: float = 0.3
     position_tau_s: float = 2.0
     # object pose, as the filter assumes it
