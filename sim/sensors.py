@@ -21,7 +21,11 @@ Object pose (a camera or sonar recognition module):
 - pose of {C} in {B} (default: the camera is fixed to the body) or in {W}, 15 Hz, measured at
   `t`, delivered `latency_s` later (t_rx), position noise 0.01 m per axis, attitude noise
   0.5 deg per axis (a small rotation applied on the left), 2 % of samples dropped at random
-  and loss bursts (Poisson starts, `burst_rate_per_s`, uniform length in `burst_len_s`).
+  and loss bursts (Poisson starts, `burst_rate_per_s`, uniform length in `burst_len_s`). The
+  issue says "occasional"; the default is one burst every 45 s on average, 0.2-0.6 s long
+  (a brief occlusion). Longer ones are a setting away; 1 s gaps are in the estimator's tests,
+  and with one every 30 s of 0.3-1.0 s the sensing-chain RMSE rose from ~20 / 21 / 28 mm to
+  ~24 / 32 / 33 mm: coasting at 5 m from the object's centre with a 0.04 rad/s rate error.
 """
 from __future__ import annotations
 

@@ -4,50 +4,62 @@
 
 Pure (no clock, no I/O): the state is an immutable tuple tree, so the daemon, the offline
 runner and the replay give the same answer for the same samples. Every sample that is
-non-finite, malformed, not a rotation, from the future, older than the newest accepted one or
-too old is refused and counted (`rejections(state)`), never raised.
+malformed, non-finite, not a rotation, from the future, too old, or not newer than the newest
+accepted one of its stream is refused and counted (`rejections(state)`), never raised.
+All numbers below: the paper's 120 s mission, tools/table1.py --chain sensing, default
+sensing of sim/sensors.py, seed 1, x/y/z RMSE in mm and MTI_pos in N/s.
 
-Vehicle (eq. 1-4, 25). The law needs the body twist nu and, for the time-delay estimate, the
-acceleration nu_dot(t-L) of the last period. Telemetry velocity noise (0.02 m/s) differenced
-over L = 10 ms is 2.8 m/s^2 of acceleration noise, i.e. ~30 N through Mbar, and issue 4
-measured MTI_pos ~1700 N/s for it; a low-pass in the loop instead adds lag that the TDE turns
-into instability (100-300 mm). So each axis runs a two-state Kalman filter with the law's own
-model, Mbar nu_dot = tau(t-L) - H (eq. 12), H a random walk: the twist is predicted every tick
-with the wrench that really acted (no lag: a step in tau moves the estimate the same tick) and
-corrected by telemetry. The acceleration handed to the TDE is the model's,
-(tau(t-L) - H_hat)/Mbar, so eq. (25) reduces to H_hat and the telemetry noise reaches the
-wrench only through the slow H channel. With Mbar < M the estimator error still obeys
-s^2 + k1 s + (Mbar/M) k2 = 0, stable for any Mbar > 0 (the observer bandwidth just scales by
-Mbar/M). Measured on the paper's scenario (tools/table1.py --chain sensing, 120 s), with the
-KF object estimate below:
-    twist bandwidth  5 rad/s:  see the report table (x/y/z RMSE, MTI_pos)
-    twist bandwidth 10 rad/s:  chosen
-    twist bandwidth 20 rad/s:  noisier H, MTI_pos rises
-(the numbers are in DESIGN_NUMBERS below and in the issue's closing note).
-Attitude: a complementary filter on SO(3) (propagate with the filtered body rates, pull toward
+Vehicle (eq. 1-4, 12, 25). The law needs the body twist nu and, for the time-delay estimate,
+the acceleration nu_dot(t-L) over the last period. 0.02 m/s of telemetry noise differenced
+over L = 10 ms is ~3 m/s^2 (the issue measured MTI_pos ~1700 N/s for it), and a low-pass in the
+loop adds lag that the TDE turns into instability. So each axis runs a two-state Kalman filter
+on the law's own model M_e nu_dot = tau(t-L) - H, H a random walk: the twist is predicted every
+tick with the wrench that really acted (a step in tau moves the estimate in the same tick) and
+corrected by the telemetry, compared with the estimate at the sample's own stamp. The TDE gets
+the model's acceleration (tau(t-L) - H_hat)/M_e, so eq. (25) becomes a disturbance observer and
+telemetry noise reaches the wrench only through the slow H channel. The filter's error obeys
+s^2 + k1 s + (M_e/M) k2 = 0: stable for any M_e > 0, but H must absorb (M - M_e) nu_dot, which
+is as fast as the wrench, so M_e should be the vehicle's inertia, not Mbar:
+    M_e = Mbar (10, 10, 10, 0.3 ...):          236 / 434 / 417 mm, MTI 1467 (almost unstable)
+    M_e = BlueROV2 M diagonal (the default):  19.3 / 20.5 / 27.7 mm, MTI 519
+    M_e = 0.8 M / 1.25 M:                      20.1 / 22.6 / 29.7, MTI 437 / 18.9 / 19.5 / 26.6, MTI 634
+The H bandwidth (twist_bandwidth_rad_s, from which the random-walk intensity follows) hardly
+moves the RMSE; it sets the force noise: 5 / 10 / 20 rad/s gave MTI 416 / 446 / 581 (40 s).
+The rotational axes (rot_bandwidth_rad_s) want a fast H: the attitude dynamics are coupled to
+the translational acceleration through m r_g and, with the ArduSub chain, to the thrust lag;
+10 / 30 / 60 / 120 rad/s gave 3.2 / 1.6 / 1.45 / 1.35 deg pitch on --chain full (60 s).
+Attitude: a complementary filter on SO(3) (propagated with the filtered body rates, pulled to
 each ATTITUDE sample with time constant attitude_tau_s) with a Mahony integral that removes the
-rate bias, so the KD term does not see it. Position: the body velocity integrated in W
-(odometry, smooth) plus an offset that follows LOCAL_POSITION_NED with time constant
-position_tau_s.
+rate bias. Position: the body velocity integrated in W (odometry: smooth) plus an offset that
+follows LOCAL_POSITION_NED with time constant position_tau_s.
 
-Object. With the pose measured in {B} (the default), the object is tracked in the vehicle's
-odometry frame: p_WC = p_odo(t_m) + R_WB(t_m) p_BC, R_WC = R_WB(t_m) R_BC, with the vehicle's
-state at the instant the pose was measured (interpolated from a short history). A slowly wrong
-vehicle velocity or attitude then moves the object's estimate the same way, so it cancels in
-the relative pose and twist that the law uses (eq. 5-7); only the fast part of those errors is
-left. With the pose measured in {W} the object is tracked in W and the vehicle's position
-error enters P directly (no way around it).
-Two object models, chosen by `object_model`:
-- "kf": constant-acceleration Kalman filter per axis (continuous white jerk); the attitude
-  with the same model on a left (world-frame) SO(3) error state, R = exp(dtheta) R_hat, w and
-  dw in W. Chosen: see DESIGN_NUMBERS.
-- "poly": least-squares polynomial (order 2) over a sliding window, orientation as rotation
-  vectors about the newest sample, evaluated at the control instant.
-- "raw": newest sample, finite differences, no latency compensation (for comparison).
-Both filters predict from the measurement instant to the control instant (latency
-compensation), coast through gaps (constant acceleration up to max_coast_s, then the
-prediction stops advancing and `pose_lost` is set), and report the age of the newest pose and
-the predicted 1-sigma position and angle uncertainty.
+Object. With the pose measured in {B} (the default) the object is tracked in the vehicle's
+odometry frame, p_WC = p_odo(t_m) + R_WB(t_m) p_BC and R_WC = R_WB(t_m) R_BC, with the
+vehicle's state at the instant the pose was measured (from a short tick history). A slowly
+wrong vehicle velocity, position or attitude (the telemetry's biases) then moves the object's
+estimate the same way and cancels in the relative pose and twist the law uses (eq. 5-7).
+Feeding the true object in W with the estimated vehicle instead gave 62 / 62 / 100 mm. With the
+pose in {W} the vehicle's position error enters P directly.
+Object models (`object_model`); all predict from the measurement instant to the control instant
+(latency compensation) and report the newest pose's age and a 1-sigma uncertainty:
+- "kf" (chosen): constant-acceleration Kalman filter per axis (continuous white jerk), the
+  attitude with the same model on a left SO(3) error state R = exp(dtheta) R_hat, w and dw in
+  W: 19.6 / 20.7 / 27.9 mm, 0.39 / 0.65 / 0.59 deg, MTI 467 (before the 120 rad/s choice above).
+- "poly": least squares, order 2, over a sliding window (1 s), rotation vectors about the
+  newest sample: 41.5 / 25.6 / 32.2 mm, 0.54 / 0.93 / 1.03 deg, MTI 896.
+- "kf4": constant jerk (white snap), same structure: 23.5 / 22.9 / 29.7 mm, MTI 407.
+- "raw": newest sample, finite differences, no latency compensation (with the raw vehicle
+  model): the loop goes unstable.
+What limits all of them is the object's angular velocity: the relative velocity the KD term
+sees contains wC x P with |P| up to 5 m, and 0.5 deg poses at 15 Hz leave ~0.03-0.05 rad/s of
+error in w. Substituting the true w alone took 40 s of the mission from 21 / 23 / 34 mm to
+15 / 11 / 16; the true R_WC alone only to 21 / 19 / 32. A filter's w is also not the
+derivative of its own attitude (it is corrected in jumps), and with KP = 9, KD = 12 a slow
+velocity error e_v leaves 1.33 s * e_v of position error: so the law is handed an output stage
+whose attitude is integrated from the rate it is also handed (_follow; noise-free poses:
+17.9 / 12.1 / 22.6 -> 11.2 / 6.2 / 11.5 mm). Gaps: the accelerations are let go after
+coast_accel_after_s (Singer-like coasting), the prediction stops advancing after max_coast_s
+(`pose_lost`), `pose_stale` after stale_after_s.
 """
 from __future__ import annotations
 
@@ -66,11 +78,6 @@ _NR = len(REASONS)
 _DEG = math.pi / 180.0
 _I9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 _Z3 = (0.0, 0.0, 0.0)
-
-# Measured with tools/table1.py (120 s, seed 1, the paper's scenario), filled in by the author
-# from the runs quoted in the issue's closing note; see the module docstring.
-DESIGN_NUMBERS = {}
-
 
 @dataclass(frozen=True)
 class EstimatorParams:
@@ -140,7 +147,9 @@ class EstimatorParams:
         if self.poly_order not in (1, 2):
             raise ValueError(f"estimator.poly_order must be 1 or 2, got {self.poly_order!r}")
         if self.history_s < self.max_pose_age_s:
-            pass  # poses older than the history use its oldest entry (documented in _vehicle_at)
+            # a pose is placed in W with the vehicle's state at its own stamp: keep that long
+            raise ValueError(f"estimator.history_s ({self.history_s}) must be >= max_pose_age_s "
+                             f"({self.max_pose_age_s})")
 
     @staticmethod
     def raw() -> "EstimatorParams":
