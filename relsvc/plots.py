@@ -199,6 +199,7 @@ def fig_radar(plt, M, labels, path):
     ax.set_xticklabels([n.split(" [")[0] for _, n in METRICS6])
     ax.set_ylim(0, 1.05)
     ax.set_yticks([0.25, 0.5, 0.75, 1.0])
+    ax.set_rlabel_position(30)      # between two spokes, clear of the axis labels
     ax.set_title("Normalised metrics (Fig. 9): each divided by its maximum over the logs", pad=18)
     ax.legend(loc="lower right", bbox_to_anchor=(1.12, -0.08), fontsize=9)
     fig.tight_layout()
@@ -213,7 +214,7 @@ def fig_table1(plt, M, labels, path):
         cells.append([f"{m['rmse'][k]:.3g}" for m in M])
     for (k, _) in METRICS6:
         cells.append([f"{m[k]:.3g}" for m in M])
-    fig, ax = plt.subplots(figsize=(2.2 + 1.8 * len(M), 4.6))
+    fig, ax = plt.subplots(figsize=(2.2 + 1.8 * len(M), 4.0))
     ax.axis("off")
     tab = ax.table(cellText=cells, rowLabels=[("RMSE " + r) if i < 6 else r for i, r in enumerate(rows)],
                    colLabels=labels, loc="center", cellLoc="right")
@@ -221,8 +222,7 @@ def fig_table1(plt, M, labels, path):
     tab.auto_set_font_size(False)
     tab.set_fontsize(9)
     ax.set_title("Table 1 (RMSE in {C}) and the six metrics", pad=4)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 

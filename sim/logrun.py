@@ -161,3 +161,33 @@ def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int 
     if stats["dropped"] or stats["error"]:
         raise RuntimeError(f"recording {path} lost records: {stats}")
     return log, Path(path)
+
+
+def main(argv=None) -> int:
+    """`python -m sim.logrun OUT.mcap [--config FILE] [--set KEY=VALUE ...] [--duration S]`:
+    one offline run written as a daemon log, e.g. the proposed-versus-compared pair:
+        python -m sim.logrun proposed.mcap
+        python -m sim.logrun compared.mcap --set controller.variant=compared
+        relsvc analyze proposed.mcap compared.mcap --plots figures/"""
+    import argparse
+    from relsvc import config as config_mod
+    from relsvc.replay import apply_sets
+    ap = argparse.ArgumentParser(prog="python -m sim.logrun", description=main.__doc__.split("\n")[0])
+    ap.add_argument("out", help="the log to write (must not exist)")
+    ap.add_argument("--config", help="TOML file (default: the built-in defaults)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--duration", type=float, default=120.0, help="seconds (default 120)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--engage-at", type=float, default=0.0, help="seconds in the ready state first")
+    a = ap.parse_args(argv)
+    try:
+        cfg = config_mod.from_dict(apply_sets(config_mod.load(a.config).to_dict(), a.set))
+    except config_mod.ConfigError as e:
+        ap.error(str(e))
+    log, path = recorded_run(cfg, a.out, duration_s=a.duration, seed=a.seed, engage_at_s=a.engage_at)
+    print(f"{path}: {len(log.t)} ticks, {cfg.controller.variant} controller, {log.wall_s:.1f} s of computing")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -328,6 +328,22 @@ def test_plots_are_written(offline_log, tmp_path, capsys):
         assert b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) > 10_000
 
 
+def test_plots_without_truth_use_the_estimate(offline_log, tmp_path, capsys):
+    """A daemon's log on a real vehicle has no /sim/truth: errors and paths from the estimate."""
+    pytest.importorskip("matplotlib")
+    path, _ = offline_log
+    d = A.load(path)
+    bare = write_log(tmp_path / "bare.mcap", d.ticks, events=d.events, config=d.config)
+    m = A.analyze(bare)
+    assert m["error_source"] == "estimate" and "error_vs_truth" not in m["estimator"]
+    from relsvc.plots import plot_logs, series
+    s = series(A.load(bare))
+    assert s["source"] == "estimate" and np.isfinite(s["p_WB"]).all() and np.isfinite(s["ref_W"]).all()
+    files = plot_logs([A.load(bare)], [m], tmp_path / "p")
+    assert [f.name for f in files] == ["fig4_paths_W.png", "fig5_paths_C.png", "fig6_time_W.png",
+                                       "fig7_time_C.png", "fig8_wrench.png"]
+
+
 def test_missing_matplotlib_is_said_clearly(offline_log, tmp_path, capsys, monkeypatch):
     import sys
     path, _ = offline_log
