@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=120.0)
     a = ap.parse_args(argv)
     res = {}
+    if not a.json:
+        print(f"{'proposed controller, RMSE':<34}" + "".join(f"{k:>10}" for k in AXES) + f"{'sat':>10}")
     for name, spec, wrap in cases():
         alloc = build_allocation(spec)
         if wrap is not None:
@@ -77,6 +79,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    print(f"{'proposed controller, RMSE':<34}" + "".join(f"{k:>10}" for k in AXES) + f"{'sat':>10}"
-          if "--json" not in sys.argv else "", end="\n" if "--json" not in sys.argv else "")
     raise SystemExit(main())

@@ -109,7 +109,7 @@ class AllocState:
 
 @dataclass(frozen=True)
 class ActuationCommands:
-    manual: tuple           # MANUAL_CONTROL (x, y, z, r, s, t)
+    manual: tuple           # MANUAL_CONTROL (x, y, z, r, s, t) (neutral in rc_override mode)
     rc_pwm: tuple           # RC_CHANNELS_OVERRIDE ch1..ch8 with the same effect (65535: untouched)
     channels: tuple         # ch1..ch6 as ArduSub will compute them [us]
     motor_pwm: tuple        # per motor, as AP_Motors6DOF will output them [us]
