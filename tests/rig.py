@@ -30,21 +30,60 @@ def wait_for(pred, timeout: float, what: str = "condition", step: float = 0.01):
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+class SimSide:
+    """The vehicle's side: the simulated ArduSub on a TCP port and the recognition module's
+    zenoh session (listening) that publishes the object's pose."""
+
+    def __init__(self, cfg, mav_port: int, zenoh_port: int, sim_cfg: dict | None = None):
+        self.poses_on = True
+        self.zs = open_session(replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{zenoh_port}",), connect=()))
+        self.pub = PosePublisher(self.zs)
+        sc = sim_ardusub.SimConfig(listen=(f"tcp:127.0.0.1:{mav_port}",), **(sim_cfg or {}))
+        self.sim = sim_ardusub.SimArduSub(sc, pose_sink=self._pose).start()
+
+    def _pose(self, t_ns, frame, p, q):
+        if self.poses_on:
+            self.pub.put(t_ns, frame, p, q)
+
+    def close(self) -> None:
+        self.sim.close()
+        self.pub.close()
+        self.zs.close()
+
+
+def rig_config(cfg_changes=None):
+    """The default configuration on loopback, for the Heavy (the simulator's frame), and its
+    ports (MAVLink, the simulator's zenoh, the daemon's zenoh)."""
+    ports = free_port(), free_port(), free_port()
+    cfg = loopback_config(config_mod.load(None), *ports)
+    cfg = replace(cfg, vehicle=replace(cfg.vehicle, frame="vectored_6dof"))
+    return (cfg if cfg_changes is None else cfg_changes(cfg)), ports
+
+
+def send_command(cfg, daemon_zenoh_port: int, cmd: dict) -> dict:
+    """A command to the daemon's queryable, as a user's zenoh peer would send it."""
+    s = open_session(replace(cfg.zenoh, listen=(), connect=(f"tcp/127.0.0.1:{daemon_zenoh_port}",)))
+    try:
+        for _ in range(100):
+            for r in s.get(cfg.zenoh.cmd_key, payload=json.dumps(cmd), timeout=2.0):
+                if r.ok is not None:
+                    return json.loads(r.ok.payload.to_string())
+            time.sleep(0.05)            # the peers are still meeting
+        raise AssertionError("no reply from the daemon's command queryable")
+    finally:
+        s.close()
+
+
 class Rig:
+    """SimSide plus the daemon's real links and loop, the loop on a thread of its own."""
+
     def __init__(self, tmp_path=None, *, record: bool = True, sim_cfg: dict | None = None,
                  cfg_changes=None):
-        self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port = free_port(), free_port(), free_port()
-        cfg = loopback_config(config_mod.load(None), self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port)
-        cfg = replace(cfg, vehicle=replace(cfg.vehicle, frame="vectored_6dof"))
-        if cfg_changes is not None:
-            cfg = cfg_changes(cfg)
+        cfg, (self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port) = rig_config(cfg_changes)
         self.cfg = cfg
-        self.poses_on = True
         self.ticks: list = []               # (now, mode, telemetry rx time) per tick
-        self.zs = open_session(replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{self.sim_zenoh_port}",), connect=()))
-        self.pub = PosePublisher(self.zs)
-        sc = sim_ardusub.SimConfig(listen=(f"tcp:127.0.0.1:{self.mav_port}",), **(sim_cfg or {}))
-        self.sim = sim_ardusub.SimArduSub(sc, pose_sink=self._pose).start()
+        self.side = SimSide(cfg, self.mav_port, self.sim_zenoh_port, sim_cfg)
+        self.sim, self.zs = self.side.sim, self.side.zs
         self.link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
         self.zlink = wait_for(self._open_zenoh, 5.0, "the daemon's zenoh session")
         self.recorder = None
@@ -61,26 +100,20 @@ class Rig:
         except Exception:
             return None
 
-    def _pose(self, t_ns, frame, p, q):
-        if self.poses_on:
-            self.pub.put(t_ns, frame, p, q)
+    @property
+    def poses_on(self) -> bool:
+        return self.side.poses_on
+
+    @poses_on.setter
+    def poses_on(self, v: bool) -> None:
+        self.side.poses_on = v
 
     def _on_tick(self, svc, now):
         att = svc.link.attitude
         self.ticks.append((now, svc.mode, None if att is None else att.t_rx))
 
-    # -- actions ---------------------------------------------------------------------------
     def command(self, cmd: dict) -> dict:
-        s = open_session(replace(self.cfg.zenoh, listen=(), connect=(f"tcp/127.0.0.1:{self.daemon_zenoh_port}",)))
-        try:
-            for _ in range(50):
-                for r in s.get(self.cfg.zenoh.cmd_key, payload=json.dumps(cmd), timeout=2.0):
-                    if r.ok is not None:
-                        return json.loads(r.ok.payload.to_string())
-                time.sleep(0.05)            # the peers are still meeting
-            raise AssertionError("no reply from the daemon's command queryable")
-        finally:
-            s.close()
+        return send_command(self.cfg, self.daemon_zenoh_port, cmd)
 
     def ready(self, timeout: float = 10.0) -> None:
         wait_for(lambda: self.svc.mode == "ready", timeout, "state ready")
@@ -102,6 +135,4 @@ class Rig:
         self.link.close()
         if self.recorder is not None:
             self.recorder.close()
-        self.sim.close()
-        self.pub.close()
-        self.zs.close()
+        self.side.close()
