@@ -346,7 +346,7 @@ def _vec(a, n):
     v = np.asarray(a, dtype=float).reshape(-1)
     if v.shape != (n,):
         raise ValueError("shape")
-    return tuple(float(x) for x in v)
+    return tuple(v.tolist())
 
 
 def _check_time(t, t_rx, t_now, t_last, max_age, tol):
@@ -449,8 +449,9 @@ def _veh_predict(vf: VehicleFilter, t: float, tau, Mbar, qH) -> VehicleFilter:
     dp = _mv(R, vm)
     po = vf.p_odo
     R = _mm(R, _exp(0.5 * (nu[3] + nu_n[3]) * dt, 0.5 * (nu[4] + nu_n[4]) * dt, 0.5 * (nu[5] + nu_n[5]) * dt))
-    return vf._replace(t=t, nu=nu_n, P=tuple(Pn), R=R,
-                       p_odo=(po[0] + dp[0] * dt, po[1] + dp[1] * dt, po[2] + dp[2] * dt), nu_dot=acc)
+    return VehicleFilter(t, nu_n, H, tuple(Pn), R, vf.bg,
+                         (po[0] + dp[0] * dt, po[1] + dp[1] * dt, po[2] + dp[2] * dt), vf.off,
+                         vf.t_att, vf.t_pos, vf.have_att, vf.have_vel, acc)
 
 
 def _hist_at(hist, t, now):
@@ -814,8 +815,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     tau_prev is the wrench that acted over the last period (tau(t-L) of eq. 25: after
     allocation and saturation), Mbar the law's diagonal inertia (eq. 12)."""
     prm = params
-    counts = list(state.counts)
-    acc = list(state.accepted)
+    counts, acc = state.counts, state.accepted      # copied on the first change only
     t = float(t)
     tau = tuple(map(float, tau_prev))
     Mb = tuple(map(float, Mbar if prm.model_inertia is None else prm.model_inertia))
@@ -835,9 +835,9 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     for s in (sorted(attitude, key=_stamp) if attitude else ()):
         r, f = _parse_att(s, t, t_last, prm)
         if r >= 0:
-            counts[0 * _NR + r] += 1
+            counts = _bump(counts, 0 * _NR + r)
             continue
-        acc[0] += 1
+        acc = _bump(acc, 0)
         t_s, R_m, w_m = f
         if veh is not None:
             dt_s = min(max(t_s - veh.t_att, 0.0), 0.2) if veh.have_att else Ts
@@ -849,9 +849,9 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     for s in (sorted(position, key=_stamp) if position else ()):
         r, f = _parse_pos(s, t, t_last, prm)
         if r >= 0:
-            counts[1 * _NR + r] += 1
+            counts = _bump(counts, 1 * _NR + r)
             continue
-        acc[1] += 1
+        acc = _bump(acc, 1)
         t_s, p_m, v_m = f
         if veh is not None:
             dt_s = min(max(t_s - veh.t_pos, 0.0), 0.2) if veh.have_vel else Ts
@@ -885,11 +885,11 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     for s in (sorted(poses, key=_stamp) if poses else ()):
         r, f = _parse_pose(s, t, t_pose, prm)
         if r >= 0:
-            counts[2 * _NR + r] += 1
+            counts = _bump(counts, 2 * _NR + r)
             continue
         if not v_ready and f[1] == "body":
             continue                  # no vehicle pose yet to place it in W: not a bad sample
-        acc[2] += 1
+        acc = _bump(acc, 2)
         t_m, frame, p_m, R_m = f
         if frame == "body":
             if prm.object_model == "raw" or veh is None:
@@ -914,8 +914,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             obj = _raw_update(obj, t_m, pw, Rw)
         t_pose = t_m
 
-    new_state = EstimatorState(t, veh, hist, obj, t_pose, tuple(counts), tuple(acc), raw_att, raw_pos,
-                               state.out)
+    new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
     age = t - t_pose
     if not (v_ready and obj is not None):
         # the vehicle alone may be ready (no pose yet): say what is known
@@ -983,6 +982,10 @@ def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):
     d = _log(_mmt(R_f, Ro))
     wo = (w_f[0] + k * d[0], w_f[1] + k * d[1], w_f[2] + k * d[2])
     return (t, po, vo, _ortho(Ro), wo)
+
+
+def _bump(counts: tuple, i: int) -> tuple:
+    return counts[:i] + (counts[i] + 1,) + counts[i + 1:]
 
 
 def _stamp(s):

@@ -7,7 +7,7 @@ whose tau(t-L) is the wrench the actuation really produces, not the one requeste
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -109,7 +109,8 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
             # eq. (25) with the estimator's acceleration over the last period instead of the
             # backward difference of a noisy twist: nu(t-L) re-estimated as nu(t) - L nu_dot
             # (see estimator.py for why and for the numbers)
-            tdc_state = replace(tdc_state, nu_prev=est.nu - params.gains.L * est.nu_dot)
+            tdc_state = TdcState(tdc_state.tau_prev, est.nu - params.gains.L * est.nu_dot,
+                                 tdc_state.coupling_prev, True)
     moving = params.moving_object
     rel = relative(veh.p_WB, veh.R_WB, veh.nu, obj, moving)
     coup = coupling(rel, veh.nu, obj, moving)
