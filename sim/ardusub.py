@@ -38,11 +38,16 @@ What it does, and where each behaviour comes from:
   the channels as MANUAL does; the daemon only flies MANUAL), the ALT_HOLD->MANUAL throttle
   filter, the GCS heartbeat failsafe, setting parameters, the EKF's 40 s wait
   before LOCAL_POSITION_NED, the sensors of RAW_SENS / EXTRA3.
+- For comparisons with the offline runner (not ArduSub behaviour): `hold_until_thrust` carries
+  the vehicle with the moving object at its starting relative pose until the motors first turn;
+  `freeze_until_armed` holds vehicle and object still until the first arming.
+- The true state goes to `truth_sink(record)` at 100 Hz (dry runs; relsvc.analysis TRUTH_SCHEMA).
 - The drifting object (sim/ocean.py) is measured at 15 Hz (sim/sensors.py PoseSensor with
   noise, the truth otherwise) and handed to `pose_sink(t_ns, frame, p, q)` at its delivery
   time; sim never imports relsvc.io, so the caller (relsvc.cli) passes a zenoh publisher in.
 
-Entry point: main(argv, pose_sink=None) -> exit code; SIGINT/SIGTERM stop it cleanly.
+Entry point: main(argv, pose_sink=None, truth_sink=None) -> exit code; SIGINT/SIGTERM stop it
+cleanly. CPU: about 4 % of a core idle and 10-12 % serving one client at 100 Hz telemetry.
 """
 from __future__ import annotations
 
@@ -99,6 +104,7 @@ MIN_INTERVAL_US = 4000      # fastest accepted on the 400 Hz loop (sec. 8)
 MAX_INTERVAL_US = 60_000_000
 HOME = (-27.563, -48.459, 0.0)   # BlueOS SITL's --home (sec. 4)
 EARTH_R = 6378137.0
+_FRESH = {M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
 TRUTH_HZ = 100.0                # the true state for dry runs, at the daemon's rate
 
 
@@ -279,7 +285,8 @@ class SimArduSub:
             self.telemetry = sensors.VehicleTelemetry(sensors.TelemetryConfig(rate_hz=1e6, latency_s=0.0), seed=c.seed)
             self.pose_sensor = sensors.PoseSensor(sensors.PoseSensorConfig(frame=c.pose_frame, rate_hz=c.pose_hz),
                                                   seed=c.seed)   # as the offline Sensors seeds it
-        self._meas = None               # (t, p, q, v_W, w_B) measured this loop
+        self._meas = None               # (q, w_B, p, v_W, rpy): the newest measurement
+        self._meas_step = -1            # the loop it was drawn in
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
         self._next_truth = 0.0
@@ -687,7 +694,6 @@ class SimArduSub:
         elif self.cfg.hold_until_thrust:
             self._carry(t)
         self.stats["steps"] += 1
-        self._meas = None
         self._object(t, now)
         if self.truth_sink is not None and t >= self._next_truth - 1e-9:
             self._next_truth = max(self._next_truth + 1.0 / TRUTH_HZ, t)
@@ -712,10 +718,13 @@ class SimArduSub:
         return bool(self.pilot.failsafe_pilot_input) and self.cfg.fs_pilot_input != 0
 
     # -- what the sensors see ----------------------------------------------------------------------
-    def _measure(self, now: float):
-        """Vehicle state as telemetry reports it at `now` (one draw per loop)."""
-        if self._meas is not None:
+    def _measure(self, now: float, fresh: bool):
+        """Vehicle state as telemetry reports it at `now`: one draw per loop for the messages
+        the daemon uses (`fresh`); AHRS2, VFR_HUD, GLOBAL_POSITION_INT reuse the newest draw
+        (they are for a GCS display; this halves the noise model's cost)."""
+        if self._meas is not None and (self._meas_step == self.stats["steps"] or not fresh):
             return self._meas
+        self._meas_step = self.stats["steps"]
         pl = self.plant
         R = pl.R_WB
         nu = pl.nu
@@ -834,7 +843,7 @@ class SimArduSub:
         if mid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
             cl.send(M.MAVLink_system_time_message(int((now + self._wall_minus_mono) * 1e6), bms))
             return
-        q, w, p, v, rpy = self._measure(now)
+        q, w, p, v, rpy = self._measure(now, mid in _FRESH)
         if mid == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             cl.send(M.MAVLink_attitude_quaternion_message(bms, *q, *w, (0, 0, 0, 0)))
         elif mid in (M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_AHRS2, M.MAVLINK_MSG_ID_VFR_HUD,
