@@ -320,7 +320,7 @@ def test_tcp_reconnects_and_never_blocks_on_a_stalled_peer():
             msgs += dec2.parse_buffer(c2.recv(4096)) or []
             link.send_manual_control(0, 0, 500, 0)
         assert any(m.get_type() == "MANUAL_CONTROL" for m in msgs)
-        assert link.counters()["tcp_connects"] == 2
+        assert link.counters()["connects"] == 2
         c2.close()
     finally:
         link.close()
@@ -347,10 +347,20 @@ def test_serial_device_through_a_pty():
                     time.sleep(0.01)
             mc = [m for m in got if m.get_type() == "MANUAL_CONTROL"]
             assert mc and (mc[0].x, mc[0].y, mc[0].z, mc[0].r) == (10, 20, 530, 40)
+            # the device goes away (EIO, as an unplugged USB adapter): closed, counted, no spin
+            os.close(master)
+            master = None
+            assert wait_for(lambda: not link.connected)
+            t0 = time.process_time()
+            time.sleep(0.3)
+            assert time.process_time() - t0 < 0.15 and link._thread.is_alive()
+            assert link.send_manual_control(0, 0, 500, 0) is None
+            assert link.drop_reasons["not_connected"] >= 1
         finally:
             link.close()
     finally:
-        os.close(master)
+        if master is not None:
+            os.close(master)
         os.close(slave)
 
 

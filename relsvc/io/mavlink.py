@@ -175,7 +175,6 @@ class _Transport:
     last_drop). Stream transports keep a partly written message's tail so the stream stays
     framed, and drop whole new messages while that tail is pending."""
     stream = False
-    TAIL_MAX = 1 << 16
 
     def __init__(self):
         self.fd: int | None = None
@@ -372,40 +371,65 @@ class _Serial(_Transport):
     """A serial device (USB to a flight controller) in raw mode, non-blocking, via termios."""
     stream = True
 
-    def __init__(self, path: str, baud: int):
+    def __init__(self, path: str, baud: int, retry_s: float = 1.0):
         super().__init__()
         if baud not in _BAUDS:
             raise ValueError(f"MAVLink serial {path!r}: unsupported baud rate {baud}; use one of {sorted(_BAUDS)}")
+        self.path, self.baud, self.retry_s = path, baud, retry_s
+        self._next_try = 0.0
+        self.connects = 0
+        self._open()            # the first open raises: a wrong path is a clear error at start
+
+    def maintain(self, now):
+        """A USB adapter that went away (EIO) is reopened when it comes back."""
+        if self.fd is None and now >= self._next_try:
+            self._next_try = now + self.retry_s
+            try:
+                self._open()
+            except (OSError, ValueError):
+                pass
+
+    def _open(self):
+        path = self.path
         self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        self.connects += 1
         try:
             attr = termios.tcgetattr(self.fd)
             attr[0] = 0                                       # iflag: no translation
             attr[1] = 0                                       # oflag: raw
             attr[2] = termios.CS8 | termios.CREAD | termios.CLOCAL
             attr[3] = 0                                       # lflag: no echo, not canonical
-            attr[4] = attr[5] = _BAUDS[baud]
+            attr[4] = attr[5] = _BAUDS[self.baud]
             attr[6][termios.VMIN] = 0
             attr[6][termios.VTIME] = 0
             termios.tcsetattr(self.fd, termios.TCSANOW, attr)
         except termios.error as e:
             os.close(self.fd)
+            self.fd = None
             raise ValueError(f"MAVLink serial {path!r}: not a terminal device ({e})") from None
 
     def _raw_write(self, buf):
         return os.write(self.fd, buf)
+
+    def _on_error(self, e):
+        self.close()
 
     def read(self):
         try:
             return os.read(self.fd, 65536)
         except (BlockingIOError, InterruptedError):
             return b""
-        except OSError:
-            return b""
+        except OSError:         # EIO: the device went away; maintain() reopens it
+            self.close()
+            return None
 
     def close(self):
         if self.fd is not None:
-            os.close(self.fd)
-        self.fd = None
+            try:
+                os.close(self.fd)
+            except OSError:
+                pass
+        self.fd, self.tail = None, b""
 
 
 def open_transport(connection: str, *, tcp_retry_s: float = 1.0) -> _Transport:
@@ -431,7 +455,7 @@ def open_transport(connection: str, *, tcp_retry_s: float = 1.0) -> _Transport:
         if not b.isdigit():
             raise ValueError(f"MAVLink connection {connection!r}: baud rate {b!r} is not a number")
         baud = int(b)
-    return _Serial(path, baud)
+    return _Serial(path, baud, retry_s=tcp_retry_s)
 
 
 # -- the link -----------------------------------------------------------------------------------
@@ -624,7 +648,7 @@ class MavlinkLink:
                     "garbage_bytes": self.garbage_bytes,
                     "foreign_sources": {f"{a}/{b}": n for (a, b), n in self.foreign_sources.items()},
                     "reboots": self.boot_clock.reboots,
-                    "tcp_connects": getattr(self._transport, "connects", None),
+                    "connects": getattr(self._transport, "connects", None),     # TCP or serial (re)connections
                     "input_ignored_events": self.input_ignored_events}
 
     def report(self) -> dict:
