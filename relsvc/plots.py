@@ -98,6 +98,15 @@ def _equal3d(ax, pts):
     ax.set_zlim(mid[2] + half, mid[2] - half)   # inverted: down is down
 
 
+def _shadows(ax, paths, colors):
+    """Each path's projection on the floor of the box (the deepest z, NED), thin and light: a
+    3D line alone does not show how deep it is."""
+    floor = max(ax.get_zlim())
+    for i, (p, c) in enumerate(zip(paths, colors)):
+        ax.plot(p[:, 0], p[:, 1], np.full(len(p), floor), color=c, lw=0.6, alpha=0.35,
+                label="shadows on the floor" if i == 0 else None)
+
+
 def fig_paths_W(plt, S, labels, path):
     fig = plt.figure(figsize=(7.5, 6.5))
     ax = fig.add_subplot(projection="3d")
@@ -110,6 +119,7 @@ def fig_paths_W(plt, S, labels, path):
     ax.scatter(*s0["p_WB"][0], color=COLORS[0], marker="^", s=25, label="vehicle start")
     _ned3d(ax)
     _equal3d(ax, [s["p_WB"] for s in S] + [s0["p_WC"]] + [s["ref_W"] for s in S])
+    _shadows(ax, [s0["p_WC"]] + [s["p_WB"] for s in S], ["k"] + list(COLORS[:len(S)]))
     ax.set_title(f"3D paths in {{W}} (Fig. 4), {s0['t'][-1]:.0f} s, positions from the {s0['source']}")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
@@ -126,6 +136,7 @@ def fig_paths_C(plt, S, labels, path):
     ax.scatter(0, 0, 0, color="k", marker="o", s=30, label="object (origin of {C})")
     _ned3d(ax, "x$_C$ [m]", "y$_C$ [m]", "z$_C$ [m] (down)")
     _equal3d(ax, [s["P"] for s in S] + [S[0]["P_d"], np.zeros((1, 3))])
+    _shadows(ax, [S[0]["P_d"]] + [s["P"] for s in S], ["k"] + list(COLORS[:len(S)]))
     ax.set_title("3D paths in {C}, relative to the object (Fig. 5)")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
