@@ -1,6 +1,6 @@
 """The tick record of the MCAP log ("/relsvc/tick"), built in one place for every writer.
 
-The daemon (relsvc/service.py) and the offline runner's recorder (sim/logrun.py) describe a
+The daemon (relsvc/service.py) and the offline runner's recorder (tools/logrun.py) describe a
 tick with the same function, so the analysis and the replay read one format whoever wrote the
 log, and the replay can rebuild the deterministic part of a record from its own step outputs
 and compare it field by field with the logged one.

@@ -192,9 +192,9 @@ def _per_tick_reference(ticks, truth):
 @pytest.fixture(scope="module")
 def offline_log(tmp_path_factory):
     """A real closed-loop log: the offline runner through the full chain, written by
-    sim.logrun with the daemon's record builder (2 s, engage at 0.5 s)."""
+    tools/logrun.py with the daemon's record builder (2 s, engage at 0.5 s)."""
     from relsvc.config import Config
-    from sim.logrun import recorded_run
+    from tools.logrun import recorded_run
     p = tmp_path_factory.mktemp("off") / "run.mcap"
     log, _ = recorded_run(Config(), p, duration_s=2.0, engage_at_s=0.5, chunk_size=1 << 15)
     return p, log

@@ -29,7 +29,7 @@ def fresh(tmp_path_factory):
     tested on it, so that an intended change of the controller's numerics fails only the
     golden test (which says how to regenerate)."""
     from relsvc.config import Config
-    from sim.logrun import recorded_run
+    from tools.logrun import recorded_run
     g = _make_golden()
     p = tmp_path_factory.mktemp("fresh") / "fresh.mcap"
     recorded_run(Config(), p, duration_s=g.DURATION_S, engage_at_s=g.ENGAGE_AT_S,

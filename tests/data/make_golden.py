@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Regenerate tests/data/golden.mcap: a real closed-loop run (sim.logrun: the simulator's
+"""Regenerate tests/data/golden.mcap: a real closed-loop run (tools/logrun.py: the simulator's
 sensors and ArduSub chain, the daemon's StepParams, record builder and log format), 2 s at
 100 Hz with the daemon's behaviour around the controller: ready (reset every tick, nothing
 sent), a reference command at 0.3 s (petal with a 4.5 m amplitude), engage at 0.6 s.
@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from relsvc.config import Config  # noqa: E402
-from sim.logrun import recorded_run  # noqa: E402
+from tools.logrun import recorded_run  # noqa: E402
 
 GOLDEN = Path(__file__).resolve().parent / "golden.mcap"
 DURATION_S, ENGAGE_AT_S = 2.0, 0.6

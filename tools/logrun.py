@@ -1,3 +1,4 @@
+#!/usr/bin/env python3
 """An offline closed-loop run (sim.runner) that writes the daemon's MCAP log format.
 
 `recorded_run(cfg, path)` flies the paper's scenario through the full chain (the simulator's
@@ -22,18 +23,21 @@ runner passes and gets back.
 """
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from relsvc.core.so3 import R_to_quat
-from relsvc.core.step import disengaged_state
-from relsvc.core.step import step as core_step
-from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
+# here, not in sim/: it writes with relsvc.io's Recorder, and sim never imports the daemon's I/O
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from . import runner
+from relsvc.core.so3 import R_to_quat  # noqa: E402
+from relsvc.core.step import disengaged_state  # noqa: E402
+from relsvc.core.step import step as core_step  # noqa: E402
+from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record  # noqa: E402
+from sim import runner  # noqa: E402
 
 TRUTH_TOPIC = "/sim/truth"
 NEUTRAL_MANUAL = (0, 0, 500, 0, 0, 0)
@@ -164,15 +168,15 @@ def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int 
 
 
 def main(argv=None) -> int:
-    """`python -m sim.logrun OUT.mcap [--config FILE] [--set KEY=VALUE ...] [--duration S]`:
+    """`tools/logrun.py OUT.mcap [--config FILE] [--set KEY=VALUE ...] [--duration S]`:
     one offline run written as a daemon log, e.g. the proposed-versus-compared pair:
-        python -m sim.logrun proposed.mcap
-        python -m sim.logrun compared.mcap --set controller.variant=compared
+        tools/logrun.py proposed.mcap
+        tools/logrun.py compared.mcap --set controller.variant=compared
         relsvc analyze proposed.mcap compared.mcap --plots figures/"""
     import argparse
     from relsvc import config as config_mod
     from relsvc.replay import apply_sets
-    ap = argparse.ArgumentParser(prog="python -m sim.logrun", description=main.__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="logrun.py", description=main.__doc__.split("\n")[0])
     ap.add_argument("out", help="the log to write (must not exist)")
     ap.add_argument("--config", help="TOML file (default: the built-in defaults)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
