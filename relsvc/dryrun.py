@@ -48,7 +48,7 @@ def start_sim(mav_port: int, zenoh_port: int, *, frame: str, noise: bool, seed: 
               extra: tuple = ()) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "relsvc.cli", "sim", "--listen", f"tcp:127.0.0.1:{mav_port}",
            "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--truth", "--frame", frame,
-           "--seed", str(seed), "--freeze-until-armed", *(("--noise",) if noise else ()), *extra]
+           "--seed", str(seed), "--freeze-until-thrust", *(("--noise",) if noise else ()), *extra]
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
 

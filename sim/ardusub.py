@@ -40,7 +40,8 @@ What it does, and where each behaviour comes from:
   before LOCAL_POSITION_NED, the sensors of RAW_SENS / EXTRA3.
 - For comparisons with the offline runner (not ArduSub behaviour): `hold_until_thrust` carries
   the vehicle with the moving object at its starting relative pose until the motors first turn;
-  `freeze_until_armed` holds vehicle and object still until the first arming.
+  `freeze_until_thrust` holds vehicle and object still (the object's clock at 0) until the
+  motors first turn: at engage, the offline runner's initial conditions exactly.
 - The true state goes to `truth_sink(record)` at 100 Hz (dry runs; relsvc.analysis TRUTH_SCHEMA).
 - The drifting object (sim/ocean.py) is measured at 15 Hz (sim/sensors.py PoseSensor with
   noise, the truth otherwise) and handed to `pose_sink(t_ns, frame, p, q)` at its delivery
@@ -134,7 +135,7 @@ class SimConfig:
     hold_until_thrust: bool = False
     # Hold the vehicle at its start and the object's clock at 0 until the first arming (the
     # vehicle then drifts until the controller engages). Not ArduSub behaviour.
-    freeze_until_armed: bool = False
+    freeze_until_thrust: bool = False
     seed: int = 1
     pose_hz: float = 15.0
     pose_frame: str = "body"
@@ -290,7 +291,7 @@ class SimArduSub:
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
         self._next_truth = 0.0
-        self._t_release = None          # sim time of the release (hold_until_thrust, freeze_until_armed)
+        self._t_release = None          # sim time of the release (hold_until_thrust, freeze_until_thrust)
         om0 = c.obj.motion(0.0)
         self._rel0 = (om0.R_WC.T @ (self.plant.p_WB - om0.p_WC), om0.R_WC.T @ self.plant.R_WB)
         if c.hold_until_thrust:
@@ -685,7 +686,7 @@ class SimArduSub:
         self.servo_pwm = self.chain.pwm
         self._t_last = t
         if self._holding():
-            if self.pilot.armed and (self.cfg.freeze_until_armed or any(p != 1500 for p in self.servo_pwm)):
+            if self.pilot.armed and any(p != 1500 for p in self.servo_pwm):
                 self._t_release = t - h         # this loop's thrust is the first that acts
             else:
                 self.stats["held_steps"] = self.stats.get("held_steps", 0) + 1
@@ -750,11 +751,11 @@ class SimArduSub:
         self.plant.set_state(om.p_WC + r, R_WB, np.concatenate((R_WB.T @ v_W, R_WB.T @ om.w_WC)))
 
     def _holding(self) -> bool:
-        return (self.cfg.hold_until_thrust or self.cfg.freeze_until_armed) and self._t_release is None
+        return (self.cfg.hold_until_thrust or self.cfg.freeze_until_thrust) and self._t_release is None
 
     def _obj_time(self, t: float) -> float:
-        """The object's clock: sim time, or with freeze_until_armed the time since the release."""
-        if not self.cfg.freeze_until_armed:
+        """The object's clock: sim time, or with freeze_until_thrust the time since the release."""
+        if not self.cfg.freeze_until_thrust:
             return t
         return 0.0 if self._t_release is None else t - self._t_release
 
@@ -893,8 +894,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--hold-until-thrust", action="store_true",
                     help="carry the vehicle with the object at its starting relative pose until the motors first "
                          "turn (dry runs comparable with the offline runner; not ArduSub behaviour)")
-    ap.add_argument("--freeze-until-armed", action="store_true",
-                    help="the same hold, released at the first arming (the vehicle then drifts until engaged)")
+    ap.add_argument("--freeze-until-thrust", action="store_true",
+                    help="hold vehicle and object still (object clock at 0) until the motors first turn: the "
+                         "offline runner's initial conditions at engage (not ArduSub behaviour)")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     ap.add_argument("--loop-hz", type=float, default=d.loop_hz)
     return ap
@@ -905,7 +907,7 @@ def config_from_args(args) -> SimConfig:
                      gcs_sysid=args.gcs_sysid, gcs_sysid_hi=args.gcs_sysid_hi, frame=args.frame, js_gain_default=args.gain,
                      fs_pilot_input=args.fs_pilot_input, fs_pilot_timeout_s=args.fs_pilot_timeout,
                      noise=args.noise, seed=args.seed, hold_until_thrust=args.hold_until_thrust,
-                     freeze_until_armed=args.freeze_until_armed,
+                     freeze_until_thrust=args.freeze_until_thrust,
                      pose_hz=args.pose_hz, pose_frame=args.pose_frame,
                      loop_hz=args.loop_hz)
 

@@ -476,9 +476,9 @@ def test_hold_until_thrust_carries_the_vehicle_with_the_object(make_sim, peers):
         sim.close()
 
 
-def test_freeze_until_armed_releases_at_arming(make_sim, peers):
+def test_freeze_until_thrust_releases_at_the_first_thrust(make_sim, peers):
     truth = []
-    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",), freeze_until_armed=True), truth_sink=truth.append).start()
+    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",), freeze_until_thrust=True), truth_sink=truth.append).start()
     try:
         gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
         assert recv(gcs, "HEARTBEAT") is not None
@@ -486,7 +486,11 @@ def test_freeze_until_armed_releases_at_arming(make_sim, peers):
         held = list(truth)
         assert all(r["p_WB"] == [5.0, 0.0, 1.0] and r["p_WC"] == held[0]["p_WC"] for r in held)
         assert command(gcs, mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
-        time.sleep(0.2)
+        time.sleep(0.2)             # armed, no thrust yet: still held
+        assert truth[-1]["p_WB"] == [5.0, 0.0, 1.0] and truth[-1]["p_WC"] == held[0]["p_WC"]
+        for _ in range(30):
+            gcs.mav.manual_control_send(1, 300, 0, 500, 0, 0)
+            time.sleep(0.01)
         assert truth[-1]["p_WC"] != held[0]["p_WC"] and truth[-1]["p_WB"] != [5.0, 0.0, 1.0]
     finally:
         sim.close()
