@@ -44,10 +44,11 @@ Object models (`object_model`); all predict from the measurement instant to the 
 (latency compensation) and report the newest pose's age and a 1-sigma uncertainty:
 - "kf" (chosen): constant-acceleration Kalman filter per axis (continuous white jerk), the
   attitude with the same model on a left SO(3) error state R = exp(dtheta) R_hat, w and dw in
-  W: 19.6 / 20.7 / 27.9 mm, 0.39 / 0.65 / 0.59 deg, MTI 467 (before the 120 rad/s choice above).
+  W: 19.7 / 20.7 / 27.9 mm, 0.41 / 0.42 / 0.46 deg, MTI 468 (seeds 2-4: z 28.7 / 29.6 / 28.0).
 - "poly": least squares, order 2, over a sliding window (1 s), rotation vectors about the
-  newest sample: 41.5 / 25.6 / 32.2 mm, 0.54 / 0.93 / 1.03 deg, MTI 896.
-- "kf4": constant jerk (white snap), same structure: 23.5 / 22.9 / 29.7 mm, MTI 407.
+  newest sample: 43.4 / 27.5 / 31.0 mm, 0.49 / 0.65 / 0.80 deg, MTI 894.
+- "kf4": constant jerk (white snap), same structure: 23.7 / 23.6 / 29.7 mm, 0.47 / 0.43 /
+  0.47 deg, MTI 407.
 - "raw": newest sample, finite differences, no latency compensation (with the raw vehicle
   model): the loop goes unstable.
 What limits all of them is the object's angular velocity: the relative velocity the KD term
