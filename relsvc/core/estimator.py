@@ -344,6 +344,8 @@ def _fin(*xs) -> bool:
 
 
 def _vec(a, n):
+    if type(a) is np.ndarray and a.shape == (n,) and a.dtype == np.float64:
+        return tuple(a.tolist())         # the decoders' and sensors' own form: no copy
     v = np.asarray(a, dtype=float).reshape(-1)
     if v.shape != (n,):
         raise ValueError("shape")
@@ -467,10 +469,13 @@ def _hist_at(hist, t, now):
         if t >= a[0]:
             b = seq[k]
             t0, t1 = a[0], b[0]
+            if t == t0:                 # a sample on a tick (the usual case offline)
+                return a[1], a[2], a[3]
             s = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
             p = (a[1][0] + s * (b[1][0] - a[1][0]), a[1][1] + s * (b[1][1] - a[1][1]),
                  a[1][2] + s * (b[1][2] - a[1][2]))
-            nu = tuple(a[3][i] + s * (b[3][i] - a[3][i]) for i in range(6))
+            na, nb = a[3], b[3]
+            nu = tuple([na[i] + s * (nb[i] - na[i]) for i in range(6)])
             return p, (b[2] if s >= 0.5 else a[2]), nu
     h = seq[0]
     return h[1], h[2], h[3]
@@ -609,23 +614,24 @@ def _kf_update(o: ObjectKF, t, p_m, R_m, prm) -> ObjectKF:
     dt = min(dt_q, prm.max_coast_s)
     g0, g1, h = _coast(dt, prm)
     qp, qr = prm.jerk_m_s3 ** 2, prm.ang_jerk_rad_s3 ** 2
-    # position
-    p = tuple(o.p[i] + o.v[i] * dt + o.a[i] * h for i in range(3))
-    v = tuple(o.v[i] + o.a[i] * g1 for i in range(3))
-    k, Pp = _ca_gain(_ca_predict_P(o.Pp, dt, dt_q, qp), prm.pose_position_noise_m ** 2)
-    e = (p_m[0] - p[0], p_m[1] - p[1], p_m[2] - p[2])
-    p = tuple(p[i] + k[0] * e[i] for i in range(3))
-    v = tuple(v[i] + k[1] * e[i] for i in range(3))
-    a = tuple(o.a[i] * g0 + k[2] * e[i] for i in range(3))
+    # position (per axis, unrolled: this runs at the pose rate inside the tick)
+    op, ov, oa = o.p, o.v, o.a
+    (k0, k1, k2), Pp = _ca_gain(_ca_predict_P(o.Pp, dt, dt_q, qp), prm.pose_position_noise_m ** 2)
+    e0 = p_m[0] - (op[0] + ov[0] * dt + oa[0] * h)
+    e1 = p_m[1] - (op[1] + ov[1] * dt + oa[1] * h)
+    e2 = p_m[2] - (op[2] + ov[2] * dt + oa[2] * h)
+    p = (op[0] + ov[0] * dt + oa[0] * h + k0 * e0, op[1] + ov[1] * dt + oa[1] * h + k0 * e1,
+         op[2] + ov[2] * dt + oa[2] * h + k0 * e2)
+    v = (ov[0] + oa[0] * g1 + k1 * e0, ov[1] + oa[1] * g1 + k1 * e1, ov[2] + oa[2] * g1 + k1 * e2)
+    a = (oa[0] * g0 + k2 * e0, oa[1] * g0 + k2 * e1, oa[2] * g0 + k2 * e2)
     # attitude, left error R = exp(d) R_hat (eq. 5's wC_W lives in W too)
-    ph = tuple(o.w[i] * dt + o.dw[i] * h for i in range(3))
-    R = _mm(_exp(*ph), o.R)
-    w = tuple(o.w[i] + o.dw[i] * g1 for i in range(3))
-    k, PR = _ca_gain(_ca_predict_P(o.PR, dt, dt_q, qr), (prm.pose_angle_noise_deg * _DEG) ** 2)
-    d = _log(_mmt(R_m, R))
-    R = _ortho(_mm(_exp(k[0] * d[0], k[0] * d[1], k[0] * d[2]), R))
-    w = tuple(w[i] + k[1] * d[i] for i in range(3))
-    dw = tuple(o.dw[i] * g0 + k[2] * d[i] for i in range(3))
+    ow, odw = o.w, o.dw
+    R = _mm(_exp(ow[0] * dt + odw[0] * h, ow[1] * dt + odw[1] * h, ow[2] * dt + odw[2] * h), o.R)
+    (k0, k1, k2), PR = _ca_gain(_ca_predict_P(o.PR, dt, dt_q, qr), (prm.pose_angle_noise_deg * _DEG) ** 2)
+    d0, d1, d2 = _log(_mmt(R_m, R))
+    R = _ortho(_mm(_exp(k0 * d0, k0 * d1, k0 * d2), R))
+    w = (ow[0] + odw[0] * g1 + k1 * d0, ow[1] + odw[1] * g1 + k1 * d1, ow[2] + odw[2] * g1 + k1 * d2)
+    dw = (odw[0] * g0 + k2 * d0, odw[1] * g0 + k2 * d1, odw[2] * g0 + k2 * d2)
     return ObjectKF(t, p, v, a, Pp, R, w, dw, PR)
 
 
