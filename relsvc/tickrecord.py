@@ -31,8 +31,9 @@ def timing_record(now: float, deadline: float, t_computed: float, sent_at: float
 
 def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: str, reset: bool,
                 inputs, out, sent, sent_ok: bool, timing: dict) -> tuple[dict, list]:
-    """(record, transforms): the tick record and the /tf transforms to write with it, each as
-    (t_ns, parent, child, p, q_wxyz) for Recorder.record_tf."""
+    """(record, transforms): the tick record and the /tf transforms of this tick, each as
+    (t_ns, parent, child, p, q_wxyz) for Recorder.record_tf (the caller may write them for
+    only some ticks: they are for Foxglove's 3D view, not for the analysis or the replay)."""
     rec = {"seq": seq, "t_ns": t_ns, "deadline_ns": deadline_ns, "state": state,
            "reason": reason, "reset": reset, "inputs": inputs,
            "reference": {"t_ref": inputs.t_ref, "P_d": out.ref.P_d, "R_d": out.ref.R_d,

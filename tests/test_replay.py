@@ -232,4 +232,5 @@ def test_record_builder_matches_the_daemons_record(fresh):
         (topic, theirs, _), = svc.recorder.records
         assert topic == A.TICK_TOPIC
         assert json.dumps(R._plain(theirs), default=str) == json.dumps(R._plain(mine), default=str)
-        assert R._plain(svc.recorder.tfs) == R._plain(tfs)
+        # the daemon may write the transforms for only some ticks (Foxglove needs ~20 Hz)
+        assert R._plain(svc.recorder.tfs) in ([], R._plain(tfs))
