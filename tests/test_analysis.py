@@ -350,3 +350,24 @@ def test_missing_matplotlib_is_said_clearly(offline_log, tmp_path, capsys, monke
     monkeypatch.setitem(sys.modules, "matplotlib", None)     # import matplotlib -> ImportError
     rc, out, err = _run_cli([path, "--plots", tmp_path / "p"], capsys)
     assert rc == 2 and "matplotlib" in err and "relsvc[plots]" in err
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_fast_reader_reads_what_the_log_reader_reads(tmp_path, compression):
+    """analysis.load walks chunks itself (speed); it must yield exactly LogReader's records,
+    for every compression the configuration allows, whole and torn."""
+    from relsvc.io.recorder import LogReader
+    p = tmp_path / f"{compression}.mcap"
+    with Recorder(p, topics={A.TICK_TOPIC: TICK_SCHEMA}, compression=compression, chunk_size=8192) as rec:
+        for k in range(300):
+            rec.record(A.TICK_TOPIC, tick(k, tau=(k * 0.1, 1e-300, -0.0, math.pi, 1 / 3, 2.0 ** 60)), k * DT_NS)
+            rec.event("note", f"tick {k}", {"k": k}, t_ns=k * DT_NS)
+    d = A.load(p)
+    r = LogReader(p)
+    assert d.ticks == r.read(A.TICK_TOPIC) and len(d.ticks) == 300
+    assert d.events == r.read(A.EVENT_TOPIC) and d.complete is True
+    cut = tmp_path / f"{compression}-cut.mcap"
+    cut.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    d, r = A.load(cut), LogReader(cut)
+    assert d.ticks == r.read(A.TICK_TOPIC) and 0 < len(d.ticks) < 300
+    assert d.complete is False and r.complete is False
