@@ -630,7 +630,14 @@ def main(argv=None, prog: str = "analyze") -> int:
             status = 2
             continue
         except ValueError as e:
-            print(f"{prog}: {path}: {e}", file=sys.stderr)
+            # still tell the operator what the daemon was doing: states and its last events
+            states: dict[str, int] = {}
+            for r in d.ticks:
+                states[r["state"]] = states.get(r["state"], 0) + 1
+            last = "; ".join(f"{ev.get('kind')}: {ev.get('message')}" for ev in d.events[-3:])
+            print(f"{prog}: {path}: {e} ({len(d.ticks)} ticks: "
+                  f"{', '.join(f'{k} {v}' for k, v in states.items()) or 'none'}; last events: {last or 'none'})",
+                  file=sys.stderr)
             status = 2
             continue
         except Exception as e:      # damaged content a reader let through: say so, no traceback
