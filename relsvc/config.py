@@ -172,11 +172,14 @@ class MavlinkConfig:
     # ATTITUDE carries the same estimate as ATTITUDE_QUATERNION (the link keeps the newer):
     # at the GCS rate it costs little; the loop's attitude comes from the quaternion at 100 Hz
     attitude_hz: float = num(10.0, positive=True, max=_MAX_MSG_HZ)
-    attitude_quaternion_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
-    local_position_ned_hz: float = num(100.0, positive=True, max=_MAX_MSG_HZ)
-    servo_output_raw_hz: float = num(50.0, positive=True, max=_MAX_MSG_HZ)
+    # 50 Hz: the estimator predicts between samples with the applied wrench, and offline the
+    # tracking did not change between 50 and 100 Hz telemetry, while every message costs the
+    # daemon's reader thread CPU (pymavlink parses in Python)
+    attitude_quaternion_hz: float = num(50.0, positive=True, max=_MAX_MSG_HZ)
+    local_position_ned_hz: float = num(50.0, positive=True, max=_MAX_MSG_HZ)
+    servo_output_raw_hz: float = num(10.0, positive=True, max=_MAX_MSG_HZ)   # for the ignored-input check
     # NAMED_VALUE_FLOAT (PilotGain) follows the extended-status stream; its interval cannot be set
-    extended_status_hz: float = num(10.0, positive=True, max=50.0)
+    extended_status_hz: float = num(2.0, positive=True, max=50.0)   # ArduSub's default; 9 NAMED_VALUE_FLOATs each
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ WAITING, READY, ENGAGED, FAILSAFE = "waiting", "ready", "engaged", "failsafe"
 NEUTRAL_MANUAL = (0, 0, 500, 0, 0, 0)          # MANUAL_CONTROL: z 500 is no vertical thrust
 NEUTRAL_RC = (1500,) * 6 + (65535, 65535)       # RC override ch1..6 neutral, ch7/8 untouched
 TICK_TOPIC = "/relsvc/tick"
+TF_EVERY = 5            # /tf for Foxglove's 3D view at 20 Hz: smooth to the eye, a fifth of the cost
 
 
 def _finite(seq) -> bool:
@@ -124,6 +125,7 @@ class Service:
         self._neutral_sent = 0
         self._nonfinite_blocked = 0
         self.errors = 0                             # ticks that raised (logged, counted)
+        self._summary = None                        # (seq, loop figures) for the status
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
         self.cpu_s = 0.0
@@ -143,6 +145,13 @@ class Service:
                         reason=reason)
         self.mode, self.reason = mode, reason
 
+    def _loop_summary(self) -> dict:
+        """The loop figures over the newest 500 ticks, recomputed once a second (percentiles
+        cost ~1 ms: at the 10 Hz status rate they would be a tenth of the loop's CPU)."""
+        if self._summary is None or self.seq - self._summary[0] >= 100:
+            self._summary = (self.seq, self.figures.summary(window=500))
+        return self._summary[1]
+
     def status(self, now: float) -> dict:
         est = None if self._last_out is None else self._last_out.estimate
         att, pos = self.link.attitude, self.link.position
@@ -154,7 +163,7 @@ class Service:
                        "object": None if est is None or not math.isfinite(est.pose_age_s) else est.pose_age_s},
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
-            "loop": self.figures.summary(window=500),
+            "loop": self._loop_summary(),
             "mavlink": self.link.report(),
             "zenoh": self.zlink.counters() if self.zlink is not None else None,
             "recorder": None if self.recorder is None else self.recorder.stats(),
@@ -336,8 +345,9 @@ class Service:
             if est.ready:
                 e.update(p_WB=est.p_WB, q_WB=R_to_quat(est.R_WB), nu=est.nu, p_WC=est.obj.p_WC,
                          q_WC=R_to_quat(est.obj.R_WC), v_WC=est.obj.v_WC, w_WC=est.obj.w_WC)
-                self.recorder.record_tf(t_ns, "world", "body", est.p_WB, e["q_WB"])
-                self.recorder.record_tf(t_ns, "world", "object", est.obj.p_WC, e["q_WC"])
+                if self.seq % TF_EVERY == 0:
+                    self.recorder.record_tf(t_ns, "world", "body", est.p_WB, e["q_WB"])
+                    self.recorder.record_tf(t_ns, "world", "object", est.obj.p_WC, e["q_WC"])
             rec["estimate"] = e
         self.recorder.record(TICK_TOPIC, rec, t_ns)
 
@@ -347,12 +357,12 @@ class Service:
 
     def run(self, duration_s: float | None = None, on_tick=None) -> dict:
         """Tick on absolute deadlines until stop() (or a signal, or duration_s). Sleeps to just
-        before each deadline and spins the last ~0.3 ms: the sleep's wake-up error is what
-        would otherwise show as jitter, and the spin costs about 3 % of a core."""
+        before each deadline and spins the last ~0.2 ms: the sleep's wake-up error is what
+        would otherwise show as jitter, and the spin costs about 2 % of a core."""
         t0 = self.clock()
         cpu0 = time.process_time()
         k = 0
-        spin = 3e-4
+        spin = 2e-4
         try:
             while not self._stop.is_set():
                 deadline = t0 + k * self.period
