@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from relsvc import thrusters
 from relsvc.core.estimator import EstimatorParams
 from relsvc.core.step import StepParams
 from relsvc.core.tdc import TdcGains
-
-FRAMES = {"vectored": 1, "vectored_6dof": 2}     # ArduSub FRAME_CONFIG
 
 
 def gains(cfg) -> TdcGains:
@@ -17,13 +16,11 @@ def gains(cfg) -> TdcGains:
 
 
 def actuation(cfg):
-    """The ArduSub MANUAL-mode allocation for the configured vehicle. The thruster geometry and
-    the T200 table are the vehicle's facts, shared with the simulator's model of it."""
-    from sim.thrusters import ChainSpec, build_allocation
+    """The ArduSub MANUAL-mode allocation for the configured vehicle."""
     v = cfg.vehicle
-    spec = ChainSpec(frame=FRAMES[v.frame], voltage=v.battery_voltage_v, lag_s=v.thrust_lag_s,
-                     pilot_gain=v.pilot_gain, command_mode=cfg.mavlink.command)
-    return build_allocation(spec, period_s=1.0 / cfg.controller.rate_hz)
+    return thrusters.allocation(thrusters.FRAMES[v.frame], v.battery_voltage_v, lag_s=v.thrust_lag_s,
+                                pilot_gain=v.pilot_gain, command_mode=cfg.mavlink.command,
+                                period_s=1.0 / cfg.controller.rate_hz)
 
 
 def estimator(cfg) -> EstimatorParams:

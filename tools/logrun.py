@@ -47,7 +47,7 @@ NEUTRAL_RC = (1500,) * 6 + (65535, 65535)
 def scenario_for(cfg, duration_s: float = 120.0, seed: int = 1) -> runner.Scenario:
     """The paper's scenario through the chain `cfg` configures: the vehicle's frame, battery,
     thrust lag, pilot gain and command message, with the simulator's sensors."""
-    from relsvc.params import FRAMES
+    from relsvc.thrusters import FRAMES
     from sim.sensors import SensingConfig
     from sim.thrusters import ChainSpec
     v = cfg.vehicle
