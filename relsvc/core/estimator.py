@@ -540,8 +540,8 @@ def _veh_pos_update(vf, prm, t_s, p_m, v_m, hist, Ts, Mbar):
 
 
 def _new_vehicle(t):
-    big = (0.0, 0.0, 0.0)
-    return VehicleFilter(t, (0.0,) * 6, (0.0,) * 6, (big,) * 6, _I9, _Z3, _Z3, _Z3,
+    # covariances are set by the first attitude / velocity sample (_veh_att_update, _veh_pos_update)
+    return VehicleFilter(t, (0.0,) * 6, (0.0,) * 6, (_Z3,) * 6, _I9, _Z3, _Z3, _Z3,
                          -math.inf, -math.inf, False, False, (0.0,) * 6)
 
 
@@ -831,7 +831,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     Ts = 1.0 / prm.telemetry_rate_hz
 
     # ---- vehicle --------------------------------------------------------------------------
-    r_meas, qH = _veh_noise(prm, Mb)
+    _, qH = _veh_noise(prm, Mb)
     if prm.vehicle_model == "kf":
         if veh is None:
             veh = _new_vehicle(t)
