@@ -109,7 +109,23 @@ def _drive(data, cfg, on_tick) -> None:
                       and (prev[0] != "engaged" or inputs.t_ref < prev[1]))
             if r.get("reset") or engage:
                 state = disengaged_state(params, state)
+            if "error" in r:
+                # the daemon's step raised in this tick: it must raise again, then the daemon
+                # went on from a disengaged state
+                try:
+                    step(params, state, inputs)
+                except Exception as e:
+                    if f"{type(e).__name__}: {e}" != r["error"]:
+                        raise ReplayError(f"tick {k}: the daemon failed with {r['error']!r}, the replay "
+                                          f"with {type(e).__name__}: {e}") from e
+                else:
+                    raise ReplayError(f"tick {k}: the daemon failed with {r['error']!r}, the replay did not")
+                state = disengaged_state(params, state)
+                prev = (r["state"], inputs.t_ref)
+                continue
             state, out = step(params, state, inputs)
+        except ReplayError:
+            raise
         except Exception as e:      # a record this version cannot step: say which, stop there
             raise ReplayError(f"tick {k} (seq {r.get('seq')}): cannot replay: {type(e).__name__}: {e}") from e
         on_tick(k, r, inputs, out)

@@ -35,15 +35,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from relsvc.core.so3 import R_to_quat
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
+from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
 
 WAITING, READY, ENGAGED, FAILSAFE = "waiting", "ready", "engaged", "failsafe"
 NEUTRAL_MANUAL = (0, 0, 500, 0, 0, 0)          # MANUAL_CONTROL: z 500 is no vertical thrust
 NEUTRAL_RC = (1500,) * 6 + (65535, 65535)       # RC override ch1..6 neutral, ch7/8 untouched
-TICK_TOPIC = "/relsvc/tick"
 TF_EVERY = 5            # /tf for Foxglove's 3D view at 20 Hz: smooth to the eye, a fifth of the cost
 
 
@@ -126,6 +125,8 @@ class Service:
         self._nonfinite_blocked = 0
         self.errors = 0                             # ticks that raised (logged, counted)
         self._summary = None                        # (seq, loop figures) for the status
+        self._engaged_now = False                   # an engage was accepted in this tick
+        self._inputs = None                         # this tick's StepInputs, once built
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
         self.cpu_s = 0.0
@@ -195,7 +196,7 @@ class Service:
                 self._event(now, "command", f"engage #{cmd.id} refused: {'; '.join(why)}", id=cmd.id)
                 return
             self.t_engage = now
-            self.state = disengaged_state(self.params, self.state)
+            self._engaged_now = True            # this tick starts from a reset state (logged)
             self._set_mode(now, ENGAGED, f"engage command #{cmd.id}")
         elif cmd.cmd == "disengage":
             self._disengage(now, f"disengage command #{cmd.id}")
@@ -257,7 +258,8 @@ class Service:
         elif self.mode == READY and tel_age > fs.telemetry_timeout_s:
             self._set_mode(now, WAITING, f"telemetry {tel_age:.2f} s old")
 
-        reset = self.mode != ENGAGED
+        reset = self.mode != ENGAGED or self._engaged_now
+        self._engaged_now = False
         if reset:
             self.state = disengaged_state(self.params, self.state)
         att = self.link.attitude
@@ -266,6 +268,7 @@ class Service:
                             position=self._new("position", self.link.position),
                             poses=self._new("pose", None if self.zlink is None else self.zlink.latest_pose()),
                             pilot_gain=gain)
+        self._inputs = (reset, inputs)
         self.state, out = step(self.params, self.state, inputs)
         self._last_out = out
         t_computed = self.clock()
@@ -321,35 +324,16 @@ class Service:
         return self.link.send_rc_override(cmd)
 
     def _record(self, now, deadline, reset, inputs, out, sent, sent_at, t_computed) -> None:
-        t_ns = int(now * 1e9)
-        est = out.estimate
         att = self.link.attitude
-        rec = {"seq": self.seq, "t_ns": t_ns, "deadline_ns": int(deadline * 1e9), "state": self.mode,
-               "reason": self.reason, "reset": reset, "inputs": inputs,
-               "reference": {"t_ref": inputs.t_ref, "P_d": out.ref.P_d, "R_d": out.ref.R_d,
-                             "v_d": out.ref.v_d},
-               "tau_req": out.tau_req, "tau_applied": out.tau_applied,
-               "timing": {"lateness_us": (now - deadline) * 1e6, "compute_us": (t_computed - now) * 1e6,
-                          "to_send_us": None if sent_at is None else (sent_at - now) * 1e6,
-                          "sample_age_us": None if att is None else (now - att.t) * 1e6}}
-        if out.terms is not None:
-            rec["error_C"] = {"Cx_e": out.terms.Cx_e, "Cxdot_e": out.terms.Cxdot_e, "P": out.rel.P,
-                              "R_CB": out.rel.R_CB}
-        if out.commands is not None:
-            c = out.commands
-            rec["commands"] = {"manual": c.manual, "rc_pwm": c.rc_pwm, "motor_pwm": c.motor_pwm,
-                               "saturated": c.saturated, "sent": sent, "sent_ok": sent_at is not None}
-        if est is not None:
-            e = {"ready": est.ready, "pose_age_s": est.pose_age_s if math.isfinite(est.pose_age_s) else None,
-                 "pose_stale": est.pose_stale, "sigma_p_m": est.sigma_p_m}
-            if est.ready:
-                e.update(p_WB=est.p_WB, q_WB=R_to_quat(est.R_WB), nu=est.nu, p_WC=est.obj.p_WC,
-                         q_WC=R_to_quat(est.obj.R_WC), v_WC=est.obj.v_WC, w_WC=est.obj.w_WC)
-                if self.seq % TF_EVERY == 0:
-                    self.recorder.record_tf(t_ns, "world", "body", est.p_WB, e["q_WB"])
-                    self.recorder.record_tf(t_ns, "world", "object", est.obj.p_WC, e["q_WC"])
-            rec["estimate"] = e
-        self.recorder.record(TICK_TOPIC, rec, t_ns)
+        rec, tfs = tick_record(seq=self.seq, t_ns=int(now * 1e9), deadline_ns=int(deadline * 1e9),
+                               state=self.mode, reason=self.reason, reset=reset, inputs=inputs, out=out,
+                               sent=sent, sent_ok=sent_at is not None,
+                               timing=timing_record(now, deadline, t_computed, sent_at,
+                                                    None if att is None else att.t))
+        if self.seq % TF_EVERY == 0:
+            for tf in tfs:
+                self.recorder.record_tf(*tf)
+        self.recorder.record(TICK_TOPIC, rec, rec["t_ns"])
 
     # -- the loop ----------------------------------------------------------------------------
     def stop(self) -> None:
@@ -374,9 +358,10 @@ class Service:
                 while (now := self.clock()) < deadline:
                     pass
                 try:
+                    self._inputs = None
                     self.tick(now, deadline)
                 except Exception as e:          # a bug must not leave thrusters running
-                    self._tick_failed(now, e)
+                    self._tick_failed(now, deadline, e)
                 if on_tick is not None:
                     on_tick(self, now)
                 k += 1
@@ -393,7 +378,7 @@ class Service:
             self.shutdown()
         return self.figures.summary()
 
-    def _tick_failed(self, now: float, e: Exception) -> None:
+    def _tick_failed(self, now: float, deadline: float, e: Exception) -> None:
         self.errors += 1
         if self.errors <= 3 or self.errors % 1000 == 0:
             log.exception("tick %d failed", self.seq)
@@ -406,6 +391,15 @@ class Service:
             except Exception:
                 log.exception("neutral command failed")
         self.state = disengaged_state(self.params, self.state)
+        if self.recorder is not None and self._inputs is not None:
+            # the inputs that made it fail, so the replay can run (and fail on) the same tick
+            reset, inputs = self._inputs
+            self.recorder.record(TICK_TOPIC, {
+                "seq": self.seq, "t_ns": int(now * 1e9), "deadline_ns": int(deadline * 1e9),
+                "state": self.mode, "reason": self.reason, "reset": reset, "inputs": inputs,
+                "timing": timing_record(now, deadline, self.clock(), None, None),
+                "error": f"{type(e).__name__}: {e}"}, int(now * 1e9))
+        self._inputs = None
         self.seq += 1
 
     def shutdown(self) -> None:

@@ -82,6 +82,7 @@ class Rig:
         cfg, (self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port) = rig_config(cfg_changes)
         self.cfg = cfg
         self.ticks: list = []               # (now, mode, telemetry rx time) per tick
+        self._closed = False
         self.side = SimSide(cfg, self.mav_port, self.sim_zenoh_port, sim_cfg)
         self.sim, self.zs = self.side.sim, self.side.zs
         self.link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
@@ -129,6 +130,9 @@ class Rig:
         wait_for(lambda: self.svc.mode == "engaged", 3.0, f"engaged (events {self.svc.events[-3:]})")
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         self.svc.stop()
         self.thread.join(5.0)
         self.zlink.close()

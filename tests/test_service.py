@@ -145,6 +145,10 @@ def test_a_controller_error_means_neutral_and_the_loop_goes_on(rig):
     assert rig.svc.seq - seq > 20                   # still ticking
     assert rig.link.last_command.values == NEUTRAL_MANUAL
     assert rig.svc.errors > 20
+    rig.close()
+    failed = [t for t in LogReader(rig.log_path).read("/relsvc/tick") if "error" in t]
+    assert len(failed) == rig.svc.errors and "boom" in failed[0]["error"]
+    assert failed[0]["inputs"]["_type"] == "StepInputs"      # what made it fail, for the replay
 
 
 def test_foreign_sysid_is_ignored_by_the_vehicle_and_the_daemon_says_which_parameter(tmp_path):
