@@ -8,6 +8,7 @@ import numpy as np
 from relsvc.core.step import StepParams
 from sim.runner import Scenario, run
 from sim.thrusters import ChainSpec, build_allocation
+from tools.actuation_ablation import Commanded
 
 AXES = ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")
 
@@ -40,25 +41,11 @@ def test_chain_with_every_part_off_is_ideal_actuation():
     assert not log.saturated.any()
 
 
-class _Commanded:
-    """Gives the TDC the wrench asked of the allocation instead of the one produced."""
-
-    def __init__(self, alloc):
-        self.alloc = alloc
-
-    def initial_state(self):
-        return self.alloc.initial_state()
-
-    def allocate(self, state, tau, **kw):
-        state, cmds, _ = self.alloc.allocate(state, tau, **kw)
-        return state, cmds, cmds.tau_target
-
-
 def test_tau_applied_must_be_what_the_chain_produced():
     """Fed the commanded wrench, or a model blind to the 0.08 s lag, the TDE winds up."""
     spec = ChainSpec()
     good, _ = rmse(spec, 15.0)
-    commanded, _ = rmse(spec, 15.0, actuation=_Commanded(build_allocation(spec)))
+    commanded, _ = rmse(spec, 15.0, actuation=Commanded(build_allocation(spec)))
     lag_blind, _ = rmse(spec, 15.0, actuation=dataclasses.replace(build_allocation(spec), lag_s=0.0))
     ori = lambda r: max(r[a] for a in AXES[3:])  # noqa: E731
     assert ori(commanded) > 5.0 * ori(good), (good, commanded)
