@@ -8,6 +8,9 @@ import os
 import sys
 
 os.environ.setdefault("MAVLINK20", "1")     # before pymavlink is first imported (ardusub.md s. 9)
+# before numpy is first imported: the controller's matrices are 6x6 at most, an OpenBLAS worker
+# thread only competes with the loop (and would not inherit its scheduling: it starts at import)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def _cmd_run(a) -> int:
@@ -17,13 +20,14 @@ def _cmd_run(a) -> int:
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, install_signal_handlers, tune_process
+    from relsvc.service import TICK_TOPIC, Service, install_signal_handlers, realtime_loop, tune_process
 
     try:
         cfg = config_mod.load(a.config)
     except (config_mod.ConfigError, OSError) as e:
         print(f"relsvc run: {e}", file=sys.stderr)
         return 2
+    rt = tune_process(cfg.controller.realtime_priority)      # before the threads: they inherit it
     link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
     zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
     recorder = None
@@ -36,7 +40,7 @@ def _cmd_run(a) -> int:
         print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
     service = Service(cfg, step_params(cfg), link, zlink, recorder)
     install_signal_handlers(service)
-    rt = tune_process(cfg.controller.realtime_priority)
+    rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
     try:
@@ -85,7 +89,7 @@ def _cmd_dry_run(a) -> int:
             print(f"  {t:6.1f} s  {svc.mode}", file=sys.stderr, flush=True)
     try:
         m = dry_run(a.duration, config_path=a.config, log_dir=a.log_dir, noise=not a.no_noise,
-                    seed=a.seed, progress=progress)
+                    seed=a.seed, realtime=not a.no_realtime, progress=progress)
     except (RuntimeError, TimeoutError, OSError) as e:
         print(f"relsvc dry-run: {e}", file=sys.stderr)
         return 1
@@ -144,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", default=None)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--no-noise", action="store_true", help="perfect sensing in the simulator")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="normal scheduling (default as root: SCHED_FIFO, controller.realtime_priority or 20)")
     p = sub.add_parser("config", help="configuration tools")
     csub = p.add_subparsers(dest="config_cmd", required=True)
     c = csub.add_parser("check", help="validate a file and print the Theorem 1 check")

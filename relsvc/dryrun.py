@@ -109,8 +109,27 @@ class Pilot(threading.Thread):
             self.service.stop()
         finally:
             if session is not None:
+                # closing a zenoh session holds the GIL for a while: not while the loop flies
+                # (measured: a 100 ms late tick right after the engage)
+                if self.engaged_at is not None:
+                    self.service._stop.wait()
                 session.close()
             self.done.set()
+
+
+DRY_RUN_PRIORITY = 20      # SCHED_FIFO for a dry run as root when the configuration sets none
+
+
+def dry_run_priority(configured: int) -> int:
+    """The configured priority, or DRY_RUN_PRIORITY when it is 0 and we may (root). Measured in
+    one session, 20 s engaged, the other core busy with a spinning process: period jitter p99
+    3.8 ms and 15 missed deadlines under normal scheduling, 0.31 ms and 2 with SCHED_FIFO for
+    the loop (and the helpers below it). A real vehicle's `relsvc run` keeps the configured
+    value (0 by default: a companion computer's other services are the operator's call)."""
+    if configured > 0:
+        return configured
+    geteuid = getattr(os, "geteuid", None)
+    return DRY_RUN_PRIORITY if geteuid is not None and geteuid() == 0 else 0
 
 
 def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None = None,
@@ -120,11 +139,16 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, tune_process
+    from relsvc.service import TICK_TOPIC, Service, realtime_loop, tune_process
 
     base = config_mod.load(config_path)
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
     cfg = loopback_config(base, mav_port, zenoh_port, daemon_port)
+    prio = dry_run_priority(cfg.controller.realtime_priority) if realtime else 0
+    # before any thread or the simulator starts: they inherit the helpers' scheduling (the
+    # simulator stands in for an autopilot on its own processor: a busy CPU here must not
+    # slow it down either)
+    rt = tune_process(prio)
     sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed)
     link = zlink = recorder = truth_sub = None
     try:
@@ -157,10 +181,10 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         truth_sub = zlink.session.declare_subscriber(TRUTH_KEY, on_truth)
         params = step_params(cfg)
         service = Service(cfg, params, link, zlink, recorder)
-        rt = tune_process(cfg.controller.realtime_priority if realtime else 0)
-        recorder.event("start", f"dry run: {duration_s:g} s, noise {noise}, seed {seed}, {rt}")
         pilot = Pilot(service, link, cfg, daemon_port)
         pilot.start()
+        rt += f", loop thread {realtime_loop(prio)}"         # after the pilot's thread started
+        recorder.event("start", f"dry run: {duration_s:g} s, noise {noise}, seed {seed}, {rt}")
         cpu = {}
 
         def on_tick(svc, now):

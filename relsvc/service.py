@@ -25,6 +25,7 @@ state is kept. The tick record says when a reset happened, so the replay reprodu
 """
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -35,7 +36,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
+from relsvc.core.step import StepInputs, StepParams, StepState, disengaged_state, initial_state, step
+from relsvc.core.tdc import TdcState
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
@@ -44,6 +46,8 @@ WAITING, READY, ENGAGED, FAILSAFE = "waiting", "ready", "engaged", "failsafe"
 NEUTRAL_MANUAL = (0, 0, 500, 0, 0, 0)          # MANUAL_CONTROL: z 500 is no vertical thrust
 NEUTRAL_RC = (1500,) * 6 + (65535, 65535)       # RC override ch1..6 neutral, ch7/8 untouched
 TF_EVERY = 5            # /tf for Foxglove's 3D view at 20 Hz: smooth to the eye, a fifth of the cost
+GC_SLACK_S = 3e-3       # collect garbage only when at least this long is left before the next tick
+GC_FORCE = 20           # ... unless it has been put off this many times the usual threshold
 
 
 def _finite(seq) -> bool:
@@ -129,6 +133,7 @@ class Service:
         self._inputs = None                         # this tick's StepInputs, once built
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
+        self._rest = None                           # (params, the actuation's rest state)
         self.cpu_s = 0.0
         self.wall_s = 0.0
 
@@ -228,6 +233,16 @@ class Service:
         self._seen[name] = sample
         return (sample,)
 
+    def _disengaged(self, state: StepState) -> StepState:
+        """disengaged_state(self.params, state), with the actuation's rest state computed once
+        per params: it is immutable (tuples) and costs ~1.6 ms (the pilot-gain tables), which
+        every tick not engaged paid. The TDE's delayed values are made fresh each time."""
+        if self.params.actuation is None:
+            return disengaged_state(self.params, state)
+        if self._rest is None or self._rest[0] is not self.params:
+            self._rest = (self.params, disengaged_state(self.params, state).actuation)
+        return StepState(TdcState(), self._rest[1], state.estimator)
+
     def _pilot_gain(self, now: float) -> float | None:
         """ArduSub scales MANUAL_CONTROL by the PilotGain in force (a changed JS_GAIN_DEFAULT
         only applies after a reboot), so the allocation is told the gain ArduSub reports; None
@@ -261,7 +276,7 @@ class Service:
         reset = self.mode != ENGAGED or self._engaged_now
         self._engaged_now = False
         if reset:
-            self.state = disengaged_state(self.params, self.state)
+            self.state = self._disengaged(self.state)
         att = self.link.attitude
         inputs = StepInputs(t_ref=0.0 if self.t_engage is None else now - self.t_engage, t=now,
                             attitude=self._new("attitude", att),
@@ -343,6 +358,10 @@ class Service:
         """Tick on absolute deadlines until stop() (or a signal, or duration_s). Sleeps to just
         before each deadline and spins the last ~0.2 ms: the sleep's wake-up error is what
         would otherwise show as jitter, and the spin costs about 2 % of a core."""
+        gc_on = gc.isenabled()
+        gc.collect()
+        gc.freeze()             # what start-up built is never collected: a full pass stays short
+        gc.disable()            # ... and the collector runs after a tick, never inside one
         t0 = self.clock()
         cpu0 = time.process_time()
         k = 0
@@ -365,6 +384,7 @@ class Service:
                 if on_tick is not None:
                     on_tick(self, now)
                 k += 1
+                self._collect_garbage(t0 + k * self.period)
                 late = self.clock() - (t0 + k * self.period)
                 if late > 0:
                     # this tick ran past the next deadline: count the misses and skip them,
@@ -375,8 +395,26 @@ class Service:
         finally:
             self.wall_s = self.clock() - t0
             self.cpu_s = time.process_time() - cpu0
+            gc.unfreeze()
+            if gc_on:
+                gc.enable()
             self.shutdown()
         return self.figures.summary()
+
+    def _collect_garbage(self, next_deadline: float) -> None:
+        """The garbage collector's work, done between ticks: automatic collection (disabled in
+        run()) would strike wherever an allocation crosses its threshold, often inside a tick
+        before the send (measured: young collections up to 2.5 ms, full ones 20-28 ms, the main
+        cause of the loop's p99 lateness and its missed deadlines). Same generations and
+        thresholds as the automatic collector, at a moment with time to spare."""
+        c0, c1, c2 = gc.get_count()
+        t0, t1, t2 = gc.get_threshold()
+        if c0 < t0:
+            return
+        if c0 < GC_FORCE * t0 and next_deadline - self.clock() < GC_SLACK_S:
+            return
+        gen = 2 if c2 >= t2 and c1 >= t1 else 1 if c1 >= t1 else 0
+        gc.collect(gen)
 
     def _tick_failed(self, now: float, deadline: float, e: Exception) -> None:
         self.errors += 1
@@ -390,7 +428,7 @@ class Service:
                 self._neutral_sent += 1
             except Exception:
                 log.exception("neutral command failed")
-        self.state = disengaged_state(self.params, self.state)
+        self.state = self._disengaged(self.state)
         if self.recorder is not None and self._inputs is not None:
             # the inputs that made it fail, so the replay can run (and fail on) the same tick
             reset, inputs = self._inputs
@@ -423,18 +461,31 @@ def install_signal_handlers(service: Service) -> None:
 
 
 def tune_process(priority: int) -> str:
-    """Make this process fit to run the loop: a short GIL switch interval (the MAVLink reader,
-    zenoh and the recorder's writer threads otherwise hold the GIL for up to 5 ms when the
-    loop wakes: measured p99 lateness 2.3 ms at the default, 0.43 ms at 0.5 ms), and SCHED_FIFO
-    when asked for. Returns what was done, for the log."""
+    """Make this process fit to run the loop, before its links and recorder start: a short GIL
+    switch interval (the MAVLink reader, zenoh and the recorder's writer threads otherwise hold
+    the GIL for up to 5 ms when the loop wakes: measured p99 lateness 2.3 ms at the default,
+    0.43 ms at 0.5 ms), and with a priority > 0 SCHED_FIFO at priority - 1 for this thread, so
+    that every thread started after it (MAVLink reader, recorder writer, zenoh's runtime, and a
+    dry run's simulator process) inherits it. That matters as much as the loop's own priority:
+    the loop needs the GIL, and a helper that holds it must not be preempted by an ordinary
+    process on a busy CPU (measured with the other core loaded and only the loop thread
+    SCHED_FIFO: 8-13 missed deadlines in 20 s, ticks up to 28 ms late). Then call
+    `realtime_loop(priority)` from the loop's thread. Returns what was done, for the log."""
     import sys
     sys.setswitchinterval(0.0005)
-    return f"GIL switch interval 0.5 ms, scheduling {try_realtime(priority)}"
+    helpers = try_realtime(max(1, priority - 1)) if priority > 0 else "off"
+    return f"GIL switch interval 0.5 ms, helper threads' scheduling {helpers}"
+
+
+def realtime_loop(priority: int) -> str:
+    """SCHED_FIFO `priority` for the calling (loop) thread: above the helpers of
+    `tune_process`, so its wake-ups preempt them. Returns what happened, for the log."""
+    return try_realtime(priority)
 
 
 def try_realtime(priority: int) -> str:
-    """SCHED_FIFO for the loop's process when allowed (root on Linux): a busy other core then
-    cannot delay our wake-ups. Returns what happened, for the log."""
+    """SCHED_FIFO for the calling thread when allowed (root on Linux): a busy other core then
+    cannot delay its wake-ups. Returns what happened, for the log."""
     if priority <= 0:
         return "off"
     try:

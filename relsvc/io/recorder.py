@@ -209,8 +209,57 @@ def _finite_or_none(o):
     return o
 
 
+try:                            # optional: 4x faster encoding (and a shorter hold of the GIL)
+    import orjson
+    _ORJSON_OPT = orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_NON_STR_KEYS
+except ImportError:             # pragma: no cover - the json module does the same, slower
+    orjson = None
+
+
+def _count_nones(d: dict) -> int:
+    """None values of a dict and of the dicts in it: the nulls a record may legitimately hold."""
+    n = 0
+    for v in d.values():
+        if v is None:
+            n += 1
+        elif type(v) is dict:
+            for w in v.values():
+                if w is None:
+                    n += 1
+    return n
+
+
+def _encode_fast(data: Any) -> bytes | None:
+    """orjson's encoding of a record when it is certainly the json module's (the same values:
+    both write the shortest repr that reads back as the same double), else None. orjson writes
+    NaN and infinity as null without a word, so its output is only taken when every null in it
+    is a None counted in the record (a non-finite number is then impossible); anything else
+    (a NaN, a None deeper down, "null" inside a string, an int beyond 64 bits) goes the json
+    module's way, which is exact. Measured on a dry run's records: 11 us instead of 48."""
+    counted = 0
+
+    def default(o):
+        nonlocal counted
+        r = _default(o)
+        if type(r) is dict:
+            counted += _count_nones(r)
+        return r
+    try:
+        payload = orjson.dumps(data, default=default, option=_ORJSON_OPT)
+    except TypeError:           # orjson.JSONEncodeError: unsupported type, big int, ...
+        return None
+    nulls = payload.count(b"null")
+    if nulls and nulls != counted + (_count_nones(data) if type(data) is dict else 0):
+        return None
+    return payload
+
+
 def encode(data: Any) -> tuple[bytes, bool]:
     """JSON bytes of a record, and whether non-finite numbers had to be replaced by null."""
+    if orjson is not None:
+        payload = _encode_fast(data)
+        if payload is not None:
+            return payload, False
     try:
         return json.dumps(data, separators=(",", ":"), allow_nan=False, default=_default).encode(), False
     except ValueError:          # NaN or infinity somewhere: not JSON, Foxglove would reject it

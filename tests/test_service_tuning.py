@@ -1,0 +1,92 @@
+"""The loop's process tuning: garbage collection between ticks, scheduling choices."""
+import gc
+import os
+import threading
+
+from relsvc import dryrun, service
+from relsvc.config import Config
+from relsvc.core.step import StepParams  # noqa: F401  (the params type Service takes)
+from relsvc.params import step_params
+
+
+class _Link:
+    attitude = position = status = pilot_gain = None
+    input_ignored = None
+
+    def report(self):
+        return {}
+
+
+def test_run_collects_garbage_between_ticks_and_restores_the_collector():
+    cfg = Config()
+    svc = service.Service(cfg, step_params(cfg), _Link(), None)
+    assert gc.isenabled()
+    seen = []
+
+    def on_tick(s, now):
+        seen.append(gc.isenabled())
+        for _ in range(3000):                   # cycles: only the collector frees them
+            a = []
+            a.append(a)
+    collected = []
+    gc.callbacks.append(lambda phase, info: phase == "stop" and collected.append(threading.get_ident()))
+    try:
+        svc.run(duration_s=0.1, on_tick=on_tick)
+    finally:
+        gc.callbacks.pop()
+    assert seen and not any(seen)               # automatic collection off while the loop runs
+    assert collected and set(collected) == {threading.get_ident()}      # ... done by the loop itself
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_collect_garbage_waits_for_slack_but_not_forever(monkeypatch):
+    cfg = Config()
+    svc = service.Service(cfg, step_params(cfg), _Link(), None)
+    calls = []
+    monkeypatch.setattr(service.gc, "collect", lambda gen=2: calls.append(gen))
+    t0 = gc.get_threshold()[0]
+    monkeypatch.setattr(service.gc, "get_count", lambda: (t0 + 1, 0, 0))
+    svc._collect_garbage(svc.clock() + 1e-3)            # 1 ms left: not now
+    assert calls == []
+    svc._collect_garbage(svc.clock() + 9e-3)            # time to spare: the young generation
+    assert calls == [0]
+    monkeypatch.setattr(service.gc, "get_count", lambda: (service.GC_FORCE * t0, 0, 0))
+    svc._collect_garbage(svc.clock())                   # put off too long: now, whatever is left
+    assert calls == [0, 0]
+
+
+def test_dry_run_priority(monkeypatch):
+    assert dryrun.dry_run_priority(7) == 7
+    monkeypatch.setattr(os, "geteuid", lambda: 0)
+    assert dryrun.dry_run_priority(0) == dryrun.DRY_RUN_PRIORITY
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    assert dryrun.dry_run_priority(0) == 0
+
+
+def test_try_realtime_off_and_refused(monkeypatch):
+    assert service.try_realtime(0) == "off"
+
+    def refuse(*a):
+        raise PermissionError("not root")
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    assert service.try_realtime(10).startswith("not available")
+    assert "off" in service.tune_process(0)
+
+
+def test_cached_rest_state_equals_disengaged_state():
+    import dataclasses
+    import numpy as np
+    from relsvc.core.step import disengaged_state
+    cfg = Config()
+    params = step_params(cfg)
+    svc = service.Service(cfg, params, _Link(), None)
+    for _ in range(2):                                  # the second one comes from the cache
+        got, want = svc._disengaged(svc.state), disengaged_state(params, svc.state)
+        assert got.actuation == want.actuation and got.estimator is want.estimator
+        for f in dataclasses.fields(want.tdc):
+            a, b = getattr(got.tdc, f.name), getattr(want.tdc, f.name)
+            assert np.array_equal(a, b) if isinstance(b, np.ndarray) else a == b
+    assert svc._disengaged(svc.state).tdc is not svc._disengaged(svc.state).tdc     # fresh arrays
+    svc.params = dataclasses.replace(params)            # new params (a reference command): recomputed
+    svc._disengaged(svc.state)
+    assert svc._rest[0] is svc.params
