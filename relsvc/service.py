@@ -86,17 +86,19 @@ class LoopFigures:
         else:
             idx = slice(0, m)
 
-        def pct(a, q, scale):
+        def pct(a, qs, scale):
+            # one selection per array for all its percentiles (the status asks once a second)
             a = a[idx]
             a = a[np.isfinite(a)]
-            return float(np.percentile(a, q) * scale) if a.size else None
+            return [float(v * scale) for v in np.percentile(a, qs)] if a.size else [None] * len(qs)
+        jit99, jitmax = pct(np.abs(self.lateness_s), [99, 100], 1e3)
+        tick50, tick99 = pct(self.compute_s, [50, 99], 1e6)
+        age50, age99 = pct(self.sample_age_s, [50, 99], 1e3)
         return {"ticks": self.n, "deadline_misses": self.deadline_misses,
-                "period_jitter_p99_ms": pct(np.abs(self.lateness_s), 99, 1e3),
-                "period_jitter_max_ms": pct(np.abs(self.lateness_s), 100, 1e3),
-                "tick_p50_us": pct(self.compute_s, 50, 1e6), "tick_p99_us": pct(self.compute_s, 99, 1e6),
-                "tick_to_send_p99_ms": pct(self.to_send_s, 99, 1e3),
-                "sample_age_p50_ms": pct(self.sample_age_s, 50, 1e3),
-                "sample_age_p99_ms": pct(self.sample_age_s, 99, 1e3)}
+                "period_jitter_p99_ms": jit99, "period_jitter_max_ms": jitmax,
+                "tick_p50_us": tick50, "tick_p99_us": tick99,
+                "tick_to_send_p99_ms": pct(self.to_send_s, [99], 1e3)[0],
+                "sample_age_p50_ms": age50, "sample_age_p99_ms": age99}
 
 
 class Service:

@@ -445,3 +445,25 @@ def test_sender_checked_against_the_46_parameter_names(udp_pair):
     assert {"MAV_GCS_SYSID", "SYSID_MYGCS"} <= asked
     assert link.params == {"SYSID_MYGCS": 255.0, "SYSID_THISMAV": 1.0, "JS_GAIN_DEFAULT": 0.5}
     assert link.report()["sender_problem"] == link.sender_problem
+
+
+def test_fast_manual_control_frame_is_pymavlink_s():
+    """pack_manual_control makes the bytes pymavlink makes, for any values and sequence number
+    (trailing-zero trimming included), and the decoder reads them back."""
+    import random
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+    from relsvc.io.mavlink import pack_manual_control
+    rnd = random.Random(3)
+    cases = [(0, 0, 500, 0, 0, 0), (0, 0, 0, 0, 0, 0), (1000, -1000, 1000, -1000, 1000, -1000)]
+    cases += [tuple(rnd.randint(lo, 1000) for lo in (-1000, -1000, 0, -1000, -1000, -1000)) for _ in range(300)]
+    cases += [(x, 0, 500, 0, 0, 0) for x in (1, -1, 255, 256, -256)] + [(0, 0, 500, 0, 0, t) for t in (1, -1, 256)]
+    for i, (x, y, z, r, s, t) in enumerate(cases):
+        enc = mav2.MAVLink(None, srcSystem=255 - i % 3, srcComponent=190 + i % 5)
+        enc.seq = i % 256
+        ref = mav2.MAVLink_manual_control_message(1 + i % 7, x, y, z, r, 0, 0, 0b11, s, t,
+                                                  0, 0, 0, 0, 0, 0).pack(enc)
+        got = pack_manual_control(i % 256, 255 - i % 3, 190 + i % 5, 1 + i % 7, x, y, z, r, s, t)
+        assert got == ref, (x, y, z, r, s, t)
+    dec = mav2.MAVLink(None)
+    m = dec.parse_char(pack_manual_control(7, 255, 191, 1, 12, -34, 560, 78, -9, 10))
+    assert (m.x, m.y, m.z, m.r, m.s, m.t, m.target, m.enabled_extensions) == (12, -34, 560, 78, -9, 10, 1, 3)

@@ -43,6 +43,7 @@ import numbers
 import os
 import select
 import socket
+import struct
 import termios
 import threading
 import time
@@ -514,6 +515,28 @@ class LinkSettings:
             ("SERVO_OUTPUT_RAW", self.servo_output_raw_hz)))
 
 
+_MANUAL_CONTROL_PAYLOAD = struct.Struct("<hhhhHBHBhhhhhhhh")     # pymavlink's wire order
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_MANUAL_CONTROL_CRC_EXTRA = bytes((mavlink2.MAVLink_manual_control_message.crc_extra,))
+try:
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx      # what pymavlink itself uses when present
+except ImportError:                                    # pragma: no cover
+    _mcrf4xx = None
+
+
+def pack_manual_control(seq: int, src_system: int, src_component: int, target: int,
+                        x: int, y: int, z: int, r: int, s: int, t: int) -> bytes:
+    """The MANUAL_CONTROL frame pymavlink's MAVLink_manual_control_message(...).pack() makes
+    (MAVLink 2, unsigned, buttons 0, enabled_extensions 0b11, aux 0), byte for byte, in a
+    tenth of its time: no message object, one struct each for payload and header."""
+    payload = _MANUAL_CONTROL_PAYLOAD.pack(x, y, z, r, 0, target, 0, 0b11, s, t, 0, 0, 0, 0, 0, 0)
+    payload = payload.rstrip(b"\0") or b"\0"         # MAVLink 2 trims trailing zeros, keeps one byte
+    head = _V2_HEADER.pack(253, len(payload), 0, 0, seq, src_system, src_component,
+                           mavlink2.MAVLINK_MSG_ID_MANUAL_CONTROL, 0)
+    crc = _mcrf4xx(head[1:] + payload + _MANUAL_CONTROL_CRC_EXTRA, 0xFFFF)
+    return head + payload + crc.to_bytes(2, "little")
+
+
 class _Pending:
     __slots__ = ("command", "event", "result", "t_sent")
 
@@ -675,14 +698,15 @@ class MavlinkLink:
         self.diagnostics.append((self.clock(), text))
 
     # -- sending --------------------------------------------------------------------------------
-    def _send(self, msg, kind: str) -> float | None:
-        """Encode and write without blocking; returns the send time, or None if dropped."""
+    def _send(self, msg, kind: str, pack=None) -> float | None:
+        """Encode and write without blocking; returns the send time, or None if dropped.
+        `pack(seq)`, when given, makes the frame instead of `msg.pack`."""
         with self._tx_lock:
             t = self._transport
             if t is None:
                 self._count(self.dropped, "not_started")
                 return None
-            buf = msg.pack(self._enc)
+            buf = msg.pack(self._enc) if pack is None else pack(self._enc.seq)
             self._enc.seq = (self._enc.seq + 1) % 256
             had_tail = bool(t.tail)
             ok = t.write(buf)
@@ -714,14 +738,24 @@ class MavlinkLink:
         -1000..1000 and z in 0..1000 with 500 neutral; s = pitch, t = roll extensions). Returns
         the time the bytes left (link clock) or None when dropped (counted). Bad values raise
         ValueError before anything is encoded."""
-        vals = (self._int_in("x", x, -1000, 1000), self._int_in("y", y, -1000, 1000),
-                self._int_in("z", z, 0, 1000), self._int_in("r", r, -1000, 1000),
-                self._int_in("s", s, -1000, 1000), self._int_in("t", t, -1000, 1000))
-        x, y, z, r, s, t = vals
+        if (type(x) is int and type(y) is int and type(z) is int and type(r) is int and type(s) is int
+                and type(t) is int and -1000 <= x <= 1000 and -1000 <= y <= 1000 and 0 <= z <= 1000
+                and -1000 <= r <= 1000 and -1000 <= s <= 1000 and -1000 <= t <= 1000):
+            vals = (x, y, z, r, s, t)       # the loop's case: plain ints in range
+        else:
+            vals = (self._int_in("x", x, -1000, 1000), self._int_in("y", y, -1000, 1000),
+                    self._int_in("z", z, 0, 1000), self._int_in("r", r, -1000, 1000),
+                    self._int_in("s", s, -1000, 1000), self._int_in("t", t, -1000, 1000))
+            x, y, z, r, s, t = vals
+        st = self.settings
         # enabled_extensions bits 0 (pitch, s) and 1 (roll, t); ArduSub ignores it (sec. 8)
-        msg = mavlink2.MAVLink_manual_control_message(self.settings.target_system, x, y, z, r, 0,
-                                                      0, 0b11, s, t, 0, 0, 0, 0, 0, 0)
-        t_sent = self._send(msg, "MANUAL_CONTROL")
+        if _mcrf4xx is not None and not self._enc.signing.sign_outgoing:
+            t_sent = self._send(None, "MANUAL_CONTROL", lambda seq: pack_manual_control(
+                seq, st.source_system, st.source_component, st.target_system, x, y, z, r, s, t))
+        else:
+            msg = mavlink2.MAVLink_manual_control_message(st.target_system, x, y, z, r, 0,
+                                                          0, 0b11, s, t, 0, 0, 0, 0, 0, 0)
+            t_sent = self._send(msg, "MANUAL_CONTROL")
         if t_sent is not None:
             self.last_command = SentCommand(t_sent, "MANUAL_CONTROL", vals, time.time_ns())
             gain = self.pilot_gain.value if self.pilot_gain is not None else 0.5

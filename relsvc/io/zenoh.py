@@ -529,6 +529,8 @@ class ZenohLink:
 
     def take_commands(self) -> list[Command]:
         """Every command queued since the last call, oldest first (never blocks)."""
+        if not self._cmds.queue:        # the usual tick: nothing queued, no lock, no exception
+            return []
         out = []
         while True:
             try:
