@@ -66,3 +66,16 @@ def test_fast_path_taken_for_daemon_like_records_and_not_for_nan():
     assert rec._encode_fast(tick) is not None
     assert rec._encode_fast({"x": math.nan}) is None
     assert rec._encode_fast({"pose": CASES[5]["pose"]}) is None
+
+
+def test_dataclasses_encode_as_records_encode_walks_them():
+    """The recorder's one-level dataclass encoding gives relsvc.records.encode's tree (which the
+    replay decodes), with orjson and with the json module."""
+    from relsvc.core.step import StepInputs
+    from relsvc.records import encode as encode_record
+    inputs = StepInputs(t_ref=1.25, t=10.5, attitude=(att,), position=(), poses=(pose, pose),
+                        pilot_gain=None)
+    data = {"inputs": inputs, "x": [att, {"k": pose}], "g": np.float64(0.5)}
+    want = {"inputs": encode_record(inputs), "x": [encode_record(att), {"k": encode_record(pose)}], "g": 0.5}
+    assert same(json.loads(rec.encode(data)[0]), json.loads(json.dumps(want)))
+    assert same(json.loads(json_only(data)[0]), json.loads(json.dumps(want)))

@@ -178,6 +178,30 @@ def frame_transform(t_ns: int, parent: str, child: str, p, q_wxyz) -> dict:
 
 # -- encoding -----------------------------------------------------------------------------------
 
+_DC_FIELDS: dict = {}            # dataclass -> its field names, looked up once
+
+_PLAIN = (float, int, str, bool, type(None), np.ndarray, tuple, list)
+
+
+def _dataclass_shallow(o) -> dict:
+    """relsvc.records.encode(o) one level deep: {"_type": class name, field: value, ...} with the
+    values left for the encoder, which comes back here for the arrays and dataclasses inside
+    (the same JSON as the full walk, without building the tree in Python first). A field of
+    another kind (a dict, a numpy scalar, ...) takes the full walk."""
+    cls = type(o)
+    names = _DC_FIELDS.get(cls)
+    if names is None:
+        names = _DC_FIELDS[cls] = tuple(f.name for f in dataclasses.fields(o))
+    d = {"_type": cls.__name__}
+    for n in names:
+        v = getattr(o, n)
+        if not isinstance(v, _PLAIN) or isinstance(v, dict):
+            from relsvc.records import encode as encode_record
+            return encode_record(o)
+        d[n] = v
+    return d
+
+
 def _default(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
@@ -188,8 +212,7 @@ def _default(o):
     if dataclasses.is_dataclass(o) and not isinstance(o, type):
         # the controller's inputs, encoded here on the writer thread rather than in the loop,
         # in the exact form relsvc.records.decode reads back for the replay
-        from relsvc.records import encode as encode_record
-        return encode_record(o)
+        return _dataclass_shallow(o)
     raise TypeError(f"cannot record a {type(o).__name__}")
 
 
@@ -211,7 +234,7 @@ def _finite_or_none(o):
 
 try:                            # optional: 4x faster encoding (and a shorter hold of the GIL)
     import orjson
-    _ORJSON_OPT = orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_NON_STR_KEYS
+    _ORJSON_OPT = orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
 except ImportError:             # pragma: no cover - the json module does the same, slower
     orjson = None
 
