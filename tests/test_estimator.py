@@ -2,6 +2,7 @@
 accelerations, latency compensation, coasting through a gap, refusal of bad samples, the
 no-lag property of the vehicle filter, and bit-for-bit reproducibility of the sensing chain."""
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -59,15 +60,18 @@ def errors(out, t_from):
     return np.array(rows)
 
 
-@pytest.mark.parametrize("model", ["kf", "poly"])
+@pytest.mark.parametrize("model", ["wave", "kf", "poly"])
 @pytest.mark.parametrize("frame", ["body", "world"])
 def test_object_converges_to_the_true_motion(model, frame):
     # Noise-free 15 Hz poses, 50 ms late. OBJ's motion: |v| up to 0.28 m/s, |a| 0.08 m/s^2,
     # |w| 0.11 rad/s, |dw| 0.07 rad/s^2. After 10 s the errors stay below these bounds (the
     # lag of a filter tuned for 0.5 deg / 1 cm noise, measured 2x smaller): 5 mm, 0.02 m/s,
     # 0.06 m/s^2, 0.6 deg, 0.01 rad/s, 0.06 rad/s^2.
-    out, _ = feed(E.EstimatorParams(object_model=model, model_inertia=M), 20.0, frame=frame)
-    err = errors(out, 10.0).max(axis=0)
+    # The wave model's period tracker needs about two wave periods (20 s) to settle from its
+    # prior (0.74 deg at 10-20 s, 0.44 deg at 20-30 s): it is held to the bounds after that.
+    settle = 20.0 if model == "wave" else 10.0
+    out, _ = feed(E.EstimatorParams(object_model=model, model_inertia=M), settle + 10.0, frame=frame)
+    err = errors(out, settle).max(axis=0)
     assert err[0] < 0.005 and err[1] < 0.02 and err[2] < 0.06
     assert err[3] < math.radians(0.6) and err[4] < 0.01 and err[5] < 0.06
     t, e = out[-1]
@@ -244,6 +248,63 @@ def test_vehicle_twist_and_acceleration_converge_without_lag():
 def test_params_are_checked():
     for bad in (dict(object_model="x"), dict(vehicle_model="y"), dict(L=0.0), dict(jerk_m_s3=-1.0),
                 dict(model_inertia=(1.0, 2.0)), dict(output_tau_s=-1.0), dict(poly_order=5),
-                dict(max_coast_s=math.nan)):
+                dict(max_coast_s=math.nan), dict(wave_damping=1.0), dict(wave_period_s=0.0),
+                dict(wave_track_tau_s=-1.0)):
         with pytest.raises(ValueError):
             E.EstimatorParams(**bad)
+
+
+def _full(q):
+    q00, q01, q02, q03, q11, q12, q13, q22, q23, q33 = q
+    return np.array([[q00, q01, q02, q03], [q01, q11, q12, q13], [q02, q12, q22, q23], [q03, q13, q23, q33]])
+
+
+def test_wave_model_transition_and_process_noise():
+    # The closed forms against numpy: F = exp(A dt) by its Taylor series, Q = int F g q g^T F^T
+    # by a fine trapezoid (plus the drift's random walk), F P F^T by plain products.
+    w0, z, qu, qb = 0.7, 0.1, 3e-4, 2e-6
+    A = np.array([[0, 1, 1, 0], [0, 0, 0, 0], [0, 0, 0, 1], [0, 0, -w0 ** 2, -2 * z * w0]])
+
+    def expm(M):
+        out, term = np.eye(4), np.eye(4)
+        for k in range(1, 60):
+            term = term @ M / k
+            out = out + term
+        return out
+
+    rng = np.random.default_rng(0)
+    for dt in (0.07, 0.5, 1.7):
+        F = np.array(E._wave_F(dt, w0, z))
+        np.testing.assert_allclose(F, expm(A * dt), atol=1e-12)
+        s = np.linspace(0.0, dt, 801)
+        cols = np.array([expm(A * x) for x in s])
+        g = cols[:, :, 3]
+        Q = np.trapezoid(qu * g[:, :, None] * g[:, None, :], s, axis=0)
+        d = cols[:, :, 1]
+        Q += np.trapezoid(qb * d[:, :, None] * d[:, None, :], s, axis=0)
+        np.testing.assert_allclose(_full(E._wave_Q(dt, w0, z, qu, qb)), Q, rtol=1e-5, atol=1e-14)
+        B = rng.standard_normal((4, 4))
+        P = B @ B.T
+        Pt = tuple(P[i, j] for i, j in ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3),
+                                        (2, 2), (2, 3), (3, 3)))
+        np.testing.assert_allclose(_full(E._fpf(E._wave_F(dt, w0, z), Pt)), F @ P @ F.T, atol=1e-12)
+
+
+@pytest.mark.parametrize("wave_hz", [0.05, 0.2])
+def test_wave_period_is_found_from_noisy_poses(wave_hz, monkeypatch):
+    # a 20 s and a 5 s wave, the prior at 10 s, realistic pose noise: both groups' periods
+    # within 5 % after 90 s (four crossings of the 20 s wave are 40 s)
+    monkeypatch.setattr(sys.modules[__name__], "OBJ", DriftingObject(wave_hz=wave_hz))
+    _, st = feed(E.EstimatorParams(model_inertia=M), 90.0, pose_noise=(0.01, 0.5), seed=3)
+    T = 1.0 / wave_hz
+    assert 2 * math.pi / st.obj.w0r == pytest.approx(T, rel=0.05)
+    assert 2 * math.pi / st.obj.w0 == pytest.approx(T, rel=0.05)
+
+
+def test_wave_period_stays_without_a_wave(monkeypatch):
+    # an object that only drifts and sinks: noise alone makes no crossings, the prior stays
+    monkeypatch.setattr(sys.modules[__name__], "OBJ", DriftingObject(angle_amp_rad=0.0, heave_amp_m=0.0))
+    prm = E.EstimatorParams(model_inertia=M, wave_period_s=8.0)
+    _, st = feed(prm, 60.0, pose_noise=(0.01, 0.5), seed=5)
+    assert 2 * math.pi / st.obj.w0r == pytest.approx(8.0, rel=1e-12)
+    assert 2 * math.pi / st.obj.w0 == pytest.approx(8.0, rel=1e-12)

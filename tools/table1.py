@@ -21,7 +21,7 @@ PAPER = {
 }
 CHAINS = ("ideal", "actuators", "sensing", "full")
 SENSED_CHAINS = ("sensing", "full")       # chains that see samples (sim/sensors.py) through the estimator
-ESTIMATORS = ("kf", "kf4", "poly", "raw")
+ESTIMATORS = ("kf", "kf4", "wave", "poly", "raw")
 
 
 def estimator_for(chain: str, kind: str, sc):
@@ -56,7 +56,7 @@ def actuation_for(spec):
 AXES = ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")
 
 
-def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str = "kf") -> dict:
+def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str = "wave") -> dict:
     if chain not in CHAINS:
         raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
     if estimator not in ESTIMATORS:
@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--chain", default="ideal", choices=CHAINS, help="actuation/sensing chain")
     ap.add_argument("--duration", type=float, default=120.0, help="mission length [s]")
-    ap.add_argument("--estimator", default="kf", choices=ESTIMATORS,
+    ap.add_argument("--estimator", default="wave", choices=ESTIMATORS,
                     help="object estimator on the sensed chains (raw: newest samples, differences)")
     a = ap.parse_args(argv)
     res = run_table(a.chain, a.duration, a.estimator)

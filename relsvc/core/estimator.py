@@ -42,23 +42,53 @@ Feeding the true object in W with the estimated vehicle instead gave 62 / 62 / 1
 pose in {W} the vehicle's position error enters P directly.
 Object models (`object_model`); all predict from the measurement instant to the control instant
 (latency compensation) and report the newest pose's age and a 1-sigma uncertainty:
-- "kf" (chosen): constant-acceleration Kalman filter per axis (continuous white jerk), the
+- "wave" (chosen): per axis the value, a drift rate (random walk) and a lightly damped
+  oscillator at the dominant wave period on the rate: the marine wave-frequency model of DP
+  wave filters (_wave_F), the attitude on the same left SO(3) error state as "kf". The period
+  of each group is found from the poses (_track), wave_period_s is only its prior:
+  16.0 / 16.1 / 20.7 mm, 0.30 / 0.38 / 0.35 deg, MTI 209 (seeds 2 / 3: 16.3 / 16.9 / 23.2,
+  19.8 / 16.6 / 24.1); --chain full 25.7 / 17.9 / 23.9 mm, 0.43 / 1.11 / 0.86 deg, MTI 157.
+  Other object motions, same defaults (wave / kf, x / y / z mm): a 14 s wave 14.7 / 14.1 /
+  17.8 vs 16.7 / 18.6 / 22.0; 7 s 22.6 / 19.2 / 30.4 vs 30.3 / 31.8 / 49.3; 5 s 38.4 / 37.0 /
+  56.8 vs 79.6 / 73.0 / 125.6; no wave at all (drift and sink only) 13.2 / 13.4 / 16.2 vs
+  15.9 / 18.2 / 21.6. With the period held at its prior instead, a 7 s wave gave 50 / 50 /
+  88 mm and a 5 s one 197 / 200 / 375: a fixed period is worse than "kf" once it is 30 %
+  off, hence the tracker. Tuning (seed 1, z mm): wave_rate_m_s 0.01 / 0.03 / 0.1 / 0.2
+  gave 34.6 / 25.2 / 21.5 / 20.8 (seed 2: 58.2 / 34.8 / 26.0 / 23.9); at wave_rate_m_s 0.03,
+  damping 0.05 / 0.1 / 0.2 gave 24.6 / 25.2 / 29.0 (0.1 kept: a real sea is broader than
+  the simulator's single sine) and wave_ang_rate_rad_s 0.015 / 0.03 / 0.05 gave 28.2 / 25.2
+  / 24.6 with MTI 149 / 179 / 214.
+- "kf": constant-acceleration Kalman filter per axis (continuous white jerk), the
   attitude with the same model on a left SO(3) error state R = exp(dtheta) R_hat, w and dw in
-  W: 19.7 / 20.7 / 27.9 mm, 0.41 / 0.42 / 0.46 deg, MTI 468 (seeds 2-4: z 28.7 / 29.6 / 28.0).
+  W: 19.7 / 20.7 / 27.9 mm, 0.41 / 0.42 / 0.46 deg, MTI 468 (seeds 2-4: z 28.7 / 29.6 / 28.0);
+  --chain full 28.5 / 24.6 / 34.0 mm, 0.52 / 1.25 / 1.05 deg, MTI 332. No tuning breaks its
+  plateau: ang_jerk_rad_s3 0.03 / 0.07 / 0.15 / 0.3 times output_tau_s 0 / 0.2 / 0.45 / 1.0
+  gave at best 19.3 / 20.1 / 27.2 mm (MTI 684) and at most ~1 mm better on any axis than the
+  default.
 - "poly": least squares, order 2, over a sliding window (1 s), rotation vectors about the
   newest sample: 43.4 / 27.5 / 31.0 mm, 0.49 / 0.65 / 0.80 deg, MTI 894.
 - "kf4": constant jerk (white snap), same structure: 23.7 / 23.6 / 29.7 mm, 0.47 / 0.43 /
   0.47 deg, MTI 407.
 - "raw": newest sample, finite differences, no latency compensation (with the raw vehicle
   model): the loop goes unstable.
-What limits all of them is the object's angular velocity: the relative velocity the KD term
-sees contains wC x P with |P| up to 5 m, and 0.5 deg poses at 15 Hz leave ~0.03-0.05 rad/s of
-error in w. Substituting the true w alone took 40 s of the mission from 21 / 23 / 34 mm to
-15 / 11 / 16; the true R_WC alone only to 21 / 19 / 32. A filter's w is also not the
+What limits them is the object's attitude and angular velocity at frequencies the loop passes:
+the law's position error is P = R_CW (p_WB - p_WC) with |P| 3.5-5 m, so an attitude error d
+moves the vehicle by |P| d, and its relative velocity contains wC x P. With the CA model the
+rotation error was 9.9 mrad (noise 15 mrad at the sample), 1.3 mrad of it lag: polynomial
+models trade the 0.5 deg / 15 Hz noise against lag on the 0.1 Hz rocking, and lowering the
+noise intensity (CA or constant jerk, any order up to 5) lets the lag grow faster than the
+noise falls. A model of the motion itself (the oscillator) escapes that trade: w error 0.048
+-> 0.023 rad/s, relative velocity 0.141 -> 0.078 m/s. Not the limit: the vehicle's telemetry
+(all its noise and biases off: 19.7 / 20.8 / 27.9 -> 19.3 / 20.5 / 27.9 mm with "kf"), which is
+why the object is not tracked relative to the body; the 50 ms latency (noise-free poses:
+12.0 / 9.9 / 17.0 mm with it, 12.0 / 8.5 / 14.5 without). Substituting the true w alone took
+40 s of the mission from 21 / 23 / 34 mm to 15 / 11 / 16; the true R_WC alone only to
+21 / 19 / 32. A filter's w is also not the
 derivative of its own attitude (it is corrected in jumps), and with KP = 9, KD = 12 a slow
 velocity error e_v leaves 1.33 s * e_v of position error: so the law is handed an output stage
 whose attitude is integrated from the rate it is also handed (_follow; noise-free poses:
-17.9 / 12.1 / 22.6 -> 11.2 / 6.2 / 11.5 mm). Gaps: the accelerations are let go after
+17.9 / 12.1 / 22.6 -> 11.2 / 6.2 / 11.5 mm; with "wave" at wave_rate_m_s 0.03, output_tau_s 0 / 0.25 / 0.45 / 1.0 gave
+18.7 / 17.7 / 24.8, 18.2 / 16.0 / 24.4, 17.8 / 16.0 / 22.6, 18.2 / 17.1 / 24.2 mm). Gaps: the accelerations are let go after
 coast_accel_after_s (Singer-like coasting), the prediction stops advancing after max_coast_s
 (`pose_lost`), `pose_stale` after stale_after_s.
 """
@@ -83,7 +113,7 @@ _Z3 = (0.0, 0.0, 0.0)
 @dataclass(frozen=True)
 class EstimatorParams:
     vehicle_model: str = "kf"           # "kf" | "raw" (newest telemetry, TDC differences it)
-    object_model: str = "kf"            # "kf" | "poly" | "raw"
+    object_model: str = "wave"          # "wave" | "kf" | "kf4" | "poly" | "raw"
     L: float = 0.01                     # control period (= TdcGains.L) [s]
     # the inertia the twist filter predicts with (diagonal, 6: rigid body + added mass). The
     # default is the BlueROV2 Heavy of Wu 2018 (shared/reference/bluerov2.md 1a: m 11.5 kg,
@@ -106,6 +136,19 @@ class EstimatorParams:
     snap_m_s4: float = 0.05             # white-snap intensity of the constant-jerk model ("kf4")
     ang_snap_rad_s4: float = 0.05
     poly_window_s: float = 1.0
+    # wave model ("wave", see _wave_F and the module docstring for the numbers): the prior of
+    # the dominant period (the tracker replaces it), the oscillator's relative damping, the
+    # RMS wave velocities it expects (the 0.2 m heave at 0.1 Hz is 0.09 m/s, the 0.1 rad
+    # rocking 0.044 rad/s per axis) and the drift's random walk
+    wave_period_s: float = 10.0
+    wave_damping: float = 0.1
+    wave_rate_m_s: float = 0.2          # RMS of the wave velocity the model expects
+    wave_ang_rate_rad_s: float = 0.03   # and of the wave angular velocity
+    drift_acc_m_s2: float = 0.001
+    drift_ang_rad_s2: float = 0.001
+    wave_adapt_tau_s: float = 20.0      # memory of the period estimate; 0: keep wave_period_s
+    wave_track_tau_s: float = 4.0       # the slow mean the period tracker measures deviations from
+    wave_period_range_s: tuple = (3.0, 30.0)
     # output stage: the pose handed to the law follows the filter's with this time constant
     # while its velocity is the pose's own derivative (see _follow); 0 disables it
     output_tau_s: float = 0.45
@@ -125,12 +168,15 @@ class EstimatorParams:
     def __post_init__(self):
         if self.vehicle_model not in ("kf", "raw"):
             raise ValueError(f"estimator.vehicle_model {self.vehicle_model!r}: 'kf' or 'raw'")
-        if self.object_model not in ("kf", "kf4", "poly", "raw"):
-            raise ValueError(f"estimator.object_model {self.object_model!r}: 'kf', 'kf4', 'poly' or 'raw'")
+        if self.object_model not in ("kf", "kf4", "wave", "poly", "raw"):
+            raise ValueError(f"estimator.object_model {self.object_model!r}: 'kf', 'kf4', 'wave', 'poly' or 'raw'")
+        if not (isinstance(self.wave_damping, (int, float)) and 0.0 < self.wave_damping < 1.0):
+            raise ValueError(f"estimator.wave_damping must be in (0, 1), got {self.wave_damping!r}")
         for k in ("L", "telemetry_rate_hz", "velocity_noise_m_s", "rate_noise_deg_s",
                   "twist_bandwidth_rad_s", "rot_bandwidth_rad_s", "attitude_tau_s",
                   "position_tau_s", "pose_position_noise_m", "pose_angle_noise_deg", "jerk_m_s3",
-                  "ang_jerk_rad_s3", "snap_m_s4", "ang_snap_rad_s4", "poly_window_s", "max_pose_age_s", "max_telemetry_age_s",
+                  "ang_jerk_rad_s3", "snap_m_s4", "wave_period_s", "wave_rate_m_s", "wave_ang_rate_rad_s",
+                  "drift_acc_m_s2", "drift_ang_rad_s2", "wave_track_tau_s", "ang_snap_rad_s4", "poly_window_s", "max_pose_age_s", "max_telemetry_age_s",
                   "stale_after_s", "max_coast_s", "history_s", "quat_norm_tolerance",
                   "coast_accel_after_s", "coast_accel_tau_s"):
             if k == "output_tau_s":
@@ -742,6 +788,254 @@ def _kfn_predict(o: ObjectKFn, t, prm):
     return X[0], X[1], X[2], R, XR[1], XR[2], math.sqrt(sp), math.sqrt(sr)
 
 
+
+# ---- wave model ---------------------------------------------------------------------------
+# Per axis (position in W; attitude as the left error angle in W, like "kf") the state is
+#   x = [value, drift rate b, wave rate u, wave acceleration u']
+#   value' = b + u,   b' = n_b (random walk),   u'' = -w0^2 u - 2 zeta w0 u' + n_u
+# i.e. the marine wave-frequency model (a lightly damped second-order oscillator at the
+# dominant wave frequency, as in DP wave filters) on top of a slowly wandering drift.
+# One 4 x 4 covariance per group (the three axes share model and noise). The wave frequency
+# of each group is adapted (see _wave_adapt).
+
+class ObjectWave(NamedTuple):
+    t: float
+    X: tuple                 # 4 3-tuples: p, v_drift, v_wave, a_wave
+    P: tuple                 # 4 x 4 symmetric: (00, 01, 02, 03, 11, 12, 13, 22, 23, 33)
+    R: tuple
+    XR: tuple                # (0, w_drift, w_wave, dw_wave); the first is the error angle, reset to 0
+    PR: tuple
+    w0: float                # wave frequency of the position group [rad/s]
+    w0r: float               # and of the attitude group
+    trp: object              # WaveTrack of the position, None when not adapting
+    trr: object              # and of the attitude (rotation vector about the first sample)
+    R0: tuple                # that reference
+
+
+_GL5 = ((0.0469100770306680, 0.1184634425280945), (0.2307653449471585, 0.2393143352496832),
+        (0.5, 0.2844444444444444), (0.7692346550528415, 0.2393143352496832),
+        (0.9530899229693320, 0.1184634425280945))     # Gauss-Legendre nodes, weights on [0, 1]
+
+
+def _wave_F(dt, w0, z):
+    """Closed-form transition over dt: the oscillator block Phi = exp(A2 dt), A2 = [[0, 1],
+    [-w0^2, -2 z w0]] (underdamped), and the value's row [1, dt, i0, i1] with
+    [i0, i1] = row 0 of A2^-1 (Phi - I) (the integral of u over dt)."""
+    wd = w0 * math.sqrt(1.0 - z * z)
+    e = math.exp(-z * w0 * dt)
+    c, s = math.cos(wd * dt), math.sin(wd * dt) / wd
+    f00, f01 = e * (c + z * w0 * s), e * s
+    f10, f11 = -e * w0 * w0 * s, e * (c - z * w0 * s)
+    k = 1.0 / (w0 * w0)
+    i0 = k * (-2.0 * z * w0 * (f00 - 1.0) - f10)
+    i1 = k * (-2.0 * z * w0 * f01 - (f11 - 1.0))
+    return ((1.0, dt, i0, i1), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, f00, f01), (0.0, 0.0, f10, f11))
+
+
+def _wave_Q1(h, w0, z, qu, qb):
+    """Process noise over h <= 0.5 s as the 10 distinct entries (00, 01, 02, 03, 11, 12, 13,
+    22, 23, 33): the drift's random walk exactly, the oscillator's by 5-point Gauss-Legendre of
+    int F(s) g g^T F(s)^T ds, g = e_3 (the column F(s) g = (i1, 0, f01, f11)), smooth over
+    1 / w0 >= 0.5 s: within 1e-14 of the matrix exponential (Van Loan, scipy) for h = 0.07 and
+    0.5 s when this was written; tests/test_estimator.py checks it against a fine quadrature."""
+    wd = w0 * math.sqrt(1.0 - z * z)
+    zw = z * w0
+    k = 1.0 / (w0 * w0)
+    q00 = q02 = q03 = q22 = q23 = q33 = 0.0
+    for xi, wi in _GL5:
+        t = h * xi
+        e = math.exp(-zw * t)
+        c, sn = math.cos(wd * t), math.sin(wd * t) / wd
+        f01, f11 = e * sn, e * (c - zw * sn)
+        g0 = k * (-2.0 * zw * f01 - (f11 - 1.0))
+        w = qu * wi * h
+        q00 += w * g0 * g0
+        q02 += w * g0 * f01
+        q03 += w * g0 * f11
+        q22 += w * f01 * f01
+        q23 += w * f01 * f11
+        q33 += w * f11 * f11
+    h2 = h * h
+    return (q00 + qb * h2 * h / 3.0, qb * h2 / 2.0, q02, q03, qb * h, 0.0, 0.0, q22, q23, q33)
+
+
+def _fpf(F, P):
+    """F P F^T for the wave transition's structure, P and the result as 10 distinct entries."""
+    (_, a1, a2, a3), _, (_, _, b2, b3), (_, _, c2, c3) = F
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = P
+    r01 = p01 + a1 * p11 + a2 * p12 + a3 * p13       # rows of F P: (F P)[0][1..3] ...
+    r02 = p02 + a1 * p12 + a2 * p22 + a3 * p23
+    r03 = p03 + a1 * p13 + a2 * p23 + a3 * p33
+    r00 = p00 + a1 * p01 + a2 * p02 + a3 * p03
+    r22, r23 = b2 * p22 + b3 * p23, b2 * p23 + b3 * p33     # (F P)[2][2..3]
+    r32, r33 = c2 * p22 + c3 * p23, c2 * p23 + c3 * p33     # (F P)[3][2..3]
+    return (r00 + a1 * r01 + a2 * r02 + a3 * r03, r01, b2 * r02 + b3 * r03, c2 * r02 + c3 * r03,
+            p11, b2 * p12 + b3 * p13, c2 * p12 + c3 * p13,
+            b2 * r22 + b3 * r23, c2 * r22 + c3 * r23, c2 * r32 + c3 * r33)
+
+
+def _wave_Q(dt, w0, z, qu, qb):
+    """Process noise over any dt (10 distinct entries): chained in <= 0.5 s steps,
+    Q(a + h) = F(h) Q(a) F(h)^T + Q(h)."""
+    n = max(1, int(math.ceil(dt / 0.5)))
+    h = dt / n
+    Qh = _wave_Q1(h, w0, z, qu, qb)
+    Q = Qh
+    if n > 1:
+        F = _wave_F(h, w0, z)
+        for _ in range(n - 1):
+            Q = tuple(a + b for a, b in zip(_fpf(F, Q), Qh))
+    return Q
+
+
+def _wave_q(rms, w0, z):
+    """White-noise intensity on u' that keeps u at the given RMS: the stationary variance of
+    the oscillator is q / (4 zeta w0^3), so q scales with the frequency cubed."""
+    return 4.0 * z * w0 ** 3 * rms * rms
+
+
+def _wave_X(X, F):
+    (a0, a1, a2, a3), _, (_, _, b2, b3), (_, _, c2, c3) = F
+    x, b, u, du = X
+    return ((x[0] + a1 * b[0] + a2 * u[0] + a3 * du[0], x[1] + a1 * b[1] + a2 * u[1] + a3 * du[1],
+             x[2] + a1 * b[2] + a2 * u[2] + a3 * du[2]), b,
+            (b2 * u[0] + b3 * du[0], b2 * u[1] + b3 * du[1], b2 * u[2] + b3 * du[2]),
+            (c2 * u[0] + c3 * du[0], c2 * u[1] + c3 * du[1], c2 * u[2] + c3 * du[2]))
+
+
+def _wave_new(t, p, R, prm):
+    rp = prm.pose_position_noise_m ** 2
+    ra = (prm.pose_angle_noise_deg * _DEG) ** 2
+    # unknown motion at the first sample, 1 sigma: drift 0.5 m/s (0.3 rad/s), wave 0.3 m/s
+    # and 0.3 m/s^2 (rad/s, rad/s^2)
+    P = (rp, 0.0, 0.0, 0.0, 0.25, 0.0, 0.0, 0.09, 0.0, 0.09)
+    PR = (ra, 0.0, 0.0, 0.0, 0.09, 0.0, 0.0, 0.09, 0.0, 0.09)
+    w0 = 2.0 * math.pi / prm.wave_period_s
+    ad = prm.wave_adapt_tau_s > 0.0
+    return ObjectWave(t, (p, _Z3, _Z3, _Z3), P, R, (_Z3, _Z3, _Z3, _Z3), PR, w0, w0,
+                      _track_new(p, prm) if ad else None, _track_new(_Z3, prm) if ad else None, R)
+
+
+def _wave_gain(P, F, dt_q, w0, z, qu, qb, r):
+    Pp = _fpf(F, P)
+    if dt_q > 0.0:
+        Pp = tuple(a + b for a, b in zip(Pp, _wave_Q(dt_q, w0, z, qu, qb)))
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = Pp
+    S = p00 + r
+    k0, k1, k2, k3 = p00 / S, p01 / S, p02 / S, p03 / S
+    return (k0, k1, k2, k3), (p00 - k0 * p00, p01 - k0 * p01, p02 - k0 * p02, p03 - k0 * p03,
+                              p11 - k1 * p01, p12 - k1 * p02, p13 - k1 * p03,
+                              p22 - k2 * p02, p23 - k2 * p03, p33 - k3 * p03)
+
+
+class WaveTrack(NamedTuple):
+    """The dominant wave period of one group (position or attitude), from the measurements
+    alone (not from the oscillator it tunes, see _track)."""
+    m: tuple                 # slow mean of the measured value per axis
+    r: tuple                 # its rate (a drifting object moves)
+    var: tuple               # mean square of the deviation per axis
+    s: tuple                 # Schmitt-trigger side per axis (+1 / -1 / 0 unknown)
+    tc: tuple                # time of the last crossing per axis
+    T: float                 # period estimate [s]
+
+
+def _track_new(y, prm):
+    return WaveTrack(tuple(y), _Z3, _Z3, (0, 0, 0), (-math.inf,) * 3, prm.wave_period_s)
+
+
+def _track(tr: WaveTrack, t, dt, y, sigma, prm) -> WaveTrack:
+    """Half-periods between hysteresis crossings of the measured value's deviation from a slow
+    mean (critically damped second order, time constant wave_track_tau_s: it follows a drift
+    without lag and passes a wave longer than 2 pi tau / 3). Decoupled from the oscillator it
+    tunes on purpose: a frequency read off the oscillator's own states (E[u'^2] / E[u^2])
+    followed the model's w0 rather than the data (w0 = 0.31 / 0.63 / 1.26 rad/s reported 0.51
+    / 0.57 / 2.0 for a 0.63 rad/s wave) and, fed back, ran to the end of the range; a mean
+    carried by the filter's drift rate let the drift soak up a mis-tuned wave and never saw it.
+    The hysteresis is half the deviation's RMS, and at least 4 sigma of the sample noise, so
+    noise makes no crossings."""
+    tau = prm.wave_track_tau_s
+    k1, k2 = 2.0 / tau, 1.0 / (tau * tau)
+    a = min(1.0, dt / prm.wave_adapt_tau_s)
+    lo, hi = prm.wave_period_range_s
+    m, r, var, s, tc, T = list(tr.m), list(tr.r), list(tr.var), list(tr.s), list(tr.tc), tr.T
+    h3 = 4.0 * sigma
+    for i in range(3):
+        mi = m[i] + r[i] * dt
+        e = y[i] - mi
+        m[i] = mi + k1 * dt * e
+        r[i] += k2 * dt * e
+        var[i] += a * (e * e - var[i])
+        h = 0.5 * math.sqrt(var[i])
+        if h < h3:
+            h = h3
+        side = 1 if e > h else (-1 if e < -h else 0)
+        if side != 0 and side != s[i]:
+            if s[i] != 0:
+                half = t - tc[i]
+                if 0.5 * lo <= half <= 0.5 * hi:
+                    T += min(1.0, 2.0 * half / prm.wave_adapt_tau_s) * (2.0 * half - T)
+            s[i], tc[i] = side, t
+    return WaveTrack(tuple(m), tuple(r), tuple(var), tuple(s), tuple(tc), T)
+
+
+def _wave_update(o: ObjectWave, t, p_m, R_m, prm) -> ObjectWave:
+    dt_q = min(t - o.t, 60.0)
+    dt = min(dt_q, prm.max_coast_s)
+    z = prm.wave_damping
+    F = _wave_F(dt, o.w0, z)
+    X = _wave_X(o.X, F)
+    K, P = _wave_gain(o.P, F, dt_q, o.w0, z, _wave_q(prm.wave_rate_m_s, o.w0, z), prm.drift_acc_m_s2 ** 2,
+                      prm.pose_position_noise_m ** 2)
+    e = (p_m[0] - X[0][0], p_m[1] - X[0][1], p_m[2] - X[0][2])
+    X = tuple((x[0] + k * e[0], x[1] + k * e[1], x[2] + k * e[2]) for x, k in zip(X, K))
+    F = _wave_F(dt, o.w0r, z)
+    XR = _wave_X(o.XR, F)
+    R = _mm(_exp(*XR[0]), o.R)
+    K, PR = _wave_gain(o.PR, F, dt_q, o.w0r, z, _wave_q(prm.wave_ang_rate_rad_s, o.w0r, z), prm.drift_ang_rad_s2 ** 2,
+                       (prm.pose_angle_noise_deg * _DEG) ** 2)
+    d = _log(_mmt(R_m, R))
+    R = _ortho(_mm(_exp(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
+    XR = (_Z3,) + tuple((x[0] + k * d[0], x[1] + k * d[1], x[2] + k * d[2]) for x, k in zip(XR[1:], K[1:]))
+    trp, trr, w0, w0r = o.trp, o.trr, o.w0, o.w0r
+    if trp is not None and dt > 0.0:
+        trp = _track(trp, t, dt, p_m, prm.pose_position_noise_m, prm)
+        trr = _track(trr, t, dt, _log(_mmt(R_m, o.R0)), prm.pose_angle_noise_deg * _DEG, prm)
+        w0, w0r = 2.0 * math.pi / trp.T, 2.0 * math.pi / trr.T
+    return ObjectWave(t, X, P, R, XR, PR, w0, w0r, trp, trr, o.R0)
+
+
+def _wave_var0(P, F, dt_q, w0, z, qu, qb):
+    """The predicted variance of the value itself (the (0, 0) entry of F P F^T + Q)."""
+    a, b, c, d = F[0]
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = P
+    v = (a * a * p00 + b * b * p11 + c * c * p22 + d * d * p33
+         + 2.0 * (a * b * p01 + a * c * p02 + a * d * p03 + b * c * p12 + b * d * p13 + c * d * p23))
+    if not dt_q > 0.0:
+        return v
+    if w0 * dt_q < 0.3:
+        # the control instant is 50-120 ms past the newest pose: the leading terms (the
+        # oscillator's column is ~ s^2 / 2 for w0 s << 1) are within 1 % there and save the
+        # quadrature on every tick
+        return v + qu * dt_q ** 5 / 20.0 + qb * dt_q ** 3 / 3.0
+    return v + _wave_Q(dt_q, w0, z, qu, qb)[0]
+
+
+def _wave_predict(o: ObjectWave, t, prm):
+    dt_q = max(0.0, t - o.t)
+    dt = min(dt_q, prm.max_coast_s)
+    z = prm.wave_damping
+    F = _wave_F(dt, o.w0, z)
+    Fr = _wave_F(dt, o.w0r, z)
+    p, vb, vu, au = _wave_X(o.X, F)
+    th, wb, wu, dwu = _wave_X(o.XR, Fr)
+    R = _mm(_exp(*th), o.R)
+    v = (vb[0] + vu[0], vb[1] + vu[1], vb[2] + vu[2])
+    w = (wb[0] + wu[0], wb[1] + wu[1], wb[2] + wu[2])
+    sp = _wave_var0(o.P, F, dt_q, o.w0, z, _wave_q(prm.wave_rate_m_s, o.w0, z), prm.drift_acc_m_s2 ** 2)
+    sr = _wave_var0(o.PR, Fr, dt_q, o.w0r, z, _wave_q(prm.wave_ang_rate_rad_s, o.w0r, z), prm.drift_ang_rad_s2 ** 2)
+    return p, v, au, R, w, dwu, math.sqrt(max(sp, 0.0)), math.sqrt(max(sr, 0.0))
+
+
 def _poly_fit(buf, prm):
     """Least squares over the window: p(tau) = c0 + c1 tau + c2 tau^2 / 2, tau = t_i - t_newest;
     the orientation as rotation vectors phi_i = log(R_i R_newest^T), fitted the same way."""
@@ -915,6 +1209,8 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             obj = _kf_new(t_m, pw, Rw, prm) if obj is None else _kf_update(obj, t_m, pw, Rw, prm)
         elif prm.object_model == "kf4":
             obj = _kfn_new(t_m, pw, Rw, prm) if obj is None else _kfn_update(obj, t_m, pw, Rw, prm)
+        elif prm.object_model == "wave":
+            obj = _wave_new(t_m, pw, Rw, prm) if obj is None else _wave_update(obj, t_m, pw, Rw, prm)
         elif prm.object_model == "poly":
             obj = _poly_update(obj, t_m, pw, Rw, prm)
         else:
@@ -936,6 +1232,8 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         p, v, a, R, w, dw, sp, sr = _kf_predict(obj, t, prm)
     elif prm.object_model == "kf4":
         p, v, a, R, w, dw, sp, sr = _kfn_predict(obj, t, prm)
+    elif prm.object_model == "wave":
+        p, v, a, R, w, dw, sp, sr = _wave_predict(obj, t, prm)
     elif prm.object_model == "poly":
         p, v, a, R, w, dw, sp, sr = _poly_predict(obj, t, prm)
     else:
