@@ -57,7 +57,15 @@ Object models (`object_model`); all predict from the measurement instant to the 
   gave 34.6 / 25.2 / 21.5 / 20.8 (seed 2: 58.2 / 34.8 / 26.0 / 23.9); at wave_rate_m_s 0.03,
   damping 0.05 / 0.1 / 0.2 gave 24.6 / 25.2 / 29.0 (0.1 kept: a real sea is broader than
   the simulator's single sine) and wave_ang_rate_rad_s 0.015 / 0.03 / 0.05 gave 28.2 / 25.2
-  / 24.6 with MTI 149 / 179 / 214.
+  / 24.6 with MTI 149 / 179 / 214. Its start is slower: over the first 5 / 5-10 s of the
+  mission 45 / 22 / 40 and 26 / 19 / 34 mm against kf's 42 / 18 / 31 and 26 / 12 / 29 (the
+  oscillator's long memory; a 4x smaller or larger prior on the wave states changed it by
+  < 3 mm), better from 10 s on. Still over issue 4's bound on --chain full: pitch 1.11 deg.
+  The actuator chain alone (truth in) gives 0.77, noise-free sensing 1.01, and neither the
+  vehicle filter's rot_bandwidth_rad_s (30 / 120 / 300 / 1000: 1.43 / 1.11 / 1.09 / 1.09) nor
+  attitude_tau_s (0.05 / 0.15 / 0.3 / 0.8: 1.08 / 1.09 / 1.11 / 1.17) moves it; a larger
+  rotational model inertia does (0.4 / 0.6 / 1.0 / 2.0: 1.07 / 1.04 / 1.01 / 0.98) but makes
+  the ideal-actuation loop unstable from 0.6 (49 deg roll; 2.0 diverges at 1 s).
 - "kf": constant-acceleration Kalman filter per axis (continuous white jerk), the
   attitude with the same model on a left SO(3) error state R = exp(dtheta) R_hat, w and dw in
   W: 19.7 / 20.7 / 27.9 mm, 0.41 / 0.42 / 0.46 deg, MTI 468 (seeds 2-4: z 28.7 / 29.6 / 28.0);
@@ -87,8 +95,9 @@ why the object is not tracked relative to the body; the 50 ms latency (noise-fre
 derivative of its own attitude (it is corrected in jumps), and with KP = 9, KD = 12 a slow
 velocity error e_v leaves 1.33 s * e_v of position error: so the law is handed an output stage
 whose attitude is integrated from the rate it is also handed (_follow; noise-free poses:
-17.9 / 12.1 / 22.6 -> 11.2 / 6.2 / 11.5 mm; with "wave" at wave_rate_m_s 0.03, output_tau_s 0 / 0.25 / 0.45 / 1.0 gave
-18.7 / 17.7 / 24.8, 18.2 / 16.0 / 24.4, 17.8 / 16.0 / 22.6, 18.2 / 17.1 / 24.2 mm). Gaps: the accelerations are let go after
+17.9 / 12.1 / 22.6 -> 11.2 / 6.2 / 11.5 mm; with "wave" at wave_rate_m_s 0.03, output_tau_s
+0 / 0.25 / 0.45 / 1.0 gave 18.7 / 17.7 / 24.8, 18.2 / 16.0 / 24.4, 17.8 / 16.0 / 22.6,
+18.2 / 17.1 / 24.2 mm). Gaps: the accelerations are let go after
 coast_accel_after_s (Singer-like coasting), the prediction stops advancing after max_coast_s
 (`pose_lost`), `pose_stale` after stale_after_s.
 """
