@@ -61,3 +61,13 @@ def test_step_waits_for_the_estimator_and_commands_nothing():
                                    position=(PositionSample(0.0, 0.01, np.zeros(3), np.zeros(3)),)))
     assert not o.estimate.ready and o.estimate.nu is not None
     assert np.array_equal(o.tau_req, np.zeros(6))
+
+
+def test_wave_object_model_is_quieter_than_constant_acceleration():
+    # 20 s of the mission (120 s: MTI 209 vs 468 N/s, w error 0.023 vs 0.048 rad/s): the
+    # oscillator's angular velocity is less noisy and so is the force
+    sc = Scenario(duration_s=20.0, sensing=SensingConfig())
+    wave = run(sc, _params(est=EstimatorParams(object_model="wave", model_inertia=M_DIAG)))
+    kf = run(sc, _params(est=EstimatorParams(object_model="kf", model_inertia=M_DIAG)))
+    assert wave.metrics(0.01)["mti_pos_N_per_s"] < 0.8 * kf.metrics(0.01)["mti_pos_N_per_s"]
+    assert wave.estimator["angvel_rmse_rad_s"] < 0.8 * kf.estimator["angvel_rmse_rad_s"]

@@ -51,7 +51,10 @@ Object models (`object_model`); all predict from the measurement instant to the 
   Other object motions, same defaults (wave / kf, x / y / z mm): a 14 s wave 14.7 / 14.1 /
   17.8 vs 16.7 / 18.6 / 22.0; 7 s 22.6 / 19.2 / 30.4 vs 30.3 / 31.8 / 49.3; 5 s 38.4 / 37.0 /
   56.8 vs 79.6 / 73.0 / 125.6; no wave at all (drift and sink only) 13.2 / 13.4 / 16.2 vs
-  15.9 / 18.2 / 21.6. With the period held at its prior instead, a 7 s wave gave 50 / 50 /
+  15.9 / 18.2 / 21.6; poses at 10 / 30 Hz 21.4 / 17.8 / 25.9 vs 21.5 / 23.2 / 31.9 and
+  17.3 / 12.8 / 17.9 vs 17.2 / 16.6 / 21.9; 1 deg pose noise 23.8 / 24.5 / 32.4 vs 31.5 /
+  35.2 / 45.2; 0.3-1 s loss bursts every 30 s 18.3 / 18.5 / 22.4 vs 22.9 / 29.3 / 31.4. With
+  the period held at its prior instead, a 7 s wave gave 50 / 50 /
   88 mm and a 5 s one 197 / 200 / 375: a fixed period is worse than "kf" once it is 30 %
   off, hence the tracker. Tuning (seed 1, z mm): wave_rate_m_s 0.01 / 0.03 / 0.1 / 0.2
   gave 34.6 / 25.2 / 21.5 / 20.8 (seed 2: 58.2 / 34.8 / 26.0 / 23.9); at wave_rate_m_s 0.03,
