@@ -27,7 +27,7 @@ def _cmd_run(a) -> int:
     except (config_mod.ConfigError, OSError) as e:
         print(f"relsvc run: {e}", file=sys.stderr)
         return 2
-    rt = tune_process(cfg.controller.realtime_priority)      # before the threads: they inherit it
+    rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
     link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
     zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
     recorder = None

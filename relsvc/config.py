@@ -224,6 +224,9 @@ class ControllerConfig:
     # SCHED_FIFO priority of the daemon (1..99, needs root or CAP_SYS_NICE; 0: normal
     # scheduling): keeps the 100 Hz wake-ups on time when the other core is busy
     realtime_priority: int = integer(0, min=0, max=99)
+    # with realtime_priority > 0 on two or more CPUs: the loop thread alone on the last CPU
+    # the process may use, every other thread (and a dry run's simulator) on the rest
+    pin_loop: bool = boolean(True)
 
 
 def _reference_section(cls) -> Callable:

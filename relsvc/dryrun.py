@@ -139,17 +139,21 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, realtime_loop, tune_process
+    from relsvc.service import TICK_TOPIC, Service, normal_scheduling, realtime_loop, try_realtime, tune_process
 
     base = config_mod.load(config_path)
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
     cfg = loopback_config(base, mav_port, zenoh_port, daemon_port)
     prio = dry_run_priority(cfg.controller.realtime_priority) if realtime else 0
-    # before any thread or the simulator starts: they inherit the helpers' scheduling (the
-    # simulator stands in for an autopilot on its own processor: a busy CPU here must not
-    # slow it down either)
-    rt = tune_process(prio)
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    # The simulator stands in for an autopilot on its own processor: a busy CPU here must not
+    # slow it down, so it inherits SCHED_FIFO, but below the daemon's helpers and on every
+    # CPU (pinned beside the helpers at their priority, a helper holding the GIL queued behind
+    # a simulator step: measured, ticks 1-2 ms late dozens of times in 30 s).
+    sim_rt = try_realtime(max(1, prio - 2)) if prio > 0 else "off"
     sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed)
+    # before any of our threads starts: they inherit the helpers' scheduling
+    rt = tune_process(prio, pin=cfg.controller.pin_loop) + f", simulator {sim_rt}"
     link = zlink = recorder = truth_sub = None
     try:
         link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
@@ -198,7 +202,10 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
                     progress(now - pilot.engaged_at, svc)
             if svc.mode == "ready" and pilot.engaged_at is not None and now - pilot.engaged_at > 0.5:
                 svc.stop()              # the pilot or a failsafe disengaged: the mission is over
-        service.run(on_tick=on_tick)
+        try:
+            service.run(on_tick=on_tick)
+        finally:
+            normal_scheduling(cpus)     # the analysis below is no real-time work
         pilot.done.wait(5.0)
         if pilot.error:
             raise RuntimeError(pilot.error)

@@ -462,7 +462,10 @@ def install_signal_handlers(service: Service) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def tune_process(priority: int) -> str:
+_LOOP_CPU: int | None = None     # the CPU tune_process kept for the loop thread, if any
+
+
+def tune_process(priority: int, pin: bool = False) -> str:
     """Make this process fit to run the loop, before its links and recorder start: a short GIL
     switch interval (the MAVLink reader, zenoh and the recorder's writer threads otherwise hold
     the GIL for up to 5 ms when the loop wakes: measured p99 lateness 2.3 ms at the default,
@@ -471,18 +474,55 @@ def tune_process(priority: int) -> str:
     dry run's simulator process) inherits it. That matters as much as the loop's own priority:
     the loop needs the GIL, and a helper that holds it must not be preempted by an ordinary
     process on a busy CPU (measured with the other core loaded and only the loop thread
-    SCHED_FIFO: 8-13 missed deadlines in 20 s, ticks up to 28 ms late). Then call
-    `realtime_loop(priority)` from the loop's thread. Returns what was done, for the log."""
+    SCHED_FIFO: 8-13 missed deadlines in 20 s, ticks up to 28 ms late).
+    With `pin` (and a priority, and two or more CPUs) this thread, and so everything started
+    after it, is also kept off the last CPU the process may use, which `realtime_loop` gives
+    to the loop thread alone: its caches then hold the loop's code and data between ticks
+    (measured, other core loaded: tick p99 1050-1814 -> 753-1066 us, tick-to-send p99
+    1.29-2.07 -> 0.89-1.34 ms, daemon CPU 17-19 -> 14.4 %).
+    Then call `realtime_loop(priority)` from the loop's thread. Returns what was done."""
+    global _LOOP_CPU
     import sys
     sys.setswitchinterval(0.0005)
     helpers = try_realtime(max(1, priority - 1)) if priority > 0 else "off"
-    return f"GIL switch interval 0.5 ms, helper threads' scheduling {helpers}"
+    _LOOP_CPU = None
+    pinned = ""
+    if pin and priority > 0 and helpers.startswith("SCHED_FIFO") and hasattr(os, "sched_setaffinity"):
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) >= 2:
+            try:
+                os.sched_setaffinity(0, cpus[:-1])
+                _LOOP_CPU = cpus[-1]
+                pinned = f", on CPUs {','.join(map(str, cpus[:-1]))} (CPU {cpus[-1]} kept for the loop)"
+            except OSError as e:
+                pinned = f", not pinned ({e})"
+    return f"GIL switch interval 0.5 ms, helper threads' scheduling {helpers}{pinned}"
 
 
 def realtime_loop(priority: int) -> str:
     """SCHED_FIFO `priority` for the calling (loop) thread: above the helpers of
-    `tune_process`, so its wake-ups preempt them. Returns what happened, for the log."""
-    return try_realtime(priority)
+    `tune_process`, so its wake-ups preempt them; and the CPU tune_process kept for it, if it
+    kept one. Returns what happened, for the log."""
+    rt = try_realtime(priority)
+    if _LOOP_CPU is not None and rt.startswith("SCHED_FIFO"):
+        try:
+            os.sched_setaffinity(0, {_LOOP_CPU})
+            rt += f" on CPU {_LOOP_CPU}"
+        except OSError as e:
+            rt += f", not pinned ({e})"
+    return rt
+
+
+def normal_scheduling(cpus=None) -> None:
+    """Back to SCHED_OTHER (and `cpus`, if given) for the calling thread: what runs after the
+    loop (a dry run's analysis) must not hold a CPU at real-time priority."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
+    except (AttributeError, OSError):
+        pass
 
 
 def try_realtime(priority: int) -> str:

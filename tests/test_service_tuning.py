@@ -90,3 +90,25 @@ def test_cached_rest_state_equals_disengaged_state():
     svc.params = dataclasses.replace(params)            # new params (a reference command): recomputed
     svc._disengaged(svc.state)
     assert svc._rest[0] is svc.params
+
+
+def test_pinning_keeps_the_last_cpu_for_the_loop(monkeypatch):
+    calls = []
+    monkeypatch.setattr(os, "sched_setscheduler", lambda pid, pol, prm: calls.append(("fifo", prm.sched_priority)))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cpus: calls.append(("cpus", sorted(cpus))))
+    text = service.tune_process(20, pin=True)
+    assert calls == [("fifo", 19), ("cpus", [0, 1])] and "CPU 2 kept for the loop" in text
+    calls.clear()
+    assert service.realtime_loop(20) == "SCHED_FIFO 20 on CPU 2"
+    assert calls == [("fifo", 20), ("cpus", [2])]
+    calls.clear()
+    service.tune_process(20, pin=False)                 # no pinning asked: none, and none kept
+    assert calls == [("fifo", 19)] and service.realtime_loop(20) == "SCHED_FIFO 20"
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3})
+    calls.clear()
+    service.tune_process(20, pin=True)                  # one CPU: nothing to pin
+    assert calls == [("fifo", 19)] and service._LOOP_CPU is None
+    calls.clear()
+    service.tune_process(0, pin=True)                   # no real-time: no pinning either
+    assert calls == [] and service._LOOP_CPU is None
