@@ -28,6 +28,8 @@ def _cmd_run(a) -> int:
         print(f"relsvc run: {e}", file=sys.stderr)
         return 2
     rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
+    from relsvc.service import hold_cpu_latency
+    rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
     link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
     zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
     recorder = None

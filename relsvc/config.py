@@ -227,6 +227,9 @@ class ControllerConfig:
     # with realtime_priority > 0 on two or more CPUs: the loop thread alone on the last CPU
     # the process may use, every other thread (and a dry run's simulator) on the rest
     pin_loop: bool = boolean(True)
+    # PM QoS while the daemon runs (/dev/cpu_dma_latency, root): 0 keeps idle CPUs polling
+    # instead of halting, so the loop wakes on a warm CPU; -1 leaves the system's setting
+    cpu_dma_latency_us: int = integer(-1, min=-1, max=1_000_000)
 
 
 def _reference_section(cls) -> Callable:

@@ -139,7 +139,8 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, normal_scheduling, realtime_loop, try_realtime, tune_process
+    from relsvc.service import (TICK_TOPIC, Service, hold_cpu_latency, normal_scheduling, realtime_loop,
+                                release_cpu_latency, try_realtime, tune_process)
 
     base = config_mod.load(config_path)
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
@@ -154,6 +155,9 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed)
     # before any of our threads starts: they inherit the helpers' scheduling
     rt = tune_process(prio, pin=cfg.controller.pin_loop) + f", simulator {sim_rt}"
+    # not by default: on this 2-vCPU VM polling idle CPUs made the hypervisor take them away
+    # for tens of ms (see hold_cpu_latency); on real hardware it is the usual real-time setting
+    rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
     link = zlink = recorder = truth_sub = None
     try:
         link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
@@ -206,6 +210,7 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
             service.run(on_tick=on_tick)
         finally:
             normal_scheduling(cpus)     # the analysis below is no real-time work
+            release_cpu_latency()
         pilot.done.wait(5.0)
         if pilot.error:
             raise RuntimeError(pilot.error)
@@ -215,6 +220,7 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
             pass
         loop = service.figures.summary()
     finally:
+        release_cpu_latency()
         if truth_sub is not None:
             truth_sub.undeclare()
         if zlink is not None:

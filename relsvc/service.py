@@ -513,6 +513,46 @@ def realtime_loop(priority: int) -> str:
     return rt
 
 
+_LATENCY_FD: int | None = None   # /dev/cpu_dma_latency, held open while the request stands
+
+
+def hold_cpu_latency(us: int, path: str = "/dev/cpu_dma_latency") -> str:
+    """Ask the kernel (PM QoS) to keep every CPU's idle exit latency at most `us` for as long
+    as this process runs or until release_cpu_latency(); -1 asks nothing. With 0, an idle CPU
+    polls instead of halting: the loop's 10 ms sleeps no longer leave it to wake on a cold,
+    halted CPU (measured on this 2-vCPU VM, quiet, 30 s dry runs: tick p50 650 -> 446 us,
+    p99 2161 -> 1194 us, daemon CPU 23.2 -> 13.8 %: the same work in fewer cycles; 4 runs:
+    tick p99 783-1218 us, tick-to-send p99 0.86-1.50 ms, CPU 11.8-15.0 %). The cost is the idle
+    CPUs' power, and on a virtual machine more: the host took the polling vCPUs away ten times
+    as often (steal 3 -> 30 ticks per run), stalls of 10-50 ms, 12-13 missed deadlines per
+    30 s with the other core loaded (1-2 without). Off by default. Returns what happened."""
+    global _LATENCY_FD
+    if us < 0:
+        return "cpu latency untouched"
+    release_cpu_latency()
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as e:
+        return f"cpu latency request not available ({e.strerror or e})"
+    try:
+        os.write(fd, int(us).to_bytes(4, "little", signed=True))
+    except OSError as e:
+        os.close(fd)
+        return f"cpu latency request refused ({e.strerror or e})"
+    _LATENCY_FD = fd
+    return f"cpu idle exit latency <= {us} us"
+
+
+def release_cpu_latency() -> None:
+    global _LATENCY_FD
+    if _LATENCY_FD is not None:
+        try:
+            os.close(_LATENCY_FD)
+        except OSError:
+            pass
+        _LATENCY_FD = None
+
+
 def normal_scheduling(cpus=None) -> None:
     """Back to SCHED_OTHER (and `cpus`, if given) for the calling thread: what runs after the
     loop (a dry run's analysis) must not hold a CPU at real-time priority."""

@@ -112,3 +112,14 @@ def test_pinning_keeps_the_last_cpu_for_the_loop(monkeypatch):
     calls.clear()
     service.tune_process(0, pin=True)                   # no real-time: no pinning either
     assert calls == [] and service._LOOP_CPU is None
+
+
+def test_cpu_latency_request_is_held_and_released(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    assert service.hold_cpu_latency(-1, str(dev)) == "cpu latency untouched" and service._LATENCY_FD is None
+    assert service.hold_cpu_latency(0, str(dev)) == "cpu idle exit latency <= 0 us"
+    assert service._LATENCY_FD is not None and dev.read_bytes() == b"\0\0\0\0"     # an s32, held open
+    service.release_cpu_latency()
+    assert service._LATENCY_FD is None
+    assert service.hold_cpu_latency(0, str(tmp_path / "missing")).startswith("cpu latency request not available")
