@@ -427,23 +427,29 @@ def test_sender_checked_against_the_46_parameter_names(udp_pair):
     link, peer = udp_pair
     peer.heartbeat()
     asked = set()
-    end = time.monotonic() + 5
-    while time.monotonic() < end and link.sender_problem is None:
-        peer.pump(0.02)
-        for m in peer.got:
-            if m.get_type() == "COMMAND_LONG":
-                peer.conn.mav.command_ack_send(m.command, 0, 0, 0, 200, 191)
-            if m.get_type() == "PARAM_REQUEST_READ":
-                name = m.param_id
-                asked.add(name)
-                vals = {"SYSID_MYGCS": 255.0, "SYSID_THISMAV": 1.0, "JS_GAIN_DEFAULT": 0.5}
-                if name in vals:
-                    peer.conn.mav.param_value_send(name.encode(), vals[name], 4, 3, 0)
-        peer.got = []
+    vals = {"SYSID_MYGCS": 255.0, "SYSID_THISMAV": 1.0, "JS_GAIN_DEFAULT": 0.5}
+
+    def serve_until(done, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not done():
+            peer.pump(0.02)
+            for m in peer.got:
+                if m.get_type() == "COMMAND_LONG":
+                    peer.conn.mav.command_ack_send(m.command, 0, 0, 0, 200, 191)
+                if m.get_type() == "PARAM_REQUEST_READ":
+                    name = m.param_id
+                    asked.add(name)
+                    if name in vals:
+                        peer.conn.mav.param_value_send(name.encode(), vals[name], 4, 3, 0)
+            peer.got = []
+
+    serve_until(lambda: link.sender_problem is not None, 5.0)
     assert link.sender_problem is not None
     assert "SYSID_MYGCS is 255" in link.sender_problem and "system 200" in link.sender_problem
     assert {"MAV_GCS_SYSID", "SYSID_MYGCS"} <= asked
-    assert link.params == {"SYSID_MYGCS": 255.0, "SYSID_THISMAV": 1.0, "JS_GAIN_DEFAULT": 0.5}
+    # the verdict needs only the sysid parameters: the gain's answer may still be on its way
+    serve_until(lambda: len(link.params) >= 3, 2.0)
+    assert link.params == vals
     assert link.report()["sender_problem"] == link.sender_problem
 
 
