@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -28,22 +29,34 @@ def percentiles_us(samples_s) -> dict:
             "n": int(a.size)}
 
 
-def time_ticks(duration_s: float) -> dict:
-    """Wrap core.step so every call of the closed loop is timed on its own."""
-    samples = []
-    real_step = core_step.step
-
-    def timed(params, state, inputs):
+def timed(fn, samples: list, keep: list | None = None):
+    """fn, with each call's duration appended to `samples` (and its arguments to `keep`)."""
+    def wrapper(*a, **k):
+        if keep is not None:
+            keep.append(a)              # the controller's states are immutable: safe to keep
         t0 = time.perf_counter()
-        r = real_step(params, state, inputs)
+        r = fn(*a, **k)
         samples.append(time.perf_counter() - t0)
         return r
+    return wrapper
 
-    runner.step = timed
+
+@contextmanager
+def patched(obj, name: str, value):
+    """obj.name = value for the block (the runner's step, the step's estimator)."""
+    real = getattr(obj, name)
+    setattr(obj, name, value)
     try:
-        run(Scenario(duration_s=duration_s), StepParams())
+        yield real
     finally:
-        runner.step = real_step
+        setattr(obj, name, real)
+
+
+def time_ticks(duration_s: float) -> dict:
+    """Every core.step call of the closed loop, timed on its own."""
+    samples = []
+    with patched(runner, "step", timed(core_step.step, samples)):
+        run(Scenario(duration_s=duration_s), StepParams())
     return percentiles_us(samples)
 
 
@@ -70,19 +83,8 @@ def time_actuated(duration_s: float) -> dict:
     spec = ChainSpec()
     timed_alloc = _TimedActuation(build_allocation(spec))
     ticks = []
-    real_step = core_step.step
-
-    def timed(params, state, inputs):
-        t0 = time.perf_counter()
-        r = real_step(params, state, inputs)
-        ticks.append(time.perf_counter() - t0)
-        return r
-
-    runner.step = timed
-    try:
+    with patched(runner, "step", timed(core_step.step, ticks)):
         log = run(Scenario(duration_s=duration_s, actuators=spec), StepParams(actuation=timed_alloc))
-    finally:
-        runner.step = real_step
     # the same requests again, each call repeated 3 times and the fastest kept: the code's own
     # cost per tick, without the preemptions a loaded machine adds to single timings
     alloc = timed_alloc.alloc
@@ -110,26 +112,10 @@ def time_sensing(duration_s: float) -> dict:
     spec = ChainSpec()
     sc = Scenario(duration_s=duration_s, actuators=spec, sensing=SensingConfig())
     est = EstimatorParams(model_inertia=tuple(float(v) for v in np.diag(sc.vehicle.M())))
-    est_samples, ticks = [], []
-    real_step, real_est = core_step.step, core_step.estimator_update
-
-    def timed_est(*a, **k):
-        t0 = time.perf_counter()
-        r = real_est(*a, **k)
-        est_samples.append(time.perf_counter() - t0)
-        return r
-
-    recs = []
-
-    def timed(params, state, inputs):
-        recs.append((params, state, inputs))     # states are immutable: safe to keep
-        t0 = time.perf_counter()
-        r = real_step(params, state, inputs)
-        ticks.append(time.perf_counter() - t0)
-        return r
-
-    runner.step, core_step.estimator_update = timed, timed_est
-    try:
+    est_samples, ticks, recs = [], [], []
+    real_step = core_step.step
+    with patched(core_step, "estimator_update", timed(core_step.estimator_update, est_samples)), \
+            patched(runner, "step", timed(real_step, ticks, keep=recs)):
         log = run(sc, StepParams(actuation=build_allocation(spec), estimator=est))
         # the same ticks again, each repeated 3 times and the fastest kept (as for the
         # allocation): the code's own cost, without a loaded machine's preemptions
@@ -143,8 +129,6 @@ def time_sensing(duration_s: float) -> dict:
                 bt = min(bt, time.perf_counter() - t0)
             best_tick.append(bt)
             best_est.append(min(est_samples))
-    finally:
-        runner.step, core_step.estimator_update = real_step, real_est
     return {"estimator_us": percentiles_us(est_samples_all), "tick_full_us": percentiles_us(ticks),
             "estimator_min_of_3_us": percentiles_us(best_est), "tick_full_min_of_3_us": percentiles_us(best_tick),
             "realtime_factor_full": duration_s / log.wall_s}
