@@ -18,6 +18,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from relsvc.io.mavlink import BootClock, LinkSettings, MavlinkLink, open_transport
+from tests.waits import poll as wait_for
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":     # imported earlier without MAVLINK20
     mavutil.set_dialect("ardupilotmega")
@@ -31,13 +32,6 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
     return port
 
 
-def wait_for(pred, timeout=3.0, step=0.005):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
 
 
 class Peer:

@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from relsvc.core.so3 import quat_to_R
 from relsvc.io.mavlink import LinkSettings, MavlinkLink
 from sim.ardusub import SimArduSub, SimConfig
+from tests.waits import poll as wait_for
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
     mavutil.set_dialect("ardupilotmega")
@@ -27,13 +28,6 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def wait_for(pred, timeout=3.0, step=0.005):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
 
 
 @pytest.fixture
