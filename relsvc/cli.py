@@ -66,14 +66,11 @@ def _cmd_sim(a, rest) -> int:
                        multicast_scouting=False)
     session = open_session(zcfg)
     pub = PosePublisher(session, key=a.pose_key, fmt=a.pose_format)
-    truth_pub = None
-    truth_sink = None
+    truth_pub = truth_sink = None
     if a.truth:
         from relsvc.dryrun import TRUTH_KEY
         truth_pub = session.declare_publisher(TRUTH_KEY)
-
-        def truth_sink(record: dict) -> None:
-            truth_pub.put(json.dumps(record))
+        truth_sink = lambda record: truth_pub.put(json.dumps(record))   # noqa: E731
     try:
         return sim_ardusub.main(rest, pose_sink=pub.put, truth_sink=truth_sink)
     finally:

@@ -20,7 +20,6 @@ import sys
 import threading
 import time
 from dataclasses import replace
-from pathlib import Path
 
 from relsvc import config as config_mod
 from relsvc.analysis import TRUTH_SCHEMA, TRUTH_TOPIC, mission_metrics

@@ -28,7 +28,6 @@ import math
 import sys
 import tomllib
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
@@ -312,7 +311,7 @@ def main(argv=None, prog: str = "replay") -> int:
         ok = res["max_abs_diff"] == 0.0
         print(f"{a.log}: {res['ticks']} ticks replayed, max |difference| {res['max_abs_diff']:.3g}"
               + ("" if ok else f", first mismatch at tick {res['first_mismatch_tick']}")
-              + f"; per field: " + ", ".join(f"{k} {v:.3g}" for k, v in res["fields"].items()))
+              + "; per field: " + ", ".join(f"{k} {v:.3g}" for k, v in res["fields"].items()))
     return 0 if ("open_loop" in res or res["max_abs_diff"] == 0.0) else 1
 
 

@@ -17,8 +17,6 @@ import math
 from operator import mul as _mul
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from .pilot import r32
 
 # the vehicle's facts (thruster layout, T200 table) are shared with the daemon's allocation

@@ -1,7 +1,6 @@
 """`relsvc run` as a process: SIGTERM sends neutral and closes the log; SIGKILL leaves a log
 readable up to its last second; a bad configuration names the bad key."""
 import json
-import os
 import signal
 import subprocess
 import sys

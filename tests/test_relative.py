@@ -1,11 +1,10 @@
 """Lemma 1 and eq. (9)-(16) against central finite differences on random smooth motions."""
-import math
 
 import numpy as np
 import pytest
 
 from relsvc.core.relative import (J_of, Jdot_of, ObjectMotion, coupling, relative, zeta_dot)
-from relsvc.core.so3 import exp_so3, vee
+from relsvc.core.so3 import exp_so3
 from tests.helpers_fd import angvel_body, angvel_world, fd
 
 

@@ -2,7 +2,6 @@
 loopback (no mocks: the real links, the real loop, the real simulator)."""
 import json
 import math
-import os
 import time
 
 import numpy as np
