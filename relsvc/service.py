@@ -309,7 +309,7 @@ class Service:
                 self._set_mode(now, FAILSAFE, "controller produced a non-finite command")
                 sent = None
         if self.mode == FAILSAFE:
-            sent = NEUTRAL_MANUAL if self._manual() else NEUTRAL_RC
+            sent = self._neutral()
             self._neutral_sent += 1
         if sent is not None:
             sent_at = self._send(sent)
@@ -331,6 +331,9 @@ class Service:
 
     def _manual(self) -> bool:
         return self.cfg.mavlink.command == "manual_control"
+
+    def _neutral(self) -> tuple:
+        return NEUTRAL_MANUAL if self._manual() else NEUTRAL_RC
 
     def _command_of(self, commands) -> tuple:
         return tuple(commands.manual) if self._manual() else tuple(commands.rc_pwm)
@@ -426,7 +429,7 @@ class Service:
         if self.mode in (ENGAGED, FAILSAFE):
             self._set_mode(now, FAILSAFE, f"controller error: {type(e).__name__}: {e}")
             try:
-                self._send(NEUTRAL_MANUAL if self._manual() else NEUTRAL_RC)
+                self._send(self._neutral())
                 self._neutral_sent += 1
             except Exception:
                 log.exception("neutral command failed")
@@ -447,7 +450,7 @@ class Service:
         now = self.clock()
         if self.mode in (ENGAGED, FAILSAFE):
             for _ in range(3):
-                self._send(NEUTRAL_MANUAL if self._manual() else NEUTRAL_RC)
+                self._send(self._neutral())
                 self._neutral_sent += 1
             self._event(now, "shutdown", "neutral commands sent, disengaged")
             self.t_engage = None
