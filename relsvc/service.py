@@ -36,8 +36,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from relsvc.core.step import StepInputs, StepParams, StepState, disengaged_state, initial_state, step
-from relsvc.core.tdc import TdcState
+from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
@@ -115,6 +114,7 @@ class Service:
         self.clock = clock
         self.references = references or {}
         self.period = 1.0 / cfg.controller.rate_hz
+        self._status_every = max(1, round(cfg.controller.rate_hz / cfg.zenoh.status_hz))   # ticks
         self.state = initial_state(params)
         self.mode = WAITING
         self.reason = "no autopilot heartbeat yet"
@@ -125,7 +125,6 @@ class Service:
         self._seen = {"attitude": None, "position": None, "pose": None}
         self._stop = threading.Event()
         self._last_out = None
-        self._last_sent = None
         self._sent_count = 0
         self._neutral_sent = 0
         self._nonfinite_blocked = 0
@@ -135,7 +134,6 @@ class Service:
         self._inputs = None                         # this tick's StepInputs, once built
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
-        self._rest = None                           # (params, the actuation's rest state)
         self.cpu_s = 0.0
         self.wall_s = 0.0
 
@@ -235,16 +233,6 @@ class Service:
         self._seen[name] = sample
         return (sample,)
 
-    def _disengaged(self, state: StepState) -> StepState:
-        """disengaged_state(self.params, state), with the actuation's rest state computed once
-        per params: it is immutable (tuples) and costs ~1.6 ms (the pilot-gain tables), which
-        every tick not engaged paid. The TDE's delayed values are made fresh each time."""
-        if self.params.actuation is None:
-            return disengaged_state(self.params, state)
-        if self._rest is None or self._rest[0] is not self.params:
-            self._rest = (self.params, disengaged_state(self.params, state).actuation)
-        return StepState(TdcState(), self._rest[1], state.estimator)
-
     def _pilot_gain(self, now: float) -> float | None:
         """ArduSub scales MANUAL_CONTROL by the PilotGain in force (a changed JS_GAIN_DEFAULT
         only applies after a reboot), so the allocation is told the gain ArduSub reports; None
@@ -278,7 +266,7 @@ class Service:
         reset = self.mode != ENGAGED or self._engaged_now
         self._engaged_now = False
         if reset:
-            self.state = self._disengaged(self.state)
+            self.state = disengaged_state(self.params, self.state)
         att = self.link.attitude
         inputs = StepInputs(t_ref=0.0 if self.t_engage is None else now - self.t_engage, t=now,
                             attitude=self._new("attitude", att),
@@ -315,7 +303,6 @@ class Service:
             sent_at = self._send(sent)
             if sent_at is not None:
                 self._sent_count += 1
-            self._last_sent = sent
         if out.commands is not None and out.commands.notice and "notice" not in self._announced:
             self._announced.add("notice")
             self._event(now, "actuation", out.commands.notice)
@@ -326,7 +313,7 @@ class Service:
         if self.recorder is not None:
             self._record(now, deadline, reset, inputs, out, sent, sent_at, t_computed)
         self.seq += 1
-        if self.zlink is not None and self.seq % max(1, int(round(self.cfg.controller.rate_hz / self.cfg.zenoh.status_hz))) == 0:
+        if self.zlink is not None and self.seq % self._status_every == 0:
             self.zlink.set_status(self.status(now))
 
     def _manual(self) -> bool:
@@ -433,7 +420,7 @@ class Service:
                 self._neutral_sent += 1
             except Exception:
                 log.exception("neutral command failed")
-        self.state = self._disengaged(self.state)
+        self.state = disengaged_state(self.params, self.state)
         if self.recorder is not None and self._inputs is not None:
             # the inputs that made it fail, so the replay can run (and fail on) the same tick
             reset, inputs = self._inputs

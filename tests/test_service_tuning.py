@@ -73,23 +73,19 @@ def test_try_realtime_off_and_refused(monkeypatch):
     assert "off" in service.tune_process(0)
 
 
-def test_cached_rest_state_equals_disengaged_state():
+def test_the_allocation_builds_its_rest_state_once_and_per_allocation():
+    """Every tick not engaged starts from the actuation's rest state: built once per
+    Allocation (its pilot-gain tables cost ~1.6 ms), equal to a fresh build, and rebuilt for
+    an Allocation with another gain."""
     import dataclasses
-    import numpy as np
-    from relsvc.core.step import disengaged_state
-    cfg = Config()
-    params = step_params(cfg)
-    svc = service.Service(cfg, params, _Link(), None)
-    for _ in range(2):                                  # the second one comes from the cache
-        got, want = svc._disengaged(svc.state), disengaged_state(params, svc.state)
-        assert got.actuation == want.actuation and got.estimator is want.estimator
-        for f in dataclasses.fields(want.tdc):
-            a, b = getattr(got.tdc, f.name), getattr(want.tdc, f.name)
-            assert np.array_equal(a, b) if isinstance(b, np.ndarray) else a == b
-    assert svc._disengaged(svc.state).tdc is not svc._disengaged(svc.state).tdc     # fresh arrays
-    svc.params = dataclasses.replace(params)            # new params (a reference command): recomputed
-    svc._disengaged(svc.state)
-    assert svc._rest[0] is svc.params
+    alloc = step_params(Config()).actuation
+    first = alloc.initial_state()
+    assert alloc.initial_state() is first                       # the second one is the cache
+    fresh = dataclasses.replace(alloc)                          # same settings, new cache
+    assert fresh.initial_state() == first and fresh.initial_state() is not first
+    other = dataclasses.replace(alloc, pilot_gain=1.0)
+    assert other.initial_state().tables == other.manual_tables(1.0)
+    assert other.initial_state().tables != first.tables
 
 
 def test_pinning_keeps_the_last_cpu_for_the_loop(monkeypatch):

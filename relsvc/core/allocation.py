@@ -329,10 +329,16 @@ class Allocation:
         return ManualTables(gain, rpy_cmd, rpy_chan, thr_cmd, thr_chan, tuple(lo), tuple(hi))
 
     def initial_state(self) -> AllocState:
-        nmot = len(self.directions)
-        tables = self.manual_tables(self.pilot_gain) if self.command_mode == "manual_control" else None
-        return AllocState(0, (0.0,) * nmot, (0,) * 6, (0.0,) * nmot, (), (0.0,) * len(self._c["groups"]),
-                          tables, False)
+        """The chain at rest. Immutable, so it is built once per Allocation: its pilot-gain
+        tables cost ~1.6 ms, and every tick the daemon is not engaged starts from rest."""
+        rest = self._c.get("rest")
+        if rest is None:
+            nmot = len(self.directions)
+            tables = self.manual_tables(self.pilot_gain) if self.command_mode == "manual_control" else None
+            rest = AllocState(0, (0.0,) * nmot, (0,) * 6, (0.0,) * nmot, (), (0.0,) * len(self._c["groups"]),
+                              tables, False)
+            self._c["rest"] = rest
+        return rest
 
     # -- the inverse, one group ----------------------------------------------------------------
     def _inv_thrust(self, F: float, d: int):
