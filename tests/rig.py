@@ -18,16 +18,14 @@ from relsvc.io.zenoh import PosePublisher, ZenohLink, open_session  # noqa: E402
 from relsvc.params import step_params  # noqa: E402
 from relsvc.service import TICK_TOPIC, Service  # noqa: E402
 import sim.ardusub as sim_ardusub  # noqa: E402
+from tests.waits import poll  # noqa: E402
 
 
 def wait_for(pred, timeout: float, what: str = "condition", step: float = 0.01):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    v = poll(pred, timeout, step)
+    if not v:
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    return v
 
 
 class SimSide:

@@ -5,7 +5,6 @@ import threading
 
 from relsvc import dryrun, service
 from relsvc.config import Config
-from relsvc.core.step import StepParams  # noqa: F401  (the params type Service takes)
 from relsvc.params import step_params
 
 

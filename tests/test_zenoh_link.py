@@ -1,7 +1,6 @@
 """relsvc.io.zenoh with real zenoh sessions, peer to peer on 127.0.0.1, multicast off."""
 import json
 import math
-import socket
 import threading
 import time
 
@@ -15,24 +14,14 @@ from relsvc.io.zenoh import (PosePublisher, ZenohError, ZenohLink, encode_pose_j
                              rmw_zenoh_key)
 
 from test_zenoh_decode import ros_bytes
+from relsvc.dryrun import free_port
+from tests.waits import poll
 
 TIMEOUT = 5.0
 
 
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_until(pred, timeout=TIMEOUT, step=0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(step)
-    return pred()
+    return poll(pred, timeout, step)
 
 
 @pytest.fixture

@@ -4,11 +4,12 @@ from __future__ import annotations
 import time
 
 
-def poll(pred, timeout=3.0, step=0.005) -> bool:
-    """True as soon as pred() is, False if it still is not after `timeout` seconds."""
+def poll(pred, timeout=3.0, step=0.005):
+    """pred()'s first truthy value, or its last (falsy) one after `timeout` seconds."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if pred():
-            return True
+        v = pred()
+        if v:
+            return v
         time.sleep(step)
-    return bool(pred())
+    return pred()
