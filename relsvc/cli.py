@@ -34,11 +34,7 @@ def _cmd_run(a) -> int:
     zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
     recorder = None
     if cfg.log.enabled:
-        recorder = Recorder.in_directory(cfg.log.directory, topics={TICK_TOPIC: TICK_SCHEMA},
-                                         config=cfg.to_dict(), metadata={"kind": "run"},
-                                         queue_size=cfg.log.queue_size, flush_interval_s=cfg.log.flush_interval_s,
-                                         chunk_size=cfg.log.chunk_size, compression=cfg.log.compression,
-                                         fsync=cfg.log.fsync)
+        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, metadata={"kind": "run"})
         print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
     service = Service(cfg, step_params(cfg), link, zlink, recorder)
     install_signal_handlers(service)

@@ -171,13 +171,9 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
                 time.sleep(0.1)
         else:
             raise RuntimeError("dry run: cannot reach the simulator's zenoh endpoint")
-        directory = log_dir or cfg.log.directory
-        recorder = Recorder.in_directory(directory, prefix="dry-run",
-                                         topics={TICK_TOPIC: TICK_SCHEMA, TRUTH_TOPIC: TRUTH_SCHEMA},
-                                         config=cfg.to_dict(), metadata={"kind": "dry-run", "seed": seed,
-                                                                         "noise": noise},
-                                         queue_size=cfg.log.queue_size, flush_interval_s=cfg.log.flush_interval_s,
-                                         chunk_size=cfg.log.chunk_size, compression=cfg.log.compression)
+        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA, TRUTH_TOPIC: TRUTH_SCHEMA},
+                                       prefix="dry-run", directory=log_dir,
+                                       metadata={"kind": "dry-run", "seed": seed, "noise": noise})
 
         def on_truth(sample):           # zenoh's thread: only hand the record to the queue
             try:

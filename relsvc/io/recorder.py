@@ -365,6 +365,17 @@ class Recorder:
                     continue
         raise FileExistsError(f"no free log name in {d}")
 
+    @classmethod
+    def for_config(cls, cfg, topics: dict, *, prefix: str = "relsvc", directory=None,
+                   metadata: dict | None = None) -> "Recorder":
+        """A new log for a run of configuration `cfg` (a relsvc.config.Config): its [log]
+        settings, and the configuration itself stored in the log."""
+        lg = cfg.log
+        return cls.in_directory(lg.directory if directory is None else directory, prefix=prefix,
+                                topics=topics, config=cfg.to_dict(), metadata=metadata,
+                                queue_size=lg.queue_size, flush_interval_s=lg.flush_interval_s,
+                                chunk_size=lg.chunk_size, compression=lg.compression, fsync=lg.fsync)
+
     @staticmethod
     def _check_topic(name: str, schema: dict) -> None:
         if not isinstance(name, str) or not name:
