@@ -64,14 +64,24 @@ def _cmd_sim(a, rest) -> int:
     pub = PosePublisher(session, key=a.pose_key, fmt=a.pose_format)
     truth_pub = truth_sink = None
     if a.truth:
-        from relsvc.dryrun import TRUTH_KEY
+        from relsvc.dryrun import TRUTH_BATCH, TRUTH_KEY
         truth_pub = session.declare_publisher(TRUTH_KEY)
-        truth_sink = lambda record: truth_pub.put(json.dumps(record))   # noqa: E731
+        batch: list = []
+
+        def truth_sink(record):
+            # 100 Hz truth in messages of TRUTH_BATCH records: each message costs the dry
+            # run's daemon process a zenoh callback (measured 2.2 % of a core at one per record)
+            batch.append(record)
+            if len(batch) >= TRUTH_BATCH:
+                truth_pub.put(json.dumps(batch))
+                batch.clear()
     try:
         return sim_ardusub.main(rest, pose_sink=pub.put, truth_sink=truth_sink)
     finally:
         pub.close()
         if truth_pub is not None:
+            if batch:
+                truth_pub.put(json.dumps(batch))
             truth_pub.undeclare()
         session.close()
 

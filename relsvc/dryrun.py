@@ -2,7 +2,8 @@
 
 The simulated ArduSub (`relsvc sim`) runs in its own process, as SITL would: it speaks MAVLink
 on a TCP port, publishes the drifting object's pose on zenoh as a recognition module does, and
-(dry runs only) its true state on `relsvc/sim/truth`, which the daemon records so that the
+(dry runs only) its true state on `relsvc/sim/truth` (JSON arrays of TRUTH_BATCH records), which
+the daemon records so that the
 errors are measured against the true motion. This process is the daemon, exactly as
 `relsvc run` builds it, plus a helper thread that does what the pilot would: wait for the links,
 arm, select MANUAL and send the engage command over zenoh.
@@ -25,6 +26,7 @@ from relsvc import config as config_mod
 from relsvc.analysis import TRUTH_SCHEMA, TRUTH_TOPIC, mission_metrics
 
 TRUTH_KEY = "relsvc/sim/truth"
+TRUTH_BATCH = 10        # truth records per zenoh message (a JSON array): 10 per second at 100 Hz
 
 
 def free_port() -> int:
@@ -177,8 +179,9 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
 
         def on_truth(sample):           # zenoh's thread: only hand the record to the queue
             try:
-                d = json.loads(sample.payload.to_bytes())
-                recorder.record(TRUTH_TOPIC, d, int(d["t_ns"]))
+                batch = json.loads(sample.payload.to_bytes())
+                for d in batch if isinstance(batch, list) else (batch,):
+                    recorder.record(TRUTH_TOPIC, d, int(d["t_ns"]))
             except Exception:
                 pass
         truth_sub = zlink.session.declare_subscriber(TRUTH_KEY, on_truth)

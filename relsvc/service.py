@@ -47,6 +47,8 @@ NEUTRAL_RC = (1500,) * 6 + (65535, 65535)       # RC override ch1..6 neutral, ch
 TF_EVERY = 5            # /tf for Foxglove's 3D view at 20 Hz: smooth to the eye, a fifth of the cost
 GC_SLACK_S = 3e-3       # collect garbage only when at least this long is left before the next tick
 GC_FORCE = 20           # ... unless it has been put off this many times the usual threshold
+KICK_EVERY = 5          # wake the recorder's writer every 5 ticks, right after the tick: its batch
+                        # (~12 records, < 1 ms) then runs while the loop sleeps, not inside a tick
 
 
 def _finite(seq) -> bool:
@@ -285,8 +287,8 @@ class Service:
             elif est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
                 age = math.inf if est is None else est.pose_age_s
                 self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
-            elif out.rel is not None and float(np.linalg.norm(out.rel.P)) > fs.max_relative_distance_m:
-                self._set_mode(now, FAILSAFE, f"object {np.linalg.norm(out.rel.P):.1f} m away "
+            elif out.rel is not None and math.hypot(*out.rel.P) > fs.max_relative_distance_m:
+                self._set_mode(now, FAILSAFE, f"object {math.hypot(*out.rel.P):.1f} m away "
                                f"(limit {fs.max_relative_distance_m} m)")
 
         sent_at, sent = None, None
@@ -315,6 +317,8 @@ class Service:
         self.seq += 1
         if self.zlink is not None and self.seq % self._status_every == 0:
             self.zlink.set_status(self.status(now))
+        if self.recorder is not None and self.seq % KICK_EVERY == 0:
+            self.recorder.kick()
 
     def _manual(self) -> bool:
         return self.cfg.mavlink.command == "manual_control"

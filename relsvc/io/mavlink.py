@@ -596,6 +596,7 @@ class MavlinkLink:
         self._req_pending: tuple | None = None           # (name, msg_id, interval_us, attempt, pending)
         self._pending: dict = {}                         # command id -> _Pending
         self._next_hb = 0.0
+        self._next_ignored_check = 0.0
         self._confirmation = 0
         self._att_boot_ms = {"ATTITUDE": -1, "ATTITUDE_QUATERNION": -1}
         self._pos_boot_ms = -1
@@ -1183,7 +1184,11 @@ class MavlinkLink:
         self._next_request(now)
         if self._req_pending is None and not self._requests:
             self._request_params(now)       # after the intervals: their ACKs come first
-        self._check_input_ignored(now)
+        if now >= self._next_ignored_check:
+            # 10 Hz is the servo telemetry's own rate; at every wake-up (~150/s) this scan
+            # of the recent servo samples was a tenth of the I/O thread's CPU
+            self._next_ignored_check = now + 0.1
+            self._check_input_ignored(now)
 
     def _next_request(self, now: float) -> None:
         s = self.settings

@@ -1,8 +1,10 @@
 """MCAP log of a run: a writer thread behind a bounded queue, and the readers tools/ use.
 
 Writing. `Recorder.record(topic, data)` appends the record to a bounded queue and returns at once
-(a few microseconds; it wakes no thread, the writer polls every 10 ms):
-the control loop never waits on disk, JSON encoding or compression. When the queue is full the
+(a few microseconds; it wakes no thread): the control loop never waits on disk, JSON encoding or
+compression. The writer wakes when `kick()` is called (the daemon's loop does it every few ticks,
+right after a tick, so the writer works while the loop sleeps instead of competing with a tick
+for the GIL) or at the latest every `poll_s` (0.1 s; producers that never kick). When the queue is full the
 record is dropped and counted (per topic); drops are reported in `stats()`, logged, and written
 into the log itself on the `/relsvc/recorder` topic. The writer thread encodes each record as
 JSON (schema encoding `jsonschema`, message encoding `json`), compresses chunks with zstd and
@@ -310,11 +312,13 @@ class Recorder:
         self._flush_interval = float(flush_interval_s)
         self._fsync = fsync
         # A deque, not a queue.Queue: append is atomic and wakes nobody. A Queue's notify costs
-        # the producer ~30 us (the woken writer contends for the GIL); the writer polls instead.
+        # the producer ~30 us (the woken writer contends for the GIL) on every record; the
+        # writer is woken by kick() at a moment the producer chooses, or polls.
         self._q: collections.deque = collections.deque()
         self._maxsize = int(queue_size)
-        self._poll_s = min(0.01, self._flush_interval)
+        self._poll_s = min(0.1, self._flush_interval)
         self._stop = threading.Event()
+        self._kick = threading.Event()
         self._dropped: dict[str, int] = {}
         self._drop_lock = threading.Lock()
         self._dropped_total = 0
@@ -404,6 +408,13 @@ class Recorder:
             self._dropped_total += 1
         return False
 
+    def kick(self) -> None:
+        """Wake the writer now to write what is queued. The daemon calls it after a tick, when
+        the next deadline is far: the writer's batch then runs in the loop's idle time. Measured
+        in dry runs against a writer polling every 10 ms at random phase: its wake-ups fell
+        inside ticks and took the GIL from them."""
+        self._kick.set()
+
     def record_tf(self, t_ns: int, parent: str, child: str, p, q_wxyz, log_time_ns: int | None = None) -> bool:
         return self.record(TOPIC_TF, frame_transform(t_ns, parent, child, p, q_wxyz),
                            t_ns if log_time_ns is None else log_time_ns)
@@ -486,7 +497,8 @@ class Recorder:
                     self._flush()
                     next_flush = max(next_flush + interval, now + 0.5 * interval)
                 elif not q:
-                    self._stop.wait(min(self._poll_s, max(0.0, next_flush - now)))
+                    self._kick.wait(min(self._poll_s, max(0.0, next_flush - now)))
+                    self._kick.clear()
             while q:                        # drain what was queued before close()
                 self._write(*q.popleft())
             self._stats_record(final=True)
@@ -501,6 +513,7 @@ class Recorder:
             if not self._closed:
                 self._closed = True         # record() refuses from here on
                 self._stop.set()
+                self._kick.set()
                 self._thread.join(timeout)
                 if self._thread.is_alive():
                     self._error = self._error or "writer thread did not finish in time"
