@@ -3,9 +3,10 @@ import math
 import numpy as np
 import pytest
 
-from relsvc.core.so3 import (R_to_euler, R_to_quat, cross, euler_to_R, exp_so3, is_rotation,
-                             log_so3, quat_to_R, rotation_angle, skew, vee)
-from relsvc.core.tdc import rotation_error
+from relsvc.core.so3 import (R_to_euler, R_to_quat, cross, cross3, euler_to_R, exp9, exp_so3,
+                             is_rotation, log9, log_so3, mm, mmt, mtv, mv, np33, ortho9, quat9,
+                             quat_to_R, r9, rotation_angle, skew, transpose9, vec, vee)
+from relsvc.core.tdc import rotation_error, rotation_error_f
 
 rng = np.random.default_rng(1)
 
@@ -81,3 +82,45 @@ def test_rotation_error_properties():
     for th in (0.1, 1.0, 2.0, 3.0):
         e = rotation_error(exp_so3([0, 0, th]), np.eye(3))
         assert abs(np.linalg.norm(e) - math.sin(th / 2)) < 1e-12
+
+
+def test_float_helpers_against_numpy():
+    """The plain-float forms (3-tuples, row-major 9-tuples) the per-tick code uses."""
+    for _ in range(100):
+        A, B = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        A9, B9 = r9(A), r9(B)
+        assert isinstance(A9, tuple) and len(A9) == 9 and vec(a) == tuple(a.tolist())
+        np.testing.assert_array_equal(np33(A9), A)
+        np.testing.assert_allclose(np33(mm(A9, B9)), A @ B, atol=1e-14)
+        np.testing.assert_allclose(np33(mmt(A9, B9)), A @ B.T, atol=1e-14)
+        np.testing.assert_array_equal(np33(transpose9(A9)), A.T)
+        np.testing.assert_allclose(mv(A9, vec(a)), A @ a, atol=1e-14)
+        np.testing.assert_allclose(mtv(A9, vec(a)), A.T @ a, atol=1e-14)
+        np.testing.assert_allclose(cross3(vec(a), vec(b)), np.cross(a, b), atol=1e-14)
+        np.testing.assert_array_equal(cross(a, b), cross3(vec(a), vec(b)))
+        # rotations: exp / log against the numpy forms, the quaternion, the repair
+        phi = a * (rng.uniform(0, math.pi - 2e-3) / np.linalg.norm(a))
+        R = exp_so3(phi)
+        np.testing.assert_allclose(np33(exp9(*phi)), R, atol=1e-14)
+        np.testing.assert_allclose(log9(r9(R)), phi, atol=1e-9)
+        np.testing.assert_allclose(log9(r9(R)), log_so3(R), atol=1e-12)
+        q = R_to_quat(R) * rng.uniform(0.5, 2.0)         # not unit: normalised first
+        np.testing.assert_allclose(np33(quat9(tuple(q))), R, atol=1e-12)
+        np.testing.assert_allclose(np33(ortho9(r9(R + 1e-9 * A))), R, atol=1e-8)
+        assert is_rotation(np33(ortho9(r9(R + 1e-3 * A))))
+    for phi in ([1e-4, -2e-4, 3e-4], [0.0, 0.0, 0.0]):    # the series branch of exp9
+        np.testing.assert_allclose(np33(exp9(*phi)), exp_so3(phi), atol=1e-15)
+    for axis in np.eye(3):                                 # log9 near pi: numpy's careful path
+        R = exp_so3(axis * (math.pi - 1e-7))
+        np.testing.assert_allclose(log9(r9(R)), log_so3(R), atol=1e-15)
+        np.testing.assert_allclose(np33(exp9(*log9(r9(R)))), R, atol=1e-8)
+
+
+def test_rotation_error_float_form_is_eq28():
+    for _ in range(100):
+        R, Rd = random_R(), random_R()
+        S = Rd @ R.T - R @ Rd.T
+        ref = 0.5 * vee(S) * 2 / (2.0 * math.sqrt(max(1.0 + np.trace(Rd.T @ R), 1e-12)))
+        np.testing.assert_allclose(rotation_error_f(r9(R), r9(Rd)), ref, atol=1e-12)
+        np.testing.assert_array_equal(rotation_error(R, Rd), rotation_error_f(r9(R), r9(Rd)))

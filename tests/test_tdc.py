@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from relsvc.core.step import StepInputs, StepParams, VehicleState, initial_state, step
-from relsvc.core.tdc import TdcGains, theorem1_margin
-from relsvc.core.trajectory import Hold
+from relsvc.core.relative import J_of, ObjectMotion, coupling, relative
+from relsvc.core.so3 import exp_so3
+from relsvc.core.tdc import TdcGains, TdcState, TdcTerms, rotation_error, tdc_law, theorem1_margin
+from relsvc.core.trajectory import Circle, Hold
 from sim.ocean import DriftingObject
 from sim.runner import Scenario, run
 from sim.vehicle import Plant, VehicleParams
@@ -77,3 +79,29 @@ def test_proposed_beats_compared_by_a_wide_margin_short_run():
         assert m_p["rmse"][ax] < 0.2 * m_c["rmse"][ax], (ax, m_p["rmse"][ax], m_c["rmse"][ax])
     assert m_p["mae_ori_deg"] < 0.5 * m_c["mae_ori_deg"]
     assert m_p["rmse"]["z_mm"] < 16.0          # the paper's proposed z RMSE, over the first 30 s
+
+
+@pytest.mark.parametrize("primed", [False, True])
+def test_law_on_floats_is_eq23_to_28(primed):
+    """tdc_law (plain floats) against eq. (23)-(28) written with numpy on random inputs."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        g = TdcGains(rng.uniform(0.2, 20, 6), rng.uniform(1, 20, 6), rng.uniform(1, 20, 6), 0.01)
+        obj = ObjectMotion(rng.normal(size=3), exp_so3(rng.normal(size=3)), *rng.normal(size=(4, 3)))
+        nu = rng.normal(size=6)
+        rel = relative(rng.normal(size=3), exp_so3(rng.normal(size=3)), nu, obj)
+        coup = coupling(rel, nu, obj)
+        st = TdcState(tuple(rng.normal(size=6)), tuple(rng.normal(size=6)), tuple(rng.normal(size=6)), primed)
+        ref = Circle().sample(rng.uniform(0, 60))
+        terms = TdcTerms.of(*tdc_law(g, st, rel.floats, tuple(nu), ref.floats, tuple(coup)))
+        if primed:
+            H = np.array(st.tau_prev) - g.Mbar * ((nu - np.array(st.nu_prev)) / g.L + np.array(st.coupling_prev))
+        else:
+            H = -g.Mbar * coup
+        Cx_e = np.concatenate((ref.P_d - rel.P, rotation_error(rel.R_CB, ref.R_d)))
+        Cxdot_e = ref.Cnu_d - rel.Cnu
+        Cmu = ref.Cx_dd_d + g.KD * Cxdot_e + g.KP * Cx_e
+        tau = H + g.Mbar * (J_of(rel.R_CB).T @ Cmu)
+        for a, b in ((terms.H_hat, H), (terms.Cx_e, Cx_e), (terms.Cxdot_e, Cxdot_e), (terms.Cmu, Cmu),
+                     (terms.tau, tau)):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)

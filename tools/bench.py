@@ -3,11 +3,19 @@
 closed loop so the inputs are realistic, and the offline loop's real-time factor.
 
 Prints figures, asserts nothing: the targets (tick p99 <= 300 us, loop >= 50x real time) are
-read off the output, not enforced by a timed test that would flake on a loaded machine."""
+read off the output, not enforced by a timed test that would flake on a loaded machine.
+
+"tick_cold_us" is the tick as the daemon runs it: one every 10 ms with a sleep in between, so
+caches and branch predictors are cold at each tick (several times the back-to-back cost). The
+recorded full-chain ticks are replayed with a 9.5 ms sleep before each, under SCHED_FIFO and
+pinned to one CPU when the process may do so (root), else as an ordinary process; the garbage
+collector is off during the replay as in the daemon's loop."""
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -103,9 +111,10 @@ def time_actuated(duration_s: float) -> dict:
             "realtime_factor_actuators": duration_s / log.wall_s}
 
 
-def time_sensing(duration_s: float) -> dict:
-    """The full chain (table1 --chain full: sensors -> estimator -> TDC -> allocation -> ArduSub
-    actuator chain): the estimator alone and the whole tick (estimator + TDC + allocation)."""
+def _record_full_chain(duration_s: float):
+    """Run the full chain (table1 --chain full: sensors -> estimator -> TDC -> allocation ->
+    ArduSub actuator chain) with every tick's arguments kept and each tick and estimator call
+    timed: (log, recs, tick samples, estimator samples)."""
     from relsvc.core.estimator import EstimatorParams
     from sim.sensors import SensingConfig
     from sim.thrusters import ChainSpec, build_allocation
@@ -113,13 +122,19 @@ def time_sensing(duration_s: float) -> dict:
     sc = Scenario(duration_s=duration_s, actuators=spec, sensing=SensingConfig())
     est = EstimatorParams(model_inertia=tuple(float(v) for v in np.diag(sc.vehicle.M())))
     est_samples, ticks, recs = [], [], []
-    real_step = core_step.step
     with patched(core_step, "estimator_update", timed(core_step.estimator_update, est_samples)), \
-            patched(runner, "step", timed(real_step, ticks, keep=recs)):
+            patched(runner, "step", timed(core_step.step, ticks, keep=recs)):
         log = run(sc, StepParams(actuation=build_allocation(spec), estimator=est))
-        # the same ticks again, each repeated 3 times and the fastest kept (as for the
-        # allocation): the code's own cost, without a loaded machine's preemptions
-        est_samples_all, best_tick, best_est = list(est_samples), [], []
+    return log, recs, ticks, est_samples
+
+
+def time_sensing(duration_s: float, recorded=None) -> dict:
+    """The full chain: the estimator alone and the whole tick (estimator + TDC + allocation)."""
+    log, recs, ticks, est_samples_all = recorded or _record_full_chain(duration_s)
+    # the same ticks again, each repeated 3 times and the fastest kept (as for the allocation):
+    # the code's own cost, without a loaded machine's preemptions
+    real_step, est_samples, best_tick, best_est = core_step.step, [], [], []
+    with patched(core_step, "estimator_update", timed(core_step.estimator_update, est_samples)):
         for p, s_, i in recs:
             del est_samples[:]
             bt = float("inf")
@@ -134,6 +149,53 @@ def time_sensing(duration_s: float) -> dict:
             "realtime_factor_full": duration_s / log.wall_s}
 
 
+@contextmanager
+def realtime(cpu: int | None = None):
+    """SCHED_FIFO (priority 50) pinned to one CPU (the last one by default) for the block, as
+    the daemon runs; silently an ordinary process when that is not permitted. Yields whether
+    it is in effect."""
+    try:
+        policy, prio = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+        cpus = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {max(cpus) if cpu is None else cpu})
+    except (AttributeError, OSError):
+        yield False
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        rt = True
+    except OSError:
+        rt = False
+    try:
+        yield rt
+    finally:
+        if rt:
+            os.sched_setscheduler(0, policy, os.sched_param(prio))
+        os.sched_setaffinity(0, cpus)
+
+
+def time_cold(duration_s: float, n_ticks: int = 1500, sleep_s: float = 0.0095, recorded=None) -> dict:
+    """The recorded full-chain ticks (after the first 2 s) replayed one at a time with a sleep
+    of sleep_s before each: the whole tick as the daemon pays it, with cold caches."""
+    recs = (recorded or _record_full_chain(duration_s))[1]
+    recs = recs[200:200 + n_ticks]
+    samples, real_step, pc = [], core_step.step, time.perf_counter
+    gc_on = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        with realtime() as rt:
+            for p, s_, i in recs:
+                time.sleep(sleep_s)
+                t0 = pc()
+                real_step(p, s_, i)
+                samples.append(pc() - t0)
+    finally:
+        if gc_on:
+            gc.enable()
+    return {"tick_cold_us": percentiles_us(samples), "tick_cold_sched_fifo": rt}
+
+
 def realtime_factor(duration_s: float, repeats: int = 3) -> float:
     """Best of a few runs: the figure is the loop's speed, not the machine's other load."""
     best = min(run(Scenario(duration_s=duration_s), StepParams()).wall_s for _ in range(repeats))
@@ -144,10 +206,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run")
+    ap.add_argument("--cold-ticks", type=int, default=1500,
+                    help="ticks replayed for tick_cold_us (10 ms each); 0 skips it")
     a = ap.parse_args(argv)
     res = {"tick_us": time_ticks(a.duration), "realtime_factor": realtime_factor(a.duration)}
     res.update(time_actuated(a.duration))
-    res.update(time_sensing(a.duration))
+    recorded = _record_full_chain(a.duration)
+    res.update(time_sensing(a.duration, recorded))
+    if a.cold_ticks > 0:
+        res.update(time_cold(a.duration, a.cold_ticks, recorded=recorded))
     if a.json:
         print(json.dumps(res))
     else:
@@ -162,6 +229,11 @@ def main(argv=None) -> int:
         print(f"estimator: p50 {es['p50']:.1f} us, p99 {es['p99']:.1f} us; whole tick (estimator + TDC + "
               f"allocation): p50 {tf['p50']:.1f} us, p99 {tf['p99']:.1f} us (fastest of 3 per tick); full-chain loop "
               f"{res['realtime_factor_full']:.0f}x real time")
+        if "tick_cold_us" in res:
+            tc = res["tick_cold_us"]
+            print(f"whole tick, cold (9.5 ms sleep before each, "
+                  f"{'SCHED_FIFO, pinned' if res['tick_cold_sched_fifo'] else 'ordinary scheduling'}): "
+                  f"median {tc['p50']:.1f} us, p99 {tc['p99']:.1f} us over {tc['n']} ticks")
     return 0
 
 

@@ -108,12 +108,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
+from operator import add
 from typing import NamedTuple
 
 import numpy as np
 
-from .relative import ObjectMotion
-from .so3 import log_so3
+from .relative import ObjectF, ObjectMotion
+from .so3 import exp9, log9, mm, mmt, mtv, mv, np33, ortho9, quat9
 
 STREAMS = ("attitude", "position", "pose")
 REASONS = ("malformed", "nonfinite", "not_rotation", "future", "stale", "out_of_order")
@@ -210,91 +212,19 @@ class EstimatorParams:
             raise ValueError(f"estimator.history_s ({self.history_s}) must be >= max_pose_age_s "
                              f"({self.max_pose_age_s})")
 
+    @cached_property
+    def history_len(self) -> int:
+        """Ticks kept in the vehicle's history (for placing late poses in W)."""
+        return max(2, int(round(self.history_s / self.L)) + 1)
+
+    @cached_property
+    def model(self) -> tuple:
+        """(inertia, H random-walk intensity) of the twist filter when model_inertia is set."""
+        return _model(self, self.model_inertia)
+
     @staticmethod
     def raw() -> "EstimatorParams":
         return EstimatorParams(vehicle_model="raw", object_model="raw")
-
-
-# ------------------------------------------------------------------------------------------
-# 3x3 rotations as row-major 9-tuples: at this size plain floats are several times faster
-# than numpy, and this runs every tick.
-
-def _mm(A, B):
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
-    return (a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
-            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
-            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8)
-
-
-def _mmt(A, B):
-    """A B^T"""
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
-    return (a0 * b0 + a1 * b1 + a2 * b2, a0 * b3 + a1 * b4 + a2 * b5, a0 * b6 + a1 * b7 + a2 * b8,
-            a3 * b0 + a4 * b1 + a5 * b2, a3 * b3 + a4 * b4 + a5 * b5, a3 * b6 + a4 * b7 + a5 * b8,
-            a6 * b0 + a7 * b1 + a8 * b2, a6 * b3 + a7 * b4 + a8 * b5, a6 * b6 + a7 * b7 + a8 * b8)
-
-
-def _mv(A, v):
-    return (A[0] * v[0] + A[1] * v[1] + A[2] * v[2], A[3] * v[0] + A[4] * v[1] + A[5] * v[2],
-            A[6] * v[0] + A[7] * v[1] + A[8] * v[2])
-
-
-def _mtv(A, v):
-    return (A[0] * v[0] + A[3] * v[1] + A[6] * v[2], A[1] * v[0] + A[4] * v[1] + A[7] * v[2],
-            A[2] * v[0] + A[5] * v[1] + A[8] * v[2])
-
-
-def _exp(x, y, z):
-    """Rodrigues, R = I + a [v]x + b [v]x^2 with [v]x^2 = v v^T - |v|^2 I."""
-    t2 = x * x + y * y + z * z
-    if t2 < 1e-5:       # series: the dropped terms are below t2^2/120 = 1e-12
-        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
-    else:
-        th = math.sqrt(t2)
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / t2
-    return (1.0 + b * (x * x - t2), -a * z + b * x * y, a * y + b * x * z,
-            a * z + b * x * y, 1.0 + b * (y * y - t2), -a * x + b * y * z,
-            -a * y + b * x * z, a * x + b * y * z, 1.0 + b * (z * z - t2))
-
-
-def _log(R):
-    c = 0.5 * (R[0] + R[4] + R[8] - 1.0)
-    c = -1.0 if c < -1.0 else (1.0 if c > 1.0 else c)
-    th = math.acos(c)
-    if th > math.pi - 1e-3:           # the skew part vanishes near pi: numpy's careful path
-        v = log_so3(np.array(R).reshape(3, 3))
-        return (float(v[0]), float(v[1]), float(v[2]))
-    k = 0.5 if th < 1e-6 else th / (2.0 * math.sin(th))
-    return (k * (R[7] - R[5]), k * (R[2] - R[6]), k * (R[3] - R[1]))
-
-
-def _ortho(R):
-    """Nearest-rotation repair (one Gram-Schmidt pass) against float drift of long products."""
-    x0, x1, x2 = R[0], R[3], R[6]
-    n = 1.0 / math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-    x0, x1, x2 = x0 * n, x1 * n, x2 * n
-    y0, y1, y2 = R[1], R[4], R[7]
-    d = x0 * y0 + x1 * y1 + x2 * y2
-    y0, y1, y2 = y0 - d * x0, y1 - d * x1, y2 - d * x2
-    n = 1.0 / math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-    y0, y1, y2 = y0 * n, y1 * n, y2 * n
-    z0, z1, z2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
-    return (x0, y0, z0, x1, y1, z1, x2, y2, z2)
-
-
-def _quat_R(q):
-    w, x, y, z = q
-    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w * n, x * n, y * n, z * n
-    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-
-
-def _np3(R):
-    return np.array(R, dtype=float).reshape(3, 3)
 
 
 # ------------------------------------------------------------------------------------------
@@ -374,6 +304,9 @@ class Estimate(NamedTuple):
     sigma_p_m: float             # predicted 1-sigma of the object's position (per axis)
     sigma_theta_rad: float       # and of its attitude
     H_B: np.ndarray | None       # the vehicle filter's lumped term (eq. 12)
+    # the ready estimate in plain floats, as the law computes with it (step.py): (p_WB, R_WB
+    # row-major 9, nu, nu_dot or None, relative.ObjectF); None when not ready
+    floats: tuple | None = None
 
 
 def initial_state(params: EstimatorParams | None = None) -> EstimatorState:
@@ -401,8 +334,11 @@ def _fin(*xs) -> bool:
     return True
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _vec(a, n):
-    if type(a) is np.ndarray and a.shape == (n,) and a.dtype == np.float64:
+    if type(a) is np.ndarray and a.dtype is _F64 and a.shape == (n,):
         return tuple(a.tolist())         # the decoders' and sensors' own form: no copy
     v = np.asarray(a, dtype=float).reshape(-1)
     if v.shape != (n,):
@@ -442,7 +378,7 @@ def _parse_att(s, t_now, t_last, prm):
         return r, None
     if not _check_quat(q, prm.quat_norm_tolerance):
         return 2, None
-    return r, (float(t), _quat_R(q), w)
+    return r, (float(t), quat9(q), w)
 
 
 def _parse_pos(s, t_now, t_last, prm):
@@ -472,11 +408,17 @@ def _parse_pose(s, t_now, t_last, prm):
         return r, None
     if not _check_quat(q, prm.quat_norm_tolerance):
         return 2, None
-    return r, (float(t), frame, p, _quat_R(q))
+    return r, (float(t), frame, p, quat9(q))
 
 
 # ------------------------------------------------------------------------------------------
 # vehicle
+
+def _model(prm: EstimatorParams, Mbar):
+    """The twist filter's inertia (6 floats) and its H random-walk intensity q_H."""
+    Mb = tuple(map(float, Mbar))
+    return Mb, _veh_noise(prm, Mb)[1]
+
 
 def _veh_noise(prm: EstimatorParams, Mbar):
     """Per-axis measurement variance r and H random-walk intensity q_H.
@@ -497,8 +439,10 @@ def _veh_predict(vf: VehicleFilter, t: float, tau, Mbar, qH) -> VehicleFilter:
         return vf
     dt = min(dt, 0.5)   # a stalled loop must not integrate a stale wrench for long
     nu, H, P = vf.nu, vf.H, vf.P
-    acc = tuple([(tau[i] - H[i]) / Mbar[i] for i in range(6)])
-    nu_n = tuple([nu[i] + acc[i] * dt for i in range(6)])
+    acc = ((tau[0] - H[0]) / Mbar[0], (tau[1] - H[1]) / Mbar[1], (tau[2] - H[2]) / Mbar[2],
+           (tau[3] - H[3]) / Mbar[3], (tau[4] - H[4]) / Mbar[4], (tau[5] - H[5]) / Mbar[5])
+    nu_n = (nu[0] + acc[0] * dt, nu[1] + acc[1] * dt, nu[2] + acc[2] * dt,
+            nu[3] + acc[3] * dt, nu[4] + acc[4] * dt, nu[5] + acc[5] * dt)
     Pn = []
     for i in range(6):
         pnn, pnh, phh = P[i]
@@ -507,9 +451,9 @@ def _veh_predict(vf: VehicleFilter, t: float, tau, Mbar, qH) -> VehicleFilter:
     R = vf.R
     # p_odo: integral of R v over the period (midpoint velocity, start attitude)
     vm = (0.5 * (nu[0] + nu_n[0]), 0.5 * (nu[1] + nu_n[1]), 0.5 * (nu[2] + nu_n[2]))
-    dp = _mv(R, vm)
+    dp = mv(R, vm)
     po = vf.p_odo
-    R = _mm(R, _exp(0.5 * (nu[3] + nu_n[3]) * dt, 0.5 * (nu[4] + nu_n[4]) * dt, 0.5 * (nu[5] + nu_n[5]) * dt))
+    R = mm(R, exp9(0.5 * (nu[3] + nu_n[3]) * dt, 0.5 * (nu[4] + nu_n[4]) * dt, 0.5 * (nu[5] + nu_n[5]) * dt))
     return VehicleFilter(t, nu_n, H, tuple(Pn), R, vf.bg,
                          (po[0] + dp[0] * dt, po[1] + dp[1] * dt, po[2] + dp[2] * dt), vf.off,
                          vf.t_att, vf.t_pos, vf.have_att, vf.have_vel, acc)
@@ -521,11 +465,10 @@ def _hist_at(hist, t, now):
     clamped to the ends."""
     if t >= now[0] or not hist:
         return now[1], now[2], now[3]
-    seq = hist + (now,)
-    for k in range(len(seq) - 1, 0, -1):
-        a = seq[k - 1]
+    b = now
+    for k in range(len(hist) - 1, -1, -1):      # newest first; b: the entry after a
+        a = hist[k]
         if t >= a[0]:
-            b = seq[k]
             t0, t1 = a[0], b[0]
             if t == t0:                 # a sample on a tick (the usual case offline)
                 return a[1], a[2], a[3]
@@ -535,7 +478,8 @@ def _hist_at(hist, t, now):
             na, nb = a[3], b[3]
             nu = tuple([na[i] + s * (nb[i] - na[i]) for i in range(6)])
             return p, (b[2] if s >= 0.5 else a[2]), nu
-    h = seq[0]
+        b = a
+    h = hist[0]
     return h[1], h[2], h[3]
 
 
@@ -549,12 +493,12 @@ def _veh_att_update(vf, prm, t_s, R_m, w_m, hist, Ts, Mbar):
         return vf._replace(R=R_m, nu=nu, P=tuple(P), t_att=t_s, have_att=True)
     _, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
     # attitude: pull toward the measurement (world-frame error), Mahony integral on the bias
-    d = _log(_mmt(R_m, R_h))
+    d = log9(mmt(R_m, R_h))
     kp = 1.0 / prm.attitude_tau_s
     ka = min(1.0, kp * Ts)
     ki = 0.25 * kp * kp * Ts
-    R = _ortho(_mm(_exp(ka * d[0], ka * d[1], ka * d[2]), vf.R))
-    dB = _mtv(R, d)
+    R = ortho9(mm(exp9(ka * d[0], ka * d[1], ka * d[2]), vf.R))
+    dB = mtv(R, d)
     bg = (vf.bg[0] - ki * dB[0], vf.bg[1] - ki * dB[1], vf.bg[2] - ki * dB[2])
     z = (w_m[0] - bg[0], w_m[1] - bg[1], w_m[2] - bg[2])
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
@@ -578,7 +522,7 @@ def _veh_pos_update(vf, prm, t_s, p_m, v_m, hist, Ts, Mbar):
     if not vf.have_att:
         return vf            # cannot rotate v_W into B yet: wait for the first attitude
     if not vf.have_vel:
-        vB = _mtv(vf.R, v_m)
+        vB = mtv(vf.R, v_m)
         P = list(vf.P)
         rv = prm.velocity_noise_m_s ** 2
         for i in range(3):
@@ -586,7 +530,7 @@ def _veh_pos_update(vf, prm, t_s, p_m, v_m, hist, Ts, Mbar):
             P[i] = (rv, 0.0, Mbar[i] ** 2)
         return vf._replace(nu=vB + vf.nu[3:], P=tuple(P), p_odo=p_m, off=_Z3, t_pos=t_s, have_vel=True)
     p_h, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
-    z = _mtv(R_h, v_m)
+    z = mtv(R_h, v_m)
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rv = prm.velocity_noise_m_s ** 2
     for i in range(3):
@@ -684,10 +628,10 @@ def _kf_update(o: ObjectKF, t, p_m, R_m, prm) -> ObjectKF:
     a = (oa[0] * g0 + k2 * e0, oa[1] * g0 + k2 * e1, oa[2] * g0 + k2 * e2)
     # attitude, left error R = exp(d) R_hat (eq. 5's wC_W lives in W too)
     ow, odw = o.w, o.dw
-    R = _mm(_exp(ow[0] * dt + odw[0] * h, ow[1] * dt + odw[1] * h, ow[2] * dt + odw[2] * h), o.R)
+    R = mm(exp9(ow[0] * dt + odw[0] * h, ow[1] * dt + odw[1] * h, ow[2] * dt + odw[2] * h), o.R)
     (k0, k1, k2), PR = _ca_gain(_ca_predict_P(o.PR, dt, dt_q, qr), (prm.pose_angle_noise_deg * _DEG) ** 2)
-    d0, d1, d2 = _log(_mmt(R_m, R))
-    R = _ortho(_mm(_exp(k0 * d0, k0 * d1, k0 * d2), R))
+    d0, d1, d2 = log9(mmt(R_m, R))
+    R = ortho9(mm(exp9(k0 * d0, k0 * d1, k0 * d2), R))
     w = (ow[0] + odw[0] * g1 + k1 * d0, ow[1] + odw[1] * g1 + k1 * d1, ow[2] + odw[2] * g1 + k1 * d2)
     dw = (odw[0] * g0 + k2 * d0, odw[1] * g0 + k2 * d1, odw[2] * g0 + k2 * d2)
     return ObjectKF(t, p, v, a, Pp, R, w, dw, PR)
@@ -700,7 +644,7 @@ def _kf_predict(o: ObjectKF, t, prm):
     op, ov, oa, ow, odw = o.p, o.v, o.a, o.w, o.dw
     p = (op[0] + ov[0] * dt + oa[0] * h, op[1] + ov[1] * dt + oa[1] * h, op[2] + ov[2] * dt + oa[2] * h)
     v = (ov[0] + oa[0] * g1, ov[1] + oa[1] * g1, ov[2] + oa[2] * g1)
-    R = _mm(_exp(ow[0] * dt + odw[0] * h, ow[1] * dt + odw[1] * h, ow[2] * dt + odw[2] * h), o.R)
+    R = mm(exp9(ow[0] * dt + odw[0] * h, ow[1] * dt + odw[1] * h, ow[2] * dt + odw[2] * h), o.R)
     w = (ow[0] + odw[0] * g1, ow[1] + odw[1] * g1, ow[2] + odw[2] * g1)
     sp = _ca_var0(o.Pp, dt, dt_q, prm.jerk_m_s3 ** 2)
     sr = _ca_var0(o.PR, dt, dt_q, prm.ang_jerk_rad_s3 ** 2)
@@ -780,11 +724,11 @@ def _kfn_update(o: ObjectKFn, t, p_m, R_m, prm) -> ObjectKFn:
     e = tuple(p_m[ax] - X[0][ax] for ax in range(3))
     X = tuple(tuple(X[i][ax] + K[i] * e[ax] for ax in range(3)) for i in range(n))
     XR = _Xn_predict(o.XR, dt)
-    R = _mm(_exp(*XR[0]), o.R)
+    R = mm(exp9(*XR[0]), o.R)
     K, PR = _Kn_update(_Pn_predict(o.PR, dt, dt_q, prm.ang_snap_rad_s4 ** 2),
                        (prm.pose_angle_noise_deg * _DEG) ** 2)
-    d = _log(_mmt(R_m, R))
-    R = _ortho(_mm(_exp(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
+    d = log9(mmt(R_m, R))
+    R = ortho9(mm(exp9(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
     XR = (_Z3,) + tuple(tuple(XR[i][ax] + K[i] * d[ax] for ax in range(3)) for i in range(1, n))
     return ObjectKFn(t, X, P, R, XR, PR)
 
@@ -794,7 +738,7 @@ def _kfn_predict(o: ObjectKFn, t, prm):
     dt = min(dt_q, prm.max_coast_s)
     X = _Xn_predict(o.X, dt)
     XR = _Xn_predict(o.XR, dt)
-    R = _mm(_exp(*XR[0]), o.R)
+    R = mm(exp9(*XR[0]), o.R)
     sp = _Pn_predict(o.P, dt, dt_q, prm.snap_m_s4 ** 2)[0][0]
     sr = _Pn_predict(o.PR, dt, dt_q, prm.ang_snap_rad_s4 ** 2)[0][0]
     return X[0], X[1], X[2], R, XR[1], XR[2], math.sqrt(sp), math.sqrt(sr)
@@ -896,7 +840,7 @@ def _wave_Q(dt, w0, z, qu, qb):
     if n > 1:
         F = _wave_F(h, w0, z)
         for _ in range(n - 1):
-            Q = tuple(a + b for a, b in zip(_fpf(F, Q), Qh))
+            Q = tuple(map(add, _fpf(F, Q), Qh))
     return Q
 
 
@@ -931,7 +875,7 @@ def _wave_new(t, p, R, prm):
 def _wave_gain(P, F, dt_q, w0, z, qu, qb, r):
     Pp = _fpf(F, P)
     if dt_q > 0.0:
-        Pp = tuple(a + b for a, b in zip(Pp, _wave_Q(dt_q, w0, z, qu, qb)))
+        Pp = tuple(map(add, Pp, _wave_Q(dt_q, w0, z, qu, qb)))
     p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = Pp
     S = p00 + r
     k0, k1, k2, k3 = p00 / S, p01 / S, p02 / S, p03 / S
@@ -990,6 +934,11 @@ def _track(tr: WaveTrack, t, dt, y, sigma, prm) -> WaveTrack:
     return WaveTrack(tuple(m), tuple(r), tuple(var), tuple(s), tuple(tc), T)
 
 
+def _axpy(x, k, e):
+    """x + k e for 3-vectors"""
+    return (x[0] + k * e[0], x[1] + k * e[1], x[2] + k * e[2])
+
+
 def _wave_update(o: ObjectWave, t, p_m, R_m, prm) -> ObjectWave:
     dt_q = min(t - o.t, 60.0)
     dt = min(dt_q, prm.max_coast_s)
@@ -999,19 +948,19 @@ def _wave_update(o: ObjectWave, t, p_m, R_m, prm) -> ObjectWave:
     K, P = _wave_gain(o.P, F, dt_q, o.w0, z, _wave_q(prm.wave_rate_m_s, o.w0, z), prm.drift_acc_m_s2 ** 2,
                       prm.pose_position_noise_m ** 2)
     e = (p_m[0] - X[0][0], p_m[1] - X[0][1], p_m[2] - X[0][2])
-    X = tuple((x[0] + k * e[0], x[1] + k * e[1], x[2] + k * e[2]) for x, k in zip(X, K))
+    X = tuple([_axpy(x, k, e) for x, k in zip(X, K)])
     F = _wave_F(dt, o.w0r, z)
     XR = _wave_X(o.XR, F)
-    R = _mm(_exp(*XR[0]), o.R)
+    R = mm(exp9(*XR[0]), o.R)
     K, PR = _wave_gain(o.PR, F, dt_q, o.w0r, z, _wave_q(prm.wave_ang_rate_rad_s, o.w0r, z), prm.drift_ang_rad_s2 ** 2,
                        (prm.pose_angle_noise_deg * _DEG) ** 2)
-    d = _log(_mmt(R_m, R))
-    R = _ortho(_mm(_exp(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
-    XR = (_Z3,) + tuple((x[0] + k * d[0], x[1] + k * d[1], x[2] + k * d[2]) for x, k in zip(XR[1:], K[1:]))
+    d = log9(mmt(R_m, R))
+    R = ortho9(mm(exp9(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
+    XR = (_Z3, _axpy(XR[1], K[1], d), _axpy(XR[2], K[2], d), _axpy(XR[3], K[3], d))
     trp, trr, w0, w0r = o.trp, o.trr, o.w0, o.w0r
     if trp is not None and dt > 0.0:
         trp = _track(trp, t, dt, p_m, prm.pose_position_noise_m, prm)
-        trr = _track(trr, t, dt, _log(_mmt(R_m, o.R0)), prm.pose_angle_noise_deg * _DEG, prm)
+        trr = _track(trr, t, dt, log9(mmt(R_m, o.R0)), prm.pose_angle_noise_deg * _DEG, prm)
         w0, w0r = 2.0 * math.pi / trp.T, 2.0 * math.pi / trr.T
     return ObjectWave(t, X, P, R, XR, PR, w0, w0r, trp, trr, o.R0)
 
@@ -1040,7 +989,7 @@ def _wave_predict(o: ObjectWave, t, prm):
     Fr = _wave_F(dt, o.w0r, z)
     p, vb, vu, au = _wave_X(o.X, F)
     th, wb, wu, dwu = _wave_X(o.XR, Fr)
-    R = _mm(_exp(*th), o.R)
+    R = mm(exp9(*th), o.R)
     v = (vb[0] + vu[0], vb[1] + vu[1], vb[2] + vu[2])
     w = (wb[0] + wu[0], wb[1] + wu[1], wb[2] + wu[2])
     sp = _wave_var0(o.P, F, dt_q, o.w0, z, _wave_q(prm.wave_rate_m_s, o.w0, z), prm.drift_acc_m_s2 ** 2)
@@ -1065,7 +1014,7 @@ def _poly_fit(buf, prm):
         if m > 2:
             X[i, 2] = 0.5 * tau * tau
         Y[i, :3] = pi
-        Y[i, 3:] = _log(_mmt(Ri, R_n))
+        Y[i, 3:] = log9(mmt(Ri, R_n))
     XtX_inv = np.linalg.inv(X.T @ X)
     C = XtX_inv @ (X.T @ Y)
     Cf = np.zeros((3, 6))
@@ -1091,7 +1040,7 @@ def _poly_predict(o: ObjectPoly, t, prm):
     p = tuple(c0[i] + c1[i] * dt + c2[i] * h for i in range(3))
     v = tuple(c1[i] + c2[i] * dt for i in range(3))
     r0, r1, r2 = o.cr
-    R = _mm(_exp(*(r0[i] + r1[i] * dt + r2[i] * h for i in range(3))), o.Rref)
+    R = mm(exp9(*(r0[i] + r1[i] * dt + r2[i] * h for i in range(3))), o.Rref)
     w = tuple(r1[i] + r2[i] * dt for i in range(3))
     x = (1.0, dt, h)
     S = o.sig
@@ -1107,11 +1056,11 @@ def _raw_update(o: ObjectRaw | None, t, p_m, R_m) -> ObjectRaw:
     if len(buf) >= 2:
         (t1, p1, R1), (t2, p2, R2) = buf[-2], buf[-1]
         v = tuple((p2[i] - p1[i]) / (t2 - t1) for i in range(3))
-        w = tuple(x / (t2 - t1) for x in _log(_mmt(R2, R1)))
+        w = tuple(x / (t2 - t1) for x in log9(mmt(R2, R1)))
         if len(buf) == 3:
             t0, p0, R0 = buf[0]
             v0 = tuple((p1[i] - p0[i]) / (t1 - t0) for i in range(3))
-            w0 = tuple(x / (t1 - t0) for x in _log(_mmt(R1, R0)))
+            w0 = tuple(x / (t1 - t0) for x in log9(mmt(R1, R0)))
             m = 0.5 * (t2 - t0)
             a = tuple((v[i] - v0[i]) / m for i in range(3))
             dw = tuple((w[i] - w0[i]) / m for i in range(3))
@@ -1131,13 +1080,12 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     counts, acc = state.counts, state.accepted      # copied on the first change only
     t = float(t)
     tau = tuple(map(float, tau_prev))
-    Mb = tuple(map(float, Mbar if prm.model_inertia is None else prm.model_inertia))
+    Mb, qH = prm.model if prm.model_inertia is not None else _model(prm, Mbar)
     veh, hist, obj, t_pose = state.veh, state.hist, state.obj, state.t_pose
     raw_att, raw_pos = state.raw_att, state.raw_pos
     Ts = 1.0 / prm.telemetry_rate_hz
 
     # ---- vehicle --------------------------------------------------------------------------
-    _, qH = _veh_noise(prm, Mb)
     if prm.vehicle_model == "kf":
         if veh is None:
             veh = _new_vehicle(t)
@@ -1145,7 +1093,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         if veh.t != t:
             veh = veh._replace(t=t)
     t_last = veh.t_att if veh is not None else (raw_att[0] if raw_att else -math.inf)
-    for s in (sorted(attitude, key=_stamp) if attitude else ()):
+    for s in (sorted(attitude, key=_stamp) if len(attitude) > 1 else attitude):
         r, f = _parse_att(s, t, t_last, prm)
         if r >= 0:
             counts = _bump(counts, 0 * _NR + r)
@@ -1159,7 +1107,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             raw_att = f
         t_last = t_s
     t_last = veh.t_pos if veh is not None else (raw_pos[0] if raw_pos else -math.inf)
-    for s in (sorted(position, key=_stamp) if position else ()):
+    for s in (sorted(position, key=_stamp) if len(position) > 1 else position):
         r, f = _parse_pos(s, t, t_last, prm)
         if r >= 0:
             counts = _bump(counts, 1 * _NR + r)
@@ -1183,19 +1131,19 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             if nd != veh.nu_dot:
                 veh = veh._replace(nu_dot=nd)
             pW, RW, nu = veh.p_odo, veh.R, veh.nu
-            nmax = max(2, int(round(prm.history_s / prm.L)) + 1)
-            hist = (hist + ((t, pW, RW, nu),))[-nmax:]
+            n = prm.history_len
+            hist = (hist if len(hist) < n else hist[len(hist) + 1 - n:]) + ((t, pW, RW, nu),)
             off = veh.off
     else:
         v_ready = raw_att is not None and raw_pos is not None
         if v_ready:
             RW = raw_att[1]
             pW = raw_pos[1]
-            nu = _mtv(RW, raw_pos[2]) + tuple(raw_att[2])
+            nu = mtv(RW, raw_pos[2]) + tuple(raw_att[2])
             off = _Z3
 
     # ---- object ---------------------------------------------------------------------------
-    for s in (sorted(poses, key=_stamp) if poses else ()):
+    for s in (sorted(poses, key=_stamp) if len(poses) > 1 else poses):
         r, f = _parse_pose(s, t, t_pose, prm)
         if r >= 0:
             counts = _bump(counts, 2 * _NR + r)
@@ -1209,9 +1157,9 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
                 pv, Rv = pW, RW       # raw: as if the late sample were measured now
             else:
                 pv, Rv, _ = _hist_at(hist, t_m, (t, pW, RW, nu))
-            Rp = _mv(Rv, p_m)
+            Rp = mv(Rv, p_m)
             pw = (pv[0] + Rp[0], pv[1] + Rp[1], pv[2] + Rp[2])
-            Rw = _mm(Rv, R_m)
+            Rw = mm(Rv, R_m)
         else:
             # tracked in the odometry frame like everything else: W minus the offset
             o_ = off if v_ready else _Z3
@@ -1229,12 +1177,12 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             obj = _raw_update(obj, t_m, pw, Rw)
         t_pose = t_m
 
-    new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
     age = t - t_pose
     if not (v_ready and obj is not None):
+        new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
         # the vehicle alone may be ready (no pose yet): say what is known
         if v_ready:
-            vp = (np.array((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])), _np3(RW), np.array(nu),
+            vp = (np.array((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])), np33(RW), np.array(nu),
                   None if veh is None else np.array(veh.nu_dot))
         else:
             vp = (None, None, None, None)
@@ -1252,18 +1200,19 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         p, v, a, R, w, dw = obj.p, obj.v, obj.a, obj.R, obj.w, obj.dw
         sp = prm.pose_position_noise_m
         sr = prm.pose_angle_noise_deg * _DEG
+    out = state.out
     if prm.object_model != "raw" and (prm.output_tau_s > 0.0 or (prm.output_tau_pos_s or 0.0) > 0.0):
         tp = prm.output_tau_s if prm.output_tau_pos_s is None else prm.output_tau_pos_s
         out = _follow(state.out, t, p, v, R, w, prm.output_tau_s, tp)
-        new_state = new_state._replace(out=out)
         _, p, v, R, w = out
-    om = ObjectMotion(np.array((p[0] + off[0], p[1] + off[1], p[2] + off[2])), _np3(R),
-                      np.array(v), np.array(a), np.array(w), np.array(dw))
-    nd = np.array(veh.nu_dot) if veh is not None else None
-    Hb = np.array(veh.H) if veh is not None else None
-    return new_state, Estimate(True, np.array((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])),
-                               _np3(RW), np.array(nu), nd, om, age, age > prm.stale_after_s,
-                               age > prm.max_coast_s, sp, sr, Hb)
+    new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, out)
+    pC, pB = (p[0] + off[0], p[1] + off[1], p[2] + off[2]), (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])
+    of = ObjectF(pC, R, v, a, w, dw)
+    nd = veh.nu_dot if veh is not None else None
+    return new_state, Estimate(True, np.array(pB), np33(RW), np.array(nu),
+                               None if nd is None else np.array(nd), of.motion(), age,
+                               age > prm.stale_after_s, age > prm.max_coast_s, sp, sr,
+                               np.array(veh.H) if veh is not None else None, (pB, RW, nu, nd, of))
 
 
 def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):
@@ -1294,11 +1243,11 @@ def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):
         po, vo = p_f, v_f
     if not tau > 0.0:
         return (t, po, vo, R_f, w_f)
-    Ro = _mm(_exp(dt * w0[0], dt * w0[1], dt * w0[2]), R0)
+    Ro = mm(exp9(dt * w0[0], dt * w0[1], dt * w0[2]), R0)
     k = 1.0 / tau
-    d = _log(_mmt(R_f, Ro))
+    d = log9(mmt(R_f, Ro))
     wo = (w_f[0] + k * d[0], w_f[1] + k * d[1], w_f[2] + k * d[2])
-    return (t, po, vo, _ortho(Ro), wo)
+    return (t, po, vo, ortho9(Ro), wo)
 
 
 def _bump(counts: tuple, i: int) -> tuple:

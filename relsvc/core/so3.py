@@ -1,7 +1,13 @@
 """Rotations on SO(3): skew/vee, quaternions (w, x, y, z), ZYX Euler angles, exp/log.
 
-Pure functions on numpy arrays. `R_AB` maps coordinates in B into A. Quaternions are stored
-(w, x, y, z) and are Hamilton quaternions with the same meaning as R: q_AB rotates B into A.
+`R_AB` maps coordinates in B into A. Quaternions are stored (w, x, y, z) and are Hamilton
+quaternions with the same meaning as R: q_AB rotates B into A.
+
+Two forms. The numpy functions (skew, quat_to_R, exp_so3, ...) for code that is not per tick.
+The per-tick code (estimator, relative kinematics, TDC) works on plain floats: 3-vectors as
+3-tuples, 3x3 matrices as row-major 9-tuples (`R9`), with the helpers below (mm, mv, cross3,
+exp9, ...). At this size a numpy call costs more than the arithmetic, and a tick that runs
+after a 10 ms sleep pays numpy's large dispatch machinery again with cold caches.
 """
 from __future__ import annotations
 
@@ -17,10 +23,9 @@ def skew(a) -> np.ndarray:
 
 
 def cross(a, b) -> np.ndarray:
-    """a x b for 3-vectors; np.cross costs ~15 us on 3-vectors, this ~0.5 us."""
-    a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
-    b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    """a x b for 3-vectors, as an array; np.cross costs ~15 us on 3-vectors, this ~0.5 us."""
+    return np.array(cross3(a.tolist() if isinstance(a, np.ndarray) else a,
+                           b.tolist() if isinstance(b, np.ndarray) else b))
 
 
 def vee(S) -> np.ndarray:
@@ -121,3 +126,114 @@ def is_rotation(R, tol: float = 1e-6) -> bool:
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
         return False
     return bool(np.abs(R.T @ R - np.eye(3)).max() < tol and abs(np.linalg.det(R) - 1.0) < tol)
+
+
+# ------------------------------------------------------------------------------------------
+# plain-float forms: 3-vectors as 3-tuples, 3x3 as row-major 9-tuples (R9)
+
+def vec(a) -> tuple:
+    """The floats of a numpy vector as a tuple; a tuple as it is."""
+    return tuple(a.tolist()) if isinstance(a, np.ndarray) else tuple(a)
+
+
+def r9(R) -> tuple:
+    """The row-major 9 floats of a 3x3 array (or nested rows); a 9-sequence as a tuple."""
+    return tuple(np.ravel(R).tolist()) if isinstance(R, np.ndarray) or len(R) != 9 else tuple(R)
+
+
+def np33(A) -> np.ndarray:
+    """The 3x3 array of a row-major 9-sequence."""
+    return np.array(A, dtype=float).reshape(3, 3)
+
+
+def cross3(a, b) -> tuple:
+    """a x b"""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+
+
+def transpose9(A) -> tuple:
+    """A^T"""
+    return (A[0], A[3], A[6], A[1], A[4], A[7], A[2], A[5], A[8])
+
+
+def mm(A, B) -> tuple:
+    """A B"""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
+    return (a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8)
+
+
+def mmt(A, B) -> tuple:
+    """A B^T"""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
+    return (a0 * b0 + a1 * b1 + a2 * b2, a0 * b3 + a1 * b4 + a2 * b5, a0 * b6 + a1 * b7 + a2 * b8,
+            a3 * b0 + a4 * b1 + a5 * b2, a3 * b3 + a4 * b4 + a5 * b5, a3 * b6 + a4 * b7 + a5 * b8,
+            a6 * b0 + a7 * b1 + a8 * b2, a6 * b3 + a7 * b4 + a8 * b5, a6 * b6 + a7 * b7 + a8 * b8)
+
+
+def mv(A, v) -> tuple:
+    """A v"""
+    v0, v1, v2 = v
+    return (A[0] * v0 + A[1] * v1 + A[2] * v2, A[3] * v0 + A[4] * v1 + A[5] * v2,
+            A[6] * v0 + A[7] * v1 + A[8] * v2)
+
+
+def mtv(A, v) -> tuple:
+    """A^T v"""
+    v0, v1, v2 = v
+    return (A[0] * v0 + A[3] * v1 + A[6] * v2, A[1] * v0 + A[4] * v1 + A[7] * v2,
+            A[2] * v0 + A[5] * v1 + A[8] * v2)
+
+
+def exp9(x, y, z) -> tuple:
+    """Rodrigues, R = I + a [v]x + b [v]x^2 with [v]x^2 = v v^T - |v|^2 I."""
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-5:       # series: the dropped terms are below t2^2/120 = 1e-12
+        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        th = math.sqrt(t2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / t2
+    return (1.0 + b * (x * x - t2), -a * z + b * x * y, a * y + b * x * z,
+            a * z + b * x * y, 1.0 + b * (y * y - t2), -a * x + b * y * z,
+            -a * y + b * x * z, a * x + b * y * z, 1.0 + b * (z * z - t2))
+
+
+def log9(R) -> tuple:
+    """Rotation vector of an R9, |phi| in [0, pi]."""
+    c = 0.5 * (R[0] + R[4] + R[8] - 1.0)
+    c = -1.0 if c < -1.0 else (1.0 if c > 1.0 else c)
+    th = math.acos(c)
+    if th > math.pi - 1e-3:           # the skew part vanishes near pi: numpy's careful path
+        v = log_so3(np33(R))
+        return (float(v[0]), float(v[1]), float(v[2]))
+    k = 0.5 if th < 1e-6 else th / (2.0 * math.sin(th))
+    return (k * (R[7] - R[5]), k * (R[2] - R[6]), k * (R[3] - R[1]))
+
+
+def ortho9(R) -> tuple:
+    """Nearest-rotation repair (one Gram-Schmidt pass) against float drift of long products."""
+    x0, x1, x2 = R[0], R[3], R[6]
+    n = 1.0 / math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    x0, x1, x2 = x0 * n, x1 * n, x2 * n
+    y0, y1, y2 = R[1], R[4], R[7]
+    d = x0 * y0 + x1 * y1 + x2 * y2
+    y0, y1, y2 = y0 - d * x0, y1 - d * x1, y2 - d * x2
+    n = 1.0 / math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    y0, y1, y2 = y0 * n, y1 * n, y2 * n
+    z0, z1, z2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+    return (x0, y0, z0, x1, y1, z1, x2, y2, z2)
+
+
+def quat9(q) -> tuple:
+    """The R9 of a (w, x, y, z) quaternion of nonzero norm (normalised first)."""
+    w, x, y, z = q
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w * n, x * n, y * n, z * n
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))

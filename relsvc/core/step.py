@@ -14,9 +14,13 @@ import numpy as np
 
 from .estimator import initial_state as estimator_initial_state
 from .estimator import update as estimator_update
-from .relative import ObjectMotion, Relative, coupling, relative
+from .relative import ObjectMotion, Relative, coupling_f, relative_f
+from .so3 import r9, vec
 from .tdc import TdcGains, TdcState, TdcTerms, tdc_law
 from .trajectory import Petal, RefSample
+
+
+_Z6 = (0.0,) * 6
 
 
 @dataclass(frozen=True)
@@ -89,7 +93,8 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
     ref = params.reference.sample(inputs.t_ref)
     tdc_state, est_state, est = state.tdc, state.estimator, None
     if params.estimator is None:
-        veh, obj = inputs.vehicle, inputs.obj
+        veh = inputs.vehicle
+        p_WB, R_WB, nu, of = vec(veh.p_WB), r9(veh.R_WB), vec(veh.nu), inputs.obj.floats
     else:
         t_now = inputs.t_ref if inputs.t is None else inputs.t
         est_state, est = estimator_update(params.estimator, state.estimator, t_now, inputs.attitude,
@@ -101,25 +106,29 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
             if params.actuation is None:
                 act_state, commands, applied = None, None, zero
             else:
-                act_state, commands, applied = params.actuation.allocate(state.actuation, zero)
-            return (StepState(TdcState(applied), act_state, est_state),
+                act_state, commands, applied = params.actuation.allocate(state.actuation, _Z6)
+            return (StepState(TdcState(vec(applied)), act_state, est_state),
                     StepOutputs(zero, applied, None, None, ref, commands, est))
-        veh, obj = VehicleState(est.p_WB, est.R_WB, est.nu), est.obj
-        if est.nu_dot is not None and tdc_state.primed:
+        p_WB, R_WB, nu, nd, of = est.floats
+        if nd is not None and tdc_state.primed:
             # eq. (25) with the estimator's acceleration over the last period instead of the
             # backward difference of a noisy twist: nu(t-L) re-estimated as nu(t) - L nu_dot
             # (see estimator.py for why and for the numbers)
-            tdc_state = TdcState(tdc_state.tau_prev, est.nu - params.gains.L * est.nu_dot,
+            L = params.gains.L
+            tdc_state = TdcState(tdc_state.tau_prev, (nu[0] - L * nd[0], nu[1] - L * nd[1], nu[2] - L * nd[2],
+                                                      nu[3] - L * nd[3], nu[4] - L * nd[4], nu[5] - L * nd[5]),
                                  tdc_state.coupling_prev, True)
+    # the law on plain floats (relative.py, tdc.py); arrays only for the outputs
     moving = params.moving_object
-    rel = relative(veh.p_WB, veh.R_WB, veh.nu, obj, moving)
-    coup = coupling(rel, veh.nu, obj, moving)
-    terms = tdc_law(params.gains, tdc_state, rel, veh.nu, ref, coup)
+    rel = relative_f(p_WB, R_WB, nu, of, moving)
+    coup = coupling_f(rel, nu, of, moving)
+    tau, H_hat, Cmu, Cx_e, Cxdot_e = tdc_law(params.gains, tdc_state, rel, nu, ref.floats, coup)
+    terms = TdcTerms.of(tau, H_hat, Cmu, Cx_e, Cxdot_e)
     if params.actuation is None:
         act_state, commands, applied = None, None, terms.tau
     else:
         act_state, commands, applied = (
-            params.actuation.allocate(state.actuation, terms.tau) if inputs.pilot_gain is None else
-            params.actuation.allocate(state.actuation, terms.tau, pilot_gain=inputs.pilot_gain))
-    new_state = StepState(TdcState(applied, veh.nu, coup, True), act_state, est_state)
-    return new_state, StepOutputs(terms.tau, applied, terms, rel, ref, commands, est)
+            params.actuation.allocate(state.actuation, tau) if inputs.pilot_gain is None else
+            params.actuation.allocate(state.actuation, tau, pilot_gain=inputs.pilot_gain))
+    new_state = StepState(TdcState(vec(applied), nu, coup, True), act_state, est_state)
+    return new_state, StepOutputs(terms.tau, applied, terms, Relative.of(rel), ref, commands, est)

@@ -10,11 +10,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
-from .relative import Relative
-from .trajectory import RefSample
+from .relative import RelativeF
+from .so3 import mmt, mtv
+
+_Z6 = (0.0,) * 6
+
 
 @dataclass(frozen=True)
 class TdcGains:
@@ -29,14 +33,20 @@ class TdcGains:
         return TdcGains(np.array([10.0, 10.0, 10.0, 0.3, 0.3, 0.3]), np.full(6, 12.0),
                         np.full(6, 9.0), 0.01)
 
+    @cached_property
+    def floats(self) -> tuple:
+        """(Mbar, KD, KP) as 6-tuples of floats, computed once per gains for the law."""
+        return tuple(tuple(float(x) for x in np.asarray(g, float).reshape(6))
+                     for g in (self.Mbar, self.KD, self.KP))
+
 
 @dataclass(frozen=True)
 class TdcState:
-    """The delayed values of eq. (25)."""
-    tau_prev: np.ndarray = field(default_factory=lambda: np.zeros(6))       # tau(t-L): applied
-    nu_prev: np.ndarray = field(default_factory=lambda: np.zeros(6))        # nu(t-L)
-    coupling_prev: np.ndarray = field(default_factory=lambda: np.zeros(6))  # (J^-1 Jdot nu + J^-1 zeta_dot)(t-L)
-    primed: bool = False             # False until one tick has run
+    """The delayed values of eq. (25), as 6-tuples of floats."""
+    tau_prev: tuple = _Z6           # tau(t-L): applied
+    nu_prev: tuple = _Z6            # nu(t-L)
+    coupling_prev: tuple = _Z6      # (J^-1 Jdot nu + J^-1 zeta_dot)(t-L)
+    primed: bool = False            # False until one tick has run
 
 
 @dataclass(frozen=True)
@@ -47,37 +57,53 @@ class TdcTerms:
     Cx_e: np.ndarray        # [P_d - P; R_e]
     Cxdot_e: np.ndarray     # Cnu_d - Cnu
 
+    @staticmethod
+    def of(tau, H_hat, Cmu, Cx_e, Cxdot_e) -> "TdcTerms":
+        """From tdc_law's floats."""
+        return TdcTerms(np.array(tau), np.array(H_hat), np.array(Cmu), np.array(Cx_e),
+                        np.array(Cxdot_e))
 
-def rotation_error(R, R_d) -> np.ndarray:
-    """Eq. (28): vee(R_d R^T - R R_d^T) / (2 sqrt(1 + tr(R_d^T R))).
+
+def rotation_error_f(R, R_d) -> tuple:
+    """Eq. (28): vee(R_d R^T - R R_d^T) / (2 sqrt(1 + tr(R_d^T R))), R and R_d row-major 9.
 
     About half the rotation angle (with the sign of 'desired minus actual') for small errors,
     zero only at R = R_d, finite up to 180 degrees where the denominator is floored.
     """
-    S = R_d @ R.T - R @ R_d.T
-    v = np.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]]) * 0.5
-    den = 2.0 * math.sqrt(max(1.0 + float(np.sum(R_d * R)), 1e-12))
-    return v / den
+    A = mmt(R_d, R)                 # R_d R^T; R R_d^T = A^T, so vee(A - A^T) = (A21 - A12, ...)
+    tr = A[0] + A[4] + A[8]         # tr(R_d R^T) = tr(R_d^T R)
+    den = 2.0 * math.sqrt(max(1.0 + tr, 1e-12))
+    return ((A[7] - A[5]) / den, (A[2] - A[6]) / den, (A[3] - A[1]) / den)
 
 
-def tdc_law(gains: TdcGains, state: TdcState, rel: Relative, nu: np.ndarray,
-            ref: RefSample, coupling_now: np.ndarray) -> TdcTerms:
-    """Eq. (26)-(27). `coupling_now` is J^-1 Jdot nu + J^-1 zeta_dot at t (moving object) or
-    J0^-1 Jdot0 nu (the compared controller); `rel.Cnu` must be computed the same way."""
-    Mbar = gains.Mbar
+def rotation_error(R, R_d) -> np.ndarray:
+    """Eq. (28) on 3x3 arrays (rotation_error_f)."""
+    return np.array(rotation_error_f(np.ravel(R).tolist(), np.ravel(R_d).tolist()))
+
+
+def tdc_law(gains: TdcGains, state: TdcState, rel: RelativeF, nu, ref, coupling_now) -> tuple:
+    """Eq. (26)-(27) on plain floats: (tau, H_hat, Cmu, Cx_e, Cxdot_e), 6 floats each (TdcTerms.of
+    makes the arrays). `rel` is relative_f's, `nu` the body twist (6), `ref` RefSample.floats,
+    `coupling_now` J^-1 Jdot nu + J^-1 zeta_dot at t (moving object) or J0^-1 Jdot0 nu (the
+    compared controller); `rel.Cnu` must be computed the same way."""
+    Mbar, KD, KP = gains.floats
     if state.primed:
-        nu_dot = (nu - state.nu_prev) / gains.L
-        # eq. (25): H_C(t-L) = tau(t-L) - Mbar (nu_dot + J^-1 Jdot nu + J^-1 zeta_dot)(t-L)
-        H_hat = state.tau_prev - Mbar * (nu_dot + state.coupling_prev)
+        # eq. (25): H_C(t-L) = tau(t-L) - Mbar (nu_dot + J^-1 Jdot nu + J^-1 zeta_dot)(t-L),
+        # nu_dot(t-L) = (nu - nu(t-L)) / L
+        L, tp, npv, cp = gains.L, state.tau_prev, state.nu_prev, state.coupling_prev
+        H_hat = [tp[i] - Mbar[i] * ((nu[i] - npv[i]) / L + cp[i]) for i in range(6)]
     else:
-        H_hat = -Mbar * coupling_now     # no history yet: assume rest
-    Cx_e = np.concatenate((ref.P_d - rel.P, rotation_error(rel.R_CB, ref.R_d)))
-    Cxdot_e = ref.Cnu_d - rel.Cnu
-    Cmu = ref.Cx_dd_d + gains.KD * Cxdot_e + gains.KP * Cx_e          # eq. (27)
-    R_BC = rel.R_CB.T
-    Jinv_Cmu = np.concatenate((R_BC @ Cmu[:3], R_BC @ Cmu[3:]))
-    tau = H_hat + Mbar * Jinv_Cmu                                     # eq. (23)/(26)
-    return TdcTerms(tau, H_hat, Cmu, Cx_e, Cxdot_e)
+        H_hat = [-Mbar[i] * coupling_now[i] for i in range(6)]     # no history yet: assume rest
+    P_d, R_d, Cnu_d, Cx_dd_d = ref
+    P, Cnu = rel.P, rel.Cnu
+    Cx_e = (P_d[0] - P[0], P_d[1] - P[1], P_d[2] - P[2]) + rotation_error_f(rel.R_CB, R_d)
+    Cxdot_e, Cmu = [0.0] * 6, [0.0] * 6
+    for i in range(6):
+        Cxdot_e[i] = e = Cnu_d[i] - Cnu[i]
+        Cmu[i] = Cx_dd_d[i] + KD[i] * e + KP[i] * Cx_e[i]                # eq. (27)
+    Jinv_Cmu = mtv(rel.R_CB, Cmu[:3]) + mtv(rel.R_CB, Cmu[3:])        # J^-1 = blkdiag(R_BC, R_BC)
+    tau = [H_hat[i] + Mbar[i] * Jinv_Cmu[i] for i in range(6)]        # eq. (23)/(26)
+    return tau, H_hat, Cmu, Cx_e, Cxdot_e
 
 
 def theorem1_margin(M: np.ndarray, Mbar: np.ndarray) -> float:

@@ -6,12 +6,14 @@ reference started (engage time in the daemon, mission start offline).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 _I3 = np.eye(3)
 _Z3 = np.zeros(3)
+_I9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+_Z3f = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -22,6 +24,15 @@ class RefSample:
     R_d: np.ndarray     # desired R_CB
     w_d: np.ndarray     # desired angular velocity of B relative to C, in C [rad/s]
     dw_d: np.ndarray    # its derivative [rad/s^2]
+    # the same in plain floats for the law (tdc.tdc_law): (P_d, R_d row-major 9, Cnu_d,
+    # Cx_dd_d) as tuples; from the arrays when not given
+    floats: tuple | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.floats is None:
+            object.__setattr__(self, "floats", (
+                tuple(self.P_d.tolist()), tuple(np.ravel(self.R_d).tolist()),
+                tuple(self.v_d.tolist() + self.w_d.tolist()), tuple(self.a_d.tolist() + self.dw_d.tolist())))
 
     @property
     def Cnu_d(self) -> np.ndarray:
@@ -54,8 +65,9 @@ class Petal:
         dx, dy = dr * c - r * s, dr * s + r * c
         ddx = ddr * c - 2.0 * dr * s - r * c
         ddy = ddr * s + 2.0 * dr * c - r * s
-        return RefSample(np.array([x, y, self.z_m]), np.array([dx * om, dy * om, 0.0]),
-                         np.array([ddx * om * om, ddy * om * om, 0.0]), _I3, _Z3, _Z3)
+        P, v, a = (x, y, self.z_m), (dx * om, dy * om, 0.0), (ddx * om * om, ddy * om * om, 0.0)
+        return RefSample(np.array(P), np.array(v), np.array(a), _I3, _Z3, _Z3,
+                         (P, _I9, v + _Z3f, a + _Z3f))
 
 
 @dataclass(frozen=True)
