@@ -380,6 +380,7 @@ class ZenohLink:
         self._cmd_id = 0
         self._cmd_counts = {"accepted": 0, "refused": 0}
         self._status: dict | None = None
+        self._status_new = threading.Event()
         self._status_sent = 0
         self._status_errors = 0
         self._stop = threading.Event()
@@ -408,6 +409,7 @@ class ZenohLink:
 
     def close(self) -> None:
         self._stop.set()
+        self._status_new.set()
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
@@ -449,20 +451,24 @@ class ZenohLink:
         """The loop hands the newest status; the status thread publishes it at status_hz.
         Do not change the dict afterwards (hand a new one each time)."""
         self._status = status
+        self._status_new.set()
 
     def _status_loop(self) -> None:
+        """Publishes each status as it is handed over (the loop hands one every few ticks, right
+        after a tick: the encoding then runs while the loop sleeps, where a timer of its own
+        fired at random phase and took the GIL from ticks), and the last one again every
+        1 / status_hz when none comes (a stalled loop still shows its last state)."""
         period = 1.0 / self.cfg.status_hz
-        nxt = time.monotonic()
         while not self._stop.is_set():
+            self._status_new.wait(period)
+            self._status_new.clear()
             st = self._status
-            if st is not None:
+            if st is not None and not self._stop.is_set():
                 try:
                     self._pub.put(_status_json(st))
                     self._status_sent += 1
                 except Exception:       # a closed session at shutdown, or an unencodable dict
                     self._status_errors += 1
-            nxt += period
-            self._stop.wait(max(0.0, nxt - time.monotonic()))
 
     # commands (zenoh thread): check, enqueue, reply
     def _on_query(self, query) -> None:
