@@ -16,6 +16,12 @@ from sim.thrusters import (ChainSpec, Motors6DOF, T200, allocation_matrix, build
 FRAMES = (FRAME_VECTORED, FRAME_VECTORED_6DOF)
 
 
+def static_allocation(spec: ChainSpec) -> Allocation:
+    """The allocation without its lag lead: the static inverse alone, whose commands aim at
+    the request itself (with the lead they aim ahead of it; tests/test_pitch_lag_lead.py)."""
+    return dataclasses.replace(build_allocation(spec), lead_filter_lags=None)
+
+
 def vehicle_pwms(frame, offs):
     """The vehicle's motor PWMs for channel offsets in pilot-input order (roll, pitch, yaw,
     throttle, forward, lateral), through sim.pilot's MANUAL mode and sim.thrusters' mixer."""
@@ -91,7 +97,7 @@ def feasible_samples(frame, n, seed):
 def test_round_trip_within_2_percent(frame):
     W = feasible_samples(frame, 800, seed=frame)
     cap = np.max(np.abs(W), axis=0)          # the feasible set's reach on each axis
-    al = build_allocation(ChainSpec(frame=frame))
+    al = static_allocation(ChainSpec(frame=frame))
     st = al.initial_state()
     errs, rel = [], []
     for tau in W:
@@ -122,7 +128,7 @@ def test_saturation_never_flips_a_sign(frame):
     W = feasible_samples(frame, 400, seed=10 + frame)
     cap = np.max(np.abs(W), axis=0)
     rng = np.random.default_rng(3)
-    al = build_allocation(ChainSpec(frame=frame))
+    al = static_allocation(ChainSpec(frame=frame))
     act = [a for a in range(6) if AXES[a] not in al.unactuated_axes]
     st = al.initial_state()
     n_sat = 0
@@ -232,9 +238,9 @@ def test_reversed_motors_round_trip():
     comes out, through the mirrored (weaker-forward) curve of that motor."""
     d = (1, -1, 1, 1, -1, 1, 1, 1)
     spec = ChainSpec(directions=d)
-    al = build_allocation(spec)
+    al = static_allocation(spec)
     chain = build_chain(spec, 0.0025)
-    plain = build_allocation(ChainSpec())
+    plain = static_allocation(ChainSpec())
     rng = np.random.default_rng(5)
     st = al.initial_state()
     for _ in range(200):

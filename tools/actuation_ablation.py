@@ -50,6 +50,10 @@ def cases():
         ("RC override", r(b, command_mode="rc_override"), None),
         ("model: read phase 0 (true 5 ms)", b, lambda a: dataclasses.replace(a, read_phase_s=0.0)),
         ("model: no lag (true 0.08 s)", b, lambda a: dataclasses.replace(a, lag_s=0.0)),
+        ("model: no lag lead (static inverse)", b,
+         lambda a: dataclasses.replace(a, lead_filter_lags=None)),
+        ("model: lag 0.08 s (true 0.04 s)", r(b, lag_s=0.04),
+         lambda a: dataclasses.replace(a, lag_s=0.08)),
         ("TDC fed the commanded wrench", b, Commanded),
     ]
 

@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from relsvc.core.step import StepParams  # noqa: E402
@@ -30,7 +32,6 @@ def estimator_for(chain: str, kind: str, sc):
     vehicle model gives the daemon); the issue's raw mode is newest samples, differences."""
     if chain not in SENSED_CHAINS:
         return None
-    import numpy as np
     from relsvc.core.estimator import EstimatorParams
     if kind == "raw":
         return EstimatorParams.raw()
@@ -54,6 +55,18 @@ def actuation_for(spec):
     from sim.thrusters import build_allocation
     return build_allocation(spec)
 AXES = ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")
+STEADY_FROM_S = 10.0    # the approach from rest (and its saturation) is over by then
+
+
+def rmse_from(log, t0: float) -> dict:
+    """Table 1's RMSE over the ticks at or after t0 only: whether the 120 s figure is the
+    mission's or its start's (on --chain actuators the first 2 s hold most of x's error)."""
+    from relsvc.core.metrics import orientation_errors
+    k = log.t >= t0
+    eul, _ = orientation_errors(log.R_CB[k], log.R_d[k])
+    p = np.sqrt(np.mean(log.pos_err_m[k] ** 2, axis=0)) * 1e3
+    o = np.degrees(np.sqrt(np.mean(eul ** 2, axis=0)))
+    return dict(zip(AXES, (float(v) for v in np.concatenate((p, o)))))
 
 
 def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str = "wave") -> dict:
@@ -75,6 +88,8 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str = 
         # the compared controller gets the same sensing and estimator (it ignores the motion)
         log = run(sc, StepParams(moving_object=moving, actuation=actuation_for(spec), estimator=est))
         result["controllers"][name] = log.metrics(sc.control_dt_s)
+        if duration_s > STEADY_FROM_S:
+            result["controllers"][name]["rmse_after_10s"] = rmse_from(log, STEADY_FROM_S)
         if getattr(log, "diverged_s", None) is not None:
             # metrics above cover only the ticks before the plant's state blew up
             result["controllers"][name]["diverged_s"] = log.diverged_s
@@ -106,6 +121,9 @@ def format_table(res: dict) -> str:
         lines.append(f"{name + ' (paper)':<18}" + "".join(f"{PAPER[name][a]:>11.3f}" for a in AXES))
     p, c = res["controllers"]["proposed"]["rmse"], res["controllers"]["compared"]["rmse"]
     lines.append(f"{'ours 1/2 x 100 %':<18}" + "".join(f"{100 * p[a] / c[a]:>11.2f}" for a in AXES))
+    if "rmse_after_10s" in res["controllers"]["proposed"]:
+        q = res["controllers"]["proposed"]["rmse_after_10s"]
+        lines.append(f"{'ours from 10 s':<18}" + "".join(f"{q[a]:>11.3f}" for a in AXES))
     lines.append("")
     lines.append(f"{'metric':<18}{'proposed':>12}{'compared':>12}")
     for k in ("mae_pos_m", "mae_ori_deg", "mai_pos_N", "mai_ori_Nm", "mti_pos_N_per_s", "mti_ori_Nm_per_s"):

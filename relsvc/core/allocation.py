@@ -20,6 +20,11 @@ monotone inverse thrust curve G, m . G(F0 + lambda n) is monotone in lambda: one
 gives the exact thrusts, dead band and nonlinearity included. Saturation scales each group's
 request along its own ray (direction kept within the group, never a sign flipped).
 
+The 0.08 s thrust lag is compensated by a lead on the request (allocate(): the setpoint is
+tau + lag_s d/dt tau through a low-pass of 2 lag_s, which cancels the lag's delay at the
+trajectory's frequencies and amplifies noise by at most 1.5); the request keeps priority over
+the lead at the limits, and tau_applied predicts what the chain delivers with the lead in.
+
 Pure: numpy and the standard library only; no clock, no I/O. Per-tick code is plain floats
 (faster than numpy at this size); matrices are precomputed at construction.
 """
@@ -105,6 +110,7 @@ class AllocState:
     lam: tuple = (0.0, 0.0)             # warm starts of the group roots
     tables: ManualTables | None = None
     announced: bool = False
+    lead_lp: tuple = ()                 # lag compensation: low-passed request (6) [N, N m]
 
 
 @dataclass(frozen=True)
@@ -117,6 +123,8 @@ class ActuationCommands:
     saturated: tuple        # per wrench axis X..N: True if its request was reduced
     scale: tuple            # per mixing group: the factor its request was scaled by
     notice: str | None = None   # set once (first tick): unactuated axes
+    tau_setpoint: np.ndarray | None = None  # the static wrench aimed at: tau_target + lag lead
+    lead_scale: tuple = ()  # per mixing group: the share of the lag lead kept (1: all, 0: none)
 
 
 @dataclass(frozen=True)
@@ -139,6 +147,14 @@ class Allocation:
     read_period_s: float | None = 0.02  # ArduSub's RC read (None: commands act on arrival)
     read_phase_s: float = 0.0       # time of one RC read on the allocation's clock
     latency_s: float = 0.0          # transport delay of a command
+    # Lag compensation (allocate()): time constant of the lead's low-pass in units of lag_s
+    # (None: no compensation). 2 = a high-frequency gain of 1 + 1/2 = 1.5. Chosen on table1
+    # --chain full (120 s): 0.75 / 1.25 / 2 / 3 gave pitch 0.57 / 0.56 / 0.59 / 0.63 deg
+    # (none: 1.11), MTI_pos 201 / 200 / 197 / 189 N/s (none: 157). With the vehicle's real lag
+    # half the modelled one (0.04 s against 0.08) 1.25 diverges (pitch 11.5 deg) while 2 keeps
+    # 0.59 (none: 1.07); 3 costs 0.04 deg and survives no more (2 and 3 both diverge at a real
+    # 0.03 s, which the uncompensated loop survives: 1.07 deg).
+    lead_filter_lags: float | None = 2.0
     quantize: bool = True           # False: continuous channels and PWMs (ablation)
     limits: bool = True             # False: no channel, mixer or PWM limits (ablation)
     _c: dict = field(default=None, repr=False, compare=False)
@@ -184,8 +200,15 @@ class Allocation:
             raise ValueError("lag_s and latency_s must be >= 0")
         if self.read_period_s is not None and self.read_period_s <= 0:
             raise ValueError("read_period_s must be positive or None")
+        if self.lead_filter_lags is not None and not self.lead_filter_lags > 0:
+            raise ValueError("lead_filter_lags must be positive or None")
         c = {}
         c["fac"] = fac
+        if self.lead_filter_lags is not None and self.lag_s > 0.0:
+            c["lead_gain"] = 1.0 / self.lead_filter_lags          # lag_s / tau_f
+            c["lead_alpha"] = 1.0 - math.exp(-self.period_s / (self.lead_filter_lags * self.lag_s))
+        else:
+            c["lead_gain"] = c["lead_alpha"] = 0.0
         c["Trows"] = tuple(tuple(float(v) for v in row) for row in T)
         c.update(self._build_curves())
         groups = []
@@ -497,9 +520,15 @@ class Allocation:
                 break
         return s_lo, best
 
-    def inverse(self, tau_req, state: AllocState):
+    def inverse(self, tau_req, state: AllocState, lead=None):
         """Pilot inputs u (6, in units of 400 us of channel), the target wrench after
-        saturation, the scale of each group, and the new warm starts."""
+        saturation, the scale of each group, the new warm starts, the static wrench the
+        commands aim at (the target plus what was kept of `lead`) and the share of `lead`
+        kept per group.
+
+        `lead` (6, or None) is the lag compensation added on top of the request. The request
+        has priority: each group takes tau + s lead with the largest s in [0, 1] its limits
+        allow, and only if the request alone is out of reach is it scaled as without lead."""
         tables = state.tables
         if self.command_mode == "manual_control":
             lo, hi = tables.lo, tables.hi
@@ -509,7 +538,7 @@ class Allocation:
         for v in tau:
             if not math.isfinite(v):
                 raise ValueError(f"requested wrench is not finite: {tau}")
-        res = self._inverse_pass(tau, state, lo, hi, None)
+        res = self._request_first(tau, state, lo, hi, None, lead)
         if self.frame == FRAME_VECTORED and self.limits and res is not None:
             # forward/vertical coupling limit (vectored only): the motors whose coupling
             # direction matches get forward clamped to 1 - K |throttle|. Keep |forward| within
@@ -517,18 +546,31 @@ class Allocation:
             u = res[0]
             lim = max(0.0, 1.0 - self.fv_cplng_k * abs(u[THR]))
             if abs(u[FWD]) > lim + 1e-12:
-                res = self._inverse_pass(tau, state, lo, hi, lim)
+                res = self._request_first(tau, state, lo, hi, lim, lead)
         if res is None:
             # even the coupling from earlier groups alone is out of reach: scale everything
             return self._inverse_uniform(tau, state, lo, hi)
         return res
 
-    def _inverse_pass(self, tau, state, lo, hi, fwd_lim):
+    def _request_first(self, tau, state, lo, hi, fwd_lim, lead):
+        """_inverse_pass with the lead, unless the lead cuts the request: within a group the
+        lead only takes what the request leaves, but an earlier group's lead also couples into
+        later groups' axes (the horizontals sit 8.5 cm below the centre: K, M)."""
+        res = self._inverse_pass(tau, state, lo, hi, fwd_lim, lead)
+        if lead is not None and (res is None or min(res[2]) < 1.0):
+            plain = self._inverse_pass(tau, state, lo, hi, fwd_lim, None)
+            if res is None or (plain is not None and any(a > b for a, b in zip(plain[2], res[2]))):
+                res = plain
+        return res
+
+    def _inverse_pass(self, tau, state, lo, hi, fwd_lim, lead):
         c = self._c
         groups = c["groups"]
         u = [0.0] * 6
         target = [0.0] * 6
+        setpoint = [0.0] * 6
         scales = []
+        lead_scales = []
         lams = []
         offsets = [[0.0] * len(g.axes) for g in groups]   # wrench earlier groups put on later ones
         sol_u = {}
@@ -540,16 +582,30 @@ class Allocation:
                 lim = fwd_lim
                 extra = (lambda uu, lim=lim, fj=fj: abs(uu[fj]) / lim if lim > 0 else
                          (math.inf if abs(uu[fj]) > 1e-12 else 0.0))
-            res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, extra)
+            res = None
+            sl = 0.0
+            lead_g = None if lead is None else [lead[a] for a in g.axes]
+            if lead_g is not None and any(lead_g):
+                # tau_g + sl lead_g - offset: sl = 0 is the request itself
+                r = self._scaled_solve(g, lead_g, [o - b for o, b in zip(offsets[gi], base)],
+                                       state.lam[gi], lo, hi, extra)
+                if r is not None:
+                    sl, sol = r
+                    res = (1.0, sol)
+            if res is None:
+                sl = 0.0
+                res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, extra)
             if res is None:
                 return None
             s, (F, y, ug, lam) = res
             scales.append(s)
+            lead_scales.append(sl)
             lams.append(lam)
             for j, a in enumerate(g.inputs):
                 u[a] = ug[j]
             for j, a in enumerate(g.axes):
                 target[a] = s * base[j]
+                setpoint[a] = target[a] + (sl * lead_g[j] if sl else 0.0)
             for hj, cpl in enumerate(c["coupling"][gi]):
                 h = groups[gi + 1 + hj]
                 for ai in range(len(h.axes)):
@@ -557,9 +613,9 @@ class Allocation:
             sol_u[gi] = F
         # unactuated axes get whatever the actuated ones produce
         for a in c["unactuated"]:
-            target[a] = sum(c["Trows"][a][i] * f for gi, F in sol_u.items()
-                            for i, f in zip(groups[gi].motors, F))
-        return u, target, tuple(scales), tuple(lams)
+            target[a] = setpoint[a] = sum(c["Trows"][a][i] * f for gi, F in sol_u.items()
+                                          for i, f in zip(groups[gi].motors, F))
+        return u, target, tuple(scales), tuple(lams), setpoint, tuple(lead_scales)
 
     def _inverse_uniform(self, tau, state, lo, hi):
         """Fallback: one factor on the whole (actuated) request, by bisection (zero is always
@@ -600,7 +656,8 @@ class Allocation:
         for a in self._c["unactuated"]:
             target[a] = sum(self._c["Trows"][a][i] * f for gi, (F, _) in Fs.items()
                             for i, f in zip(groups[gi].motors, F))
-        return u, target, tuple(s_lo for _ in groups), tuple(Fs[gi][1] for gi in range(len(groups)))
+        return (u, target, tuple(s_lo for _ in groups), tuple(Fs[gi][1] for gi in range(len(groups))),
+                list(target), tuple(0.0 for _ in groups))
 
     # -- commands ------------------------------------------------------------------------------
     def commands_for(self, u, tables: ManualTables | None):
@@ -778,49 +835,47 @@ class Allocation:
     # -- the protocol --------------------------------------------------------------------------
     def allocate(self, state: AllocState, tau_req, pilot_gain: float | None = None):
         """One control tick: invert tau_req into commands and predict the mean wrench they
-        deliver over [t_k, t_k + period_s] (50 Hz read, lag, everything)."""
+        deliver over [t_k, t_k + period_s] (50 Hz read, lag, everything).
+
+        Lag compensation. The thrust follows its static setpoint through the first-order lag
+        (lag_s, 0.08 s), so the wrench reaching the body is the request delayed by ~lag_s. The
+        TDE (eq. 25) knows that wrench exactly (tau_applied), but it acts one lag late: with KP = 9,
+        KD = 12 the tracking error it leaves is ~ (lag_s / KP) d/dt of the slowly varying
+        part of the request, at the trajectory's 0.05-0.2 Hz (table1 --chain actuators: pitch
+        0.77 deg, 0.15 with the lag switched off, 85 % of the error power in 0.05-0.2 Hz). The
+        setpoint aimed at is therefore tau_req + lag_s d/dt(tau_req) through a low-pass tau_f:
+            W_sp = tau_req + (lag_s / tau_f) (tau_req - y),   dy/dt = (tau_target - y) / tau_f,
+        i.e. C(s) = (1 + (lag_s + tau_f) s) / (1 + tau_f s) and the delivered wrench
+        C(s) / (1 + lag_s s) = 1 - lag_s tau_f s^2 + ...: the lag's delay is cancelled to first
+        order at low frequency, while the noise a sensed request carries is amplified by at
+        most 1 + lag_s / tau_f at high frequency (a plain inverse of the lag would amplify it
+        without bound; where the TDE's margin lives, tens of rad/s, the gain stays small).
+        y follows the target after saturation, not the raw request, so a saturated stretch
+        leaves no lead behind it. tau_applied stays the prediction of what is really
+        delivered, lead included (equations.md: tau(t-L) is the wrench produced)."""
         if pilot_gain is not None and self.command_mode == "manual_control" and \
                 (state.tables is None or pilot_gain != state.tables.gain):
             state = _replace(state, tables=self.manual_tables(float(pilot_gain)))
-        u, target, scales, lams = self.inverse(tau_req, state)
-        offs, manual, rc = self.commands_for(u, state.tables)
-        pwms = self.motor_pwms(offs)
-        sp_new = self.static_thrust(pwms)
-        # when do commands take effect: reads at read_phase_s + n read_period_s
+        Tr = self._c["Trows"]
         L = self.period_s
         t0 = state.k * L
         t1 = t0 + L
+        lead = None
+        ylp = state.lead_lp
+        if self._c["lead_gain"] > 0.0:
+            if not ylp:
+                ylp = (0.0,) * 6                 # at rest: nothing asked before
+            kg = self._c["lead_gain"]
+            lead = [kg * (float(t) - y) for t, y in zip(tau_req, ylp)]
+        u, target, scales, lams, setpoint, lead_scales = self.inverse(tau_req, state, lead)
+        offs, manual, rc = self.commands_for(u, state.tables)
+        pwms = self.motor_pwms(offs)
+        sp_new = self.static_thrust(pwms)
         queue = list(state.inflight) + [(t0 + self.latency_s, offs, sp_new)]
         F = list(state.F)
-        in_force, sp = state.in_force, state.sp
         acc = [0.0] * len(F)
-        events = []
-        rp = self.read_period_s
-        if rp is None:
-            events = [q[0] for q in queue if q[0] < t1 - 1e-12]
-        else:
-            n0 = math.ceil((t0 - self.read_phase_s) / rp - 1e-9)
-            tr = self.read_phase_s + n0 * rp
-            while tr < t1 - 1e-12:
-                events.append(tr)
-                n0 += 1
-                tr = self.read_phase_s + n0 * rp
-        tcur = t0
-        lag = self.lag_s
-        for te in events:
-            te = max(te, t0)
-            if te > tcur:
-                _lag_segment(F, sp, te - tcur, lag, acc)
-                tcur = te
-            newest = None
-            while queue and queue[0][0] <= te + 1e-12:
-                newest = queue.pop(0)
-            if newest is not None:
-                in_force, sp = newest[1], newest[2]
-        if t1 > tcur:
-            _lag_segment(F, sp, t1 - tcur, lag, acc)
+        in_force, sp = self._walk(F, state.in_force, state.sp, queue, t0, t1, acc)
         Fm = [a / L for a in acc]
-        Tr = self._c["Trows"]
         tau_applied = np.array([sum(map(_mul, row, Fm)) for row in Tr])
         sat = [False] * 6
         for gi, g in enumerate(self._c["groups"]):
@@ -833,10 +888,47 @@ class Allocation:
             notice = (f"FRAME_CONFIG {self.frame}: axis {', '.join(self.unactuated_axes)} is not "
                       "actuated; requests on it are ignored and it takes what the other axes produce")
         cmds = ActuationCommands(manual, rc, tuple(rc[:6]), pwms, np.array(target), sat, scales,
-                                 notice)
+                                 notice, np.array(setpoint), lead_scales)
+        if lead is not None:
+            # the lead's low-pass follows the request as the allocation could take it (after
+            # saturation), so that a saturated stretch leaves no lead behind it
+            a = self._c["lead_alpha"]
+            ylp = tuple(y + a * (t - y) for y, t in zip(ylp, target))
         new_state = AllocState(state.k + 1, tuple(F), in_force, sp, tuple(queue), lams,
-                               state.tables, True)
+                               state.tables, True, ylp)
         return new_state, cmds, tau_applied
+
+    def _walk(self, F, in_force, sp, queue, t_from, t_to, acc):
+        """Run the modelled chain over [t_from, t_to): the commands in `queue` (arrival order)
+        are taken up at each RC read (or on arrival), the newest winning; F (modified in
+        place) follows the setpoints through the lag, acc (added to) gets its integral.
+        Returns the (in_force, sp) in force at t_to; `queue` keeps what was not read."""
+        events = []
+        rp = self.read_period_s
+        if rp is None:
+            events = [q[0] for q in queue if q[0] < t_to - 1e-12]
+        else:
+            n0 = math.ceil((t_from - self.read_phase_s) / rp - 1e-9)
+            tr = self.read_phase_s + n0 * rp
+            while tr < t_to - 1e-12:
+                events.append(tr)
+                n0 += 1
+                tr = self.read_phase_s + n0 * rp
+        tcur = t_from
+        lag = self.lag_s
+        for te in events:
+            te = max(te, t_from)
+            if te > tcur:
+                _lag_segment(F, sp, te - tcur, lag, acc)
+                tcur = te
+            newest = None
+            while queue and queue[0][0] <= te + 1e-12:
+                newest = queue.pop(0)
+            if newest is not None:
+                in_force, sp = newest[1], newest[2]
+        if t_to > tcur:
+            _lag_segment(F, sp, t_to - tcur, lag, acc)
+        return in_force, sp
 
 
 def _lag_segment(F, sp, h, lag, acc):
