@@ -20,7 +20,7 @@ def actuation(cfg):
     v = cfg.vehicle
     return thrusters.allocation(thrusters.FRAMES[v.frame], v.battery_voltage_v, lag_s=v.thrust_lag_s,
                                 pilot_gain=v.pilot_gain, command_mode=cfg.mavlink.command,
-                                period_s=1.0 / cfg.controller.rate_hz)
+                                period_s=1.0 / cfg.controller.rate_hz, lag_lead=v.thrust_lag_lead)
 
 
 def estimator(cfg) -> EstimatorParams:

@@ -123,10 +123,12 @@ def close_dead_band(pwm_us, thrust_N) -> tuple[np.ndarray, np.ndarray]:
 def allocation(frame: int, voltage: float = 16.0, *, lag_s: float = 0.08, pilot_gain: float = 0.5,
                command_mode: str = "manual_control", period_s: float = 0.01,
                read_period_s: float | None = 0.02, read_phase_s: float = 0.005, latency_s: float = 0.0,
-               directions: tuple = (), quantize: bool = True, limits: bool = True, dead_band: bool = True):
+               directions: tuple = (), quantize: bool = True, limits: bool = True, dead_band: bool = True,
+               lag_lead: bool = True):
     """The controller's model of ArduSub's MANUAL-mode chain for this vehicle
     (relsvc.core.allocation.Allocation). `directions` are MOT_n_DIRECTION (default all +1): a
-    reversed motor pushes the other way for the same output."""
+    reversed motor pushes the other way for the same output. `lag_lead` False: no lead against
+    the thrust lag (Allocation.lead_filter_lags None)."""
     from relsvc.core.allocation import Allocation
     pos, dirs = thruster_layout(frame)
     sgn = tuple(directions) or (1,) * len(pos)
@@ -134,8 +136,9 @@ def allocation(frame: int, voltage: float = 16.0, *, lag_s: float = 0.08, pilot_
     pwm, thrust = t200_curve_at(voltage)
     if not dead_band:
         pwm, thrust = close_dead_band(pwm, thrust)
+    lead = {} if lag_lead else {"lead_filter_lags": None}   # keep Allocation's tuned lead, or none
     return Allocation.from_layout(
         frame, pos, push, tuple(float(v) for v in pwm), tuple(float(v) for v in thrust),
         directions=sgn, pilot_gain=pilot_gain, command_mode=command_mode, period_s=period_s,
         lag_s=lag_s, read_period_s=read_period_s, read_phase_s=read_phase_s, latency_s=latency_s,
-        quantize=quantize, limits=limits)
+        quantize=quantize, limits=limits, **lead)

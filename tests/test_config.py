@@ -175,3 +175,15 @@ def test_check_reports_theorem1(tmp_path):
     p.write_text("[controller]\nMbar = [40, 10]\n")
     r = C.check(p)
     assert not r.ok and "controller.Mbar: expected 6 positive numbers" in r.text()
+
+
+def test_thrust_lag_lead_switch_reaches_the_allocation():
+    """vehicle.thrust_lag_lead: on, a new request is led (the thrusters are aimed past it
+    against their lag); off, they are aimed at the request itself."""
+    from relsvc.params import actuation
+    tau = np.array([10.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    for text, led in (("", True), ("[vehicle]\nthrust_lag_lead = false\n", False)):
+        alloc = actuation(C.loads(text))
+        _, cmds, _ = alloc.allocate(alloc.initial_state(), tau)
+        np.testing.assert_allclose(cmds.tau_target, tau, atol=1e-9)     # not saturated
+        assert bool(cmds.tau_setpoint[0] > tau[0] + 1.0) is led, cmds.tau_setpoint
