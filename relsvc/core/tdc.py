@@ -9,7 +9,7 @@ previous tick. Everything the law needs from the past lives in TdcState.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -102,8 +102,8 @@ def tdc_law(gains: TdcGains, state: TdcState, rel: RelativeF, nu, ref, coupling_
         Cxdot_e[i] = e = Cnu_d[i] - Cnu[i]
         Cmu[i] = Cx_dd_d[i] + KD[i] * e + KP[i] * Cx_e[i]                # eq. (27)
     Jinv_Cmu = mtv(rel.R_CB, Cmu[:3]) + mtv(rel.R_CB, Cmu[3:])        # J^-1 = blkdiag(R_BC, R_BC)
-    tau = [H_hat[i] + Mbar[i] * Jinv_Cmu[i] for i in range(6)]        # eq. (23)/(26)
-    return tau, H_hat, Cmu, Cx_e, Cxdot_e
+    tau = tuple([H_hat[i] + Mbar[i] * Jinv_Cmu[i] for i in range(6)])  # eq. (23)/(26)
+    return tau, tuple(H_hat), tuple(Cmu), Cx_e, tuple(Cxdot_e)
 
 
 def theorem1_margin(M: np.ndarray, Mbar: np.ndarray) -> float:
