@@ -93,7 +93,7 @@ def test_law_on_floats_is_eq23_to_28(primed):
         coup = coupling(rel, nu, obj)
         st = TdcState(tuple(rng.normal(size=6)), tuple(rng.normal(size=6)), tuple(rng.normal(size=6)), primed)
         ref = Circle().sample(rng.uniform(0, 60))
-        terms = TdcTerms.of(*tdc_law(g, st, rel.floats, tuple(nu), ref.floats, tuple(coup)))
+        terms = TdcTerms(*tdc_law(g, st, rel.floats, tuple(nu), ref.floats, tuple(coup)))
         if primed:
             H = np.array(st.tau_prev) - g.Mbar * ((nu - np.array(st.nu_prev)) / g.L + np.array(st.coupling_prev))
         else:

@@ -115,7 +115,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .relative import ObjectF, ObjectMotion
-from .so3 import exp9, log9, mm, mmt, mtv, mv, np33, ortho9, quat9
+from .so3 import FloatArray, exp9, log9, mm, mmt, mtv, mv, ortho9, quat9
 
 STREAMS = ("attitude", "position", "pose")
 REASONS = ("malformed", "nonfinite", "not_rotation", "future", "stale", "out_of_order")
@@ -291,19 +291,21 @@ class EstimatorState(NamedTuple):
     out: object = None       # (t, p, v, R, w): the output stage's pose and its rates
 
 
-class Estimate(NamedTuple):
+@dataclass(frozen=True)
+class Estimate:
+    """The vectors are arrays to readers (so3.FloatArray: the filters' floats until first read)."""
     ready: bool                  # vehicle and object both estimated
-    p_WB: np.ndarray | None
-    R_WB: np.ndarray | None
-    nu: np.ndarray | None
-    nu_dot: np.ndarray | None    # acceleration over the last period for eq. (25); None: difference nu
+    p_WB: np.ndarray | None = FloatArray()
+    R_WB: np.ndarray | None = FloatArray((3, 3))
+    nu: np.ndarray | None = FloatArray()
+    nu_dot: np.ndarray | None = FloatArray()        # acceleration over the last period for eq. (25); None: difference nu
     obj: ObjectMotion | None
     pose_age_s: float            # t - stamp of the newest accepted pose (inf before the first)
     pose_stale: bool
     pose_lost: bool
     sigma_p_m: float             # predicted 1-sigma of the object's position (per axis)
     sigma_theta_rad: float       # and of its attitude
-    H_B: np.ndarray | None       # the vehicle filter's lumped term (eq. 12)
+    H_B: np.ndarray | None = FloatArray()           # the vehicle filter's lumped term (eq. 12)
     # the ready estimate in plain floats, as the law computes with it (step.py): (p_WB, R_WB
     # row-major 9, nu, nu_dot or None, relative.ObjectF); None when not ready
     floats: tuple | None = None
@@ -1182,12 +1184,12 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
         # the vehicle alone may be ready (no pose yet): say what is known
         if v_ready:
-            vp = (np.array((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])), np33(RW), np.array(nu),
-                  None if veh is None else np.array(veh.nu_dot))
+            vp = ((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2]), RW, nu,
+                  None if veh is None else veh.nu_dot)
         else:
             vp = (None, None, None, None)
         return new_state, Estimate(False, *vp, None, age, True, age > prm.max_coast_s,
-                                   math.inf, math.inf, None if veh is None or not v_ready else np.array(veh.H))
+                                   math.inf, math.inf, None if veh is None or not v_ready else veh.H)
     if prm.object_model == "kf":
         p, v, a, R, w, dw, sp, sr = _kf_predict(obj, t, prm)
     elif prm.object_model == "kf4":
@@ -1209,10 +1211,9 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     pC, pB = (p[0] + off[0], p[1] + off[1], p[2] + off[2]), (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])
     of = ObjectF(pC, R, v, a, w, dw)
     nd = veh.nu_dot if veh is not None else None
-    return new_state, Estimate(True, np.array(pB), np33(RW), np.array(nu),
-                               None if nd is None else np.array(nd), of.motion(), age,
-                               age > prm.stale_after_s, age > prm.max_coast_s, sp, sr,
-                               np.array(veh.H) if veh is not None else None, (pB, RW, nu, nd, of))
+    return new_state, Estimate(True, pB, RW, nu, nd, of.motion(), age, age > prm.stale_after_s,
+                               age > prm.max_coast_s, sp, sr, veh.H if veh is not None else None,
+                               (pB, RW, nu, nd, of))
 
 
 def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):

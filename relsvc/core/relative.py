@@ -14,18 +14,19 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .so3 import cross3, mm, mtv, mv, np33, r9, skew, transpose9, vec
+from .so3 import FloatArray, cross3, mm, mtv, mv, r9, raw, skew, transpose9, vec
 
 
 @dataclass(frozen=True)
 class ObjectMotion:
-    """Pose and motion of the object frame {C}, all expressed in {W}."""
-    p_WC: np.ndarray            # position of C in W [m]
-    R_WC: np.ndarray            # maps C into W
-    v_WC: np.ndarray            # vC_W, linear velocity of C's origin [m/s]
-    a_WC: np.ndarray            # aC_W, linear acceleration [m/s^2]
-    w_WC: np.ndarray            # wC_W, angular velocity of C [rad/s]
-    dw_WC: np.ndarray           # dwC_W, angular acceleration [rad/s^2]
+    """Pose and motion of the object frame {C}, all expressed in {W}. Arrays to readers
+    (so3.FloatArray: the estimator fills them with floats)."""
+    p_WC: np.ndarray = FloatArray()             # position of C in W [m]
+    R_WC: np.ndarray = FloatArray((3, 3))       # maps C into W
+    v_WC: np.ndarray = FloatArray()             # vC_W, linear velocity of C's origin [m/s]
+    a_WC: np.ndarray = FloatArray()             # aC_W, linear acceleration [m/s^2]
+    w_WC: np.ndarray = FloatArray()             # wC_W, angular velocity of C [rad/s]
+    dw_WC: np.ndarray = FloatArray()            # dwC_W, angular acceleration [rad/s^2]
 
     @staticmethod
     def still(p_WC, R_WC) -> "ObjectMotion":
@@ -34,8 +35,8 @@ class ObjectMotion:
 
     @property
     def floats(self) -> "ObjectF":
-        return ObjectF(vec(self.p_WC), r9(self.R_WC), vec(self.v_WC), vec(self.a_WC),
-                       vec(self.w_WC), vec(self.dw_WC))
+        return ObjectF(vec(raw(self, "p_WC")), r9(raw(self, "R_WC")), vec(raw(self, "v_WC")),
+                       vec(raw(self, "a_WC")), vec(raw(self, "w_WC")), vec(raw(self, "dw_WC")))
 
 
 class ObjectF(NamedTuple):
@@ -48,29 +49,28 @@ class ObjectF(NamedTuple):
     dw_WC: tuple
 
     def motion(self) -> ObjectMotion:
-        return ObjectMotion(np.array(self.p_WC), np33(self.R_WC), np.array(self.v_WC),
-                            np.array(self.a_WC), np.array(self.w_WC), np.array(self.dw_WC))
+        return ObjectMotion(*self)
 
 
 @dataclass(frozen=True)
 class Relative:
-    """The relative pose and twist of B in C at one instant (eq. 5-7)."""
-    P: np.ndarray               # eq. (7): R_CW (p_WB - p_WC)
-    R_CB: np.ndarray            # R_CW R_WB
-    R_CW: np.ndarray
-    wC: np.ndarray              # object's angular velocity in C: R_CW wC_W
-    zeta: np.ndarray            # eq. (6b), 6-vector
-    Cnu: np.ndarray             # eq. (5): J nu + zeta = [dP/dt; angular velocity of B rel. C, in C]
+    """The relative pose and twist of B in C at one instant (eq. 5-7). Arrays to readers
+    (so3.FloatArray: relative_f's floats)."""
+    P: np.ndarray = FloatArray()            # eq. (7): R_CW (p_WB - p_WC)
+    R_CB: np.ndarray = FloatArray((3, 3))   # R_CW R_WB
+    R_CW: np.ndarray = FloatArray((3, 3))
+    wC: np.ndarray = FloatArray()           # object's angular velocity in C: R_CW wC_W
+    zeta: np.ndarray = FloatArray()         # eq. (6b), 6-vector
+    Cnu: np.ndarray = FloatArray()          # eq. (5): J nu + zeta = [dP/dt; angular velocity of B rel. C, in C]
 
     @staticmethod
     def of(r: "RelativeF") -> "Relative":
-        return Relative(np.array(r.P), np33(r.R_CB), np33(r.R_CW), np.array(r.wC),
-                        np.array(r.zeta), np.array(r.Cnu))
+        return Relative(*r)
 
     @property
     def floats(self) -> "RelativeF":
-        return RelativeF(vec(self.P), r9(self.R_CB), r9(self.R_CW), vec(self.wC), vec(self.zeta),
-                         vec(self.Cnu))
+        return RelativeF(vec(raw(self, "P")), r9(raw(self, "R_CB")), r9(raw(self, "R_CW")),
+                         vec(raw(self, "wC")), vec(raw(self, "zeta")), vec(raw(self, "Cnu")))
 
 
 class RelativeF(NamedTuple):

@@ -15,7 +15,7 @@ import numpy as np
 from .estimator import initial_state as estimator_initial_state
 from .estimator import update as estimator_update
 from .relative import ObjectMotion, Relative, coupling_f, relative_f
-from .so3 import r9, vec
+from .so3 import FloatArray, r9, vec
 from .tdc import TdcGains, TdcState, TdcTerms, tdc_law
 from .trajectory import Petal, RefSample
 
@@ -65,8 +65,9 @@ class StepInputs:
 
 @dataclass(frozen=True)
 class StepOutputs:
-    tau_req: np.ndarray         # eq. (26), in B
-    tau_applied: np.ndarray     # what the actuation delivers over the next period (= tau(t-L) next tick)
+    """The wrenches are arrays to readers (so3.FloatArray: the law's floats until first read)."""
+    tau_req: np.ndarray = FloatArray()      # eq. (26), in B
+    tau_applied: np.ndarray = FloatArray()  # what the actuation delivers over the next period (= tau(t-L) next tick)
     terms: TdcTerms | None      # None while the estimator is not ready (no wrench is computed)
     rel: Relative | None
     ref: RefSample
@@ -123,12 +124,12 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
     rel = relative_f(p_WB, R_WB, nu, of, moving)
     coup = coupling_f(rel, nu, of, moving)
     tau, H_hat, Cmu, Cx_e, Cxdot_e = tdc_law(params.gains, tdc_state, rel, nu, ref.floats, coup)
-    terms = TdcTerms.of(tau, H_hat, Cmu, Cx_e, Cxdot_e)
+    terms = TdcTerms(tau, H_hat, Cmu, Cx_e, Cxdot_e)
     if params.actuation is None:
-        act_state, commands, applied = None, None, terms.tau
+        act_state, commands, applied = None, None, tau
     else:
         act_state, commands, applied = (
             params.actuation.allocate(state.actuation, tau) if inputs.pilot_gain is None else
             params.actuation.allocate(state.actuation, tau, pilot_gain=inputs.pilot_gain))
     new_state = StepState(TdcState(vec(applied), nu, coup, True), act_state, est_state)
-    return new_state, StepOutputs(terms.tau, applied, terms, Relative.of(rel), ref, commands, est)
+    return new_state, StepOutputs(tau, applied, terms, Relative.of(rel), ref, commands, est)

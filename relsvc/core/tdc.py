@@ -15,7 +15,7 @@ from functools import cached_property
 import numpy as np
 
 from .relative import RelativeF
-from .so3 import mmt, mtv
+from .so3 import FloatArray, mmt, mtv
 
 _Z6 = (0.0,) * 6
 
@@ -51,17 +51,12 @@ class TdcState:
 
 @dataclass(frozen=True)
 class TdcTerms:
-    tau: np.ndarray         # the requested wrench in B, eq. (26)
-    H_hat: np.ndarray       # eq. (25)
-    Cmu: np.ndarray         # eq. (27)
-    Cx_e: np.ndarray        # [P_d - P; R_e]
-    Cxdot_e: np.ndarray     # Cnu_d - Cnu
-
-    @staticmethod
-    def of(tau, H_hat, Cmu, Cx_e, Cxdot_e) -> "TdcTerms":
-        """From tdc_law's floats."""
-        return TdcTerms(np.array(tau), np.array(H_hat), np.array(Cmu), np.array(Cx_e),
-                        np.array(Cxdot_e))
+    """Arrays to readers (so3.FloatArray: tdc_law's floats)."""
+    tau: np.ndarray = FloatArray()          # the requested wrench in B, eq. (26)
+    H_hat: np.ndarray = FloatArray()        # eq. (25)
+    Cmu: np.ndarray = FloatArray()          # eq. (27)
+    Cx_e: np.ndarray = FloatArray()         # [P_d - P; R_e]
+    Cxdot_e: np.ndarray = FloatArray()      # Cnu_d - Cnu
 
 
 def rotation_error_f(R, R_d) -> tuple:
@@ -82,8 +77,8 @@ def rotation_error(R, R_d) -> np.ndarray:
 
 
 def tdc_law(gains: TdcGains, state: TdcState, rel: RelativeF, nu, ref, coupling_now) -> tuple:
-    """Eq. (26)-(27) on plain floats: (tau, H_hat, Cmu, Cx_e, Cxdot_e), 6 floats each (TdcTerms.of
-    makes the arrays). `rel` is relative_f's, `nu` the body twist (6), `ref` RefSample.floats,
+    """Eq. (26)-(27) on plain floats: (tau, H_hat, Cmu, Cx_e, Cxdot_e), 6 floats each (TdcTerms
+    holds them). `rel` is relative_f's, `nu` the body twist (6), `ref` RefSample.floats,
     `coupling_now` J^-1 Jdot nu + J^-1 zeta_dot at t (moving object) or J0^-1 Jdot0 nu (the
     compared controller); `rel.Cnu` must be computed the same way."""
     Mbar, KD, KP = gains.floats

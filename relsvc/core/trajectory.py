@@ -6,9 +6,11 @@ reference started (engage time in the daemon, mission start offline).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+
+from .so3 import FloatArray, r9, raw, vec
 
 _I3 = np.eye(3)
 _Z3 = np.zeros(3)
@@ -18,21 +20,19 @@ _Z3f = (0.0, 0.0, 0.0)
 
 @dataclass(frozen=True)
 class RefSample:
-    P_d: np.ndarray     # desired position of B in C [m]
-    v_d: np.ndarray     # dP_d/dt [m/s]
-    a_d: np.ndarray     # d2P_d/dt2 [m/s^2]
-    R_d: np.ndarray     # desired R_CB
-    w_d: np.ndarray     # desired angular velocity of B relative to C, in C [rad/s]
-    dw_d: np.ndarray    # its derivative [rad/s^2]
-    # the same in plain floats for the law (tdc.tdc_law): (P_d, R_d row-major 9, Cnu_d,
-    # Cx_dd_d) as tuples; from the arrays when not given
-    floats: tuple | None = field(default=None, repr=False, compare=False)
+    """Arrays to readers (so3.FloatArray: a reference may give plain floats)."""
+    P_d: np.ndarray = FloatArray()          # desired position of B in C [m]
+    v_d: np.ndarray = FloatArray()          # dP_d/dt [m/s]
+    a_d: np.ndarray = FloatArray()          # d2P_d/dt2 [m/s^2]
+    R_d: np.ndarray = FloatArray((3, 3))    # desired R_CB
+    w_d: np.ndarray = FloatArray()          # desired angular velocity of B relative to C, in C [rad/s]
+    dw_d: np.ndarray = FloatArray()         # its derivative [rad/s^2]
 
-    def __post_init__(self):
-        if self.floats is None:
-            object.__setattr__(self, "floats", (
-                tuple(self.P_d.tolist()), tuple(np.ravel(self.R_d).tolist()),
-                tuple(self.v_d.tolist() + self.w_d.tolist()), tuple(self.a_d.tolist() + self.dw_d.tolist())))
+    @property
+    def floats(self) -> tuple:
+        """(P_d, R_d row-major 9, Cnu_d, Cx_dd_d) in plain floats, for the law (tdc.tdc_law)."""
+        return (vec(raw(self, "P_d")), r9(raw(self, "R_d")), vec(raw(self, "v_d")) + vec(raw(self, "w_d")),
+                vec(raw(self, "a_d")) + vec(raw(self, "dw_d")))
 
     @property
     def Cnu_d(self) -> np.ndarray:
@@ -65,9 +65,8 @@ class Petal:
         dx, dy = dr * c - r * s, dr * s + r * c
         ddx = ddr * c - 2.0 * dr * s - r * c
         ddy = ddr * s + 2.0 * dr * c - r * s
-        P, v, a = (x, y, self.z_m), (dx * om, dy * om, 0.0), (ddx * om * om, ddy * om * om, 0.0)
-        return RefSample(np.array(P), np.array(v), np.array(a), _I3, _Z3, _Z3,
-                         (P, _I9, v + _Z3f, a + _Z3f))
+        return RefSample((x, y, self.z_m), (dx * om, dy * om, 0.0),
+                         (ddx * om * om, ddy * om * om, 0.0), _I9, _Z3f, _Z3f)
 
 
 @dataclass(frozen=True)
