@@ -124,3 +124,25 @@ def test_rotation_error_float_form_is_eq28():
         ref = 0.5 * vee(S) * 2 / (2.0 * math.sqrt(max(1.0 + np.trace(Rd.T @ R), 1e-12)))
         np.testing.assert_allclose(rotation_error_f(r9(R), r9(Rd)), ref, atol=1e-12)
         np.testing.assert_array_equal(rotation_error(R, Rd), rotation_error_f(r9(R), r9(Rd)))
+
+
+def test_float_array_field_reads_as_an_array_made_once():
+    from dataclasses import dataclass
+
+    from relsvc.core.so3 import FloatArray, raw
+
+    @dataclass(frozen=True)
+    class T:
+        v: np.ndarray = FloatArray()
+        R: np.ndarray = FloatArray((3, 3))
+        n: np.ndarray | None = FloatArray()
+
+    t = T((1.0, 2.0, 3.0), tuple(range(9)), None)
+    assert raw(t, "v") == (1.0, 2.0, 3.0)                  # floats until read
+    assert isinstance(t.v, np.ndarray) and t.v.dtype == float and t.v is t.v
+    np.testing.assert_array_equal(t.R, np.arange(9.0).reshape(3, 3))
+    assert t.n is None
+    a = np.ones(3)
+    assert T(a, np.eye(3), None).v is a                    # arrays given are kept
+    with pytest.raises(Exception):
+        t.v = np.zeros(3)                                  # still frozen
