@@ -245,6 +245,41 @@ def test_vehicle_twist_and_acceleration_converge_without_lag():
     assert nu0 is not None
 
 
+def test_vehicle_filter_converges_with_samples_20_ms_late():
+    """The same known motion with every telemetry sample delivered 20 ms after its stamp (a
+    sample per 20 ms: one always in flight). The filter's correction of a late sample must
+    account for the H correction acting on nu since the stamp: without that term this
+    diverged (errors ~1e20 within 20 s); with it the estimate is exact."""
+    prm = E.EstimatorParams(model_inertia=M)
+    H0 = np.array([3.0, -2.0, 1.0, 0.1, -0.05, 0.02])
+    st = E.initial_state(prm)
+    L, late = 0.01, 2                                        # ticks between stamp and arrival
+
+    def nu_of(t):
+        return np.array([0.3 * math.sin(0.5 * t), 0.1 * t / (1 + t), -0.2 * math.cos(0.3 * t),
+                         0.02 * math.sin(0.7 * t), 0.0, 0.05 * math.sin(0.2 * t)])
+
+    R = np.eye(3)
+    errs, in_flight = [], []
+    for k in range(3000):
+        t = k * L
+        nud = (nu_of(t) - nu_of(t - L)) / L
+        tau = np.array(M) * nud + H0
+        if k % 2 == 0:
+            nu = nu_of(t)
+            in_flight.append((k + late, AttitudeSample(t, t + late * L, R_to_quat(R), nu[3:].copy()),
+                              PositionSample(t, t + late * L, np.zeros(3), R @ nu[:3])))
+        att = [a for kk, a, _ in in_flight if kk == k]
+        pos = [p for kk, _, p in in_flight if kk == k]
+        in_flight = [x for x in in_flight if x[0] > k]
+        st, e = E.update(prm, st, t, att, pos, [], tau, M)
+        R = R @ exp_so3(0.5 * (nu_of(t) + nu_of(t + L))[3:] * L)
+        if t > 20.0:
+            errs.append(np.concatenate((e.nu - nu_of(t), e.nu_dot - nud)))
+    err = np.abs(np.array(errs)).max(axis=0)
+    assert err[:6].max() < 2e-3 and err[6:].max() < 0.02
+
+
 def test_params_are_checked():
     for bad in (dict(object_model="x"), dict(vehicle_model="y"), dict(L=0.0), dict(jerk_m_s3=-1.0),
                 dict(model_inertia=(1.0, 2.0)), dict(output_tau_s=-1.0), dict(poly_order=5),

@@ -471,12 +471,14 @@ class Allocation:
                 r = q
         return r
 
-    def _scaled_solve(self, g, base, offset, lam0, lo, hi, extra=None):
+    def _scaled_solve(self, g, base, offset, lam0, lo, hi, extra=None, sol1=None):
         """Largest s in [0, 1] with the group request s * base - offset within limits (extra:
         an additional limit function of u, returning an excess ratio). Returns
-        (s, F, y, u, lam) or None if even s = 0 is outside."""
+        (s, (F, y, u, lam)), or (None, the solution at s = 0) if even s = 0 is outside.
+        `sol1`: the solution at s = 1 when the caller has it already."""
         # the common case first: the request itself is within limits
-        sol1 = self._solve_group(g, [b - o for b, o in zip(base, offset)], lam0)
+        if sol1 is None:
+            sol1 = self._solve_group(g, [b - o for b, o in zip(base, offset)], lam0)
         e1 = self._excess(g, sol1[1], sol1[2], lo, hi)
         if extra is not None:
             e1 = max(e1, extra(sol1[2]))
@@ -493,7 +495,7 @@ class Allocation:
 
         e0, sol0 = at(0.0)
         if e0 > 1.0:
-            return None
+            return None, sol0
         # regula falsi (Illinois) on e(s) - 1 between a feasible s_lo and an infeasible s_hi
         s_lo, f_lo, best = 0.0, e0 - 1.0, sol0
         s_hi, f_hi = 1.0, e1 - 1.0
@@ -509,7 +511,9 @@ class Allocation:
                 if side == -1:
                     f_hi *= 0.5
                 side = -1
-                if f > -1e-4:
+                if f > -1e-3:
+                    # the busiest output within 0.1 % (0.4 us) of its limit: below the 1 us
+                    # channel step, and 1-2 group solves fewer per saturated group than 1e-4
                     break
             else:
                 s_hi, f_hi = s, f
@@ -557,7 +561,7 @@ class Allocation:
         lead only takes what the request leaves, but an earlier group's lead also couples into
         later groups' axes (the horizontals sit 8.5 cm below the centre: K, M)."""
         res = self._inverse_pass(tau, state, lo, hi, fwd_lim, lead)
-        if lead is not None and (res is None or min(res[2]) < 1.0):
+        if lead is not None and (res is None or _lead_may_cut(res[2], res[5])):
             plain = self._inverse_pass(tau, state, lo, hi, fwd_lim, None)
             if res is None or (plain is not None and any(a > b for a, b in zip(plain[2], res[2]))):
                 res = plain
@@ -584,18 +588,21 @@ class Allocation:
                          (math.inf if abs(uu[fj]) > 1e-12 else 0.0))
             res = None
             sl = 0.0
+            request_sol = None          # the request's own solution, once solved
             lead_g = None if lead is None else [lead[a] for a in g.axes]
             if lead_g is not None and any(lead_g):
                 # tau_g + sl lead_g - offset: sl = 0 is the request itself
-                r = self._scaled_solve(g, lead_g, [o - b for o, b in zip(offsets[gi], base)],
-                                       state.lam[gi], lo, hi, extra)
-                if r is not None:
-                    sl, sol = r
+                sl, sol = self._scaled_solve(g, lead_g, [o - b for o, b in zip(offsets[gi], base)],
+                                             state.lam[gi], lo, hi, extra)
+                if sl is not None:
                     res = (1.0, sol)
+                else:
+                    request_sol = sol
             if res is None:
                 sl = 0.0
-                res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, extra)
-            if res is None:
+                res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, extra,
+                                         sol1=request_sol)
+            if res[0] is None:
                 return None
             s, (F, y, ug, lam) = res
             scales.append(s)
@@ -929,6 +936,15 @@ class Allocation:
         if t_to > tcur:
             _lag_segment(F, sp, t_to - tcur, lag, acc)
         return in_force, sp
+
+
+def _lead_may_cut(scales, lead_scales) -> bool:
+    """Whether a pass without the lead could keep more of the request: only if a group that
+    took some lead (its thrusts then differ from the plain pass's) comes before a group whose
+    request was scaled. A group that took none solved exactly the plain pass's request, so
+    the plain pass would repeat it (it was half the cost of a saturated tick: 18-40 group
+    solves instead of 9-20)."""
+    return any(lead_scales[i] > 0.0 and min(scales[i + 1:]) < 1.0 for i in range(len(scales) - 1))
 
 
 def _lag_segment(F, sp, h, lag, acc):

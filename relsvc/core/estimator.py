@@ -505,17 +505,25 @@ def _veh_att_update(vf, prm, t_s, R_m, w_m, hist, Ts, Mbar):
     z = (w_m[0] - bg[0], w_m[1] - bg[1], w_m[2] - bg[2])
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rw = (prm.rate_noise_deg_s * _DEG) ** 2
+    age = max(0.0, vf.t - t_s)
     for j in range(3):
         i = 3 + j
-        _kf_scalar(nu, H, P, i, z[j] - nu_h[i], rw)
+        _kf_scalar(nu, H, P, i, z[j] - nu_h[i], rw, age / Mbar[i])
     return vf._replace(R=R, bg=bg, nu=tuple(nu), H=tuple(H), P=tuple(P), t_att=t_s)
 
 
-def _kf_scalar(nu, H, P, i, innov, r):
+def _kf_scalar(nu, H, P, i, innov, r, g=0.0):
+    """One axis's update with a sample `age` seconds old (g = age / M_e), its innovation
+    formed against the estimate at the sample's stamp. The correction of H has
+    acted on nu since then (nu_dot = (tau - H) / M_e), so nu also moves by -g dH: without
+    that term the correction of a late sample feeds back like a delayed loop, and the
+    rotational axes' fast H (rot_bandwidth_rad_s 120) made the loop diverge once samples were
+    20 ms old (--chain full, telemetry latency_s 0.01 / 0.02 s: pitch 0.59 deg / diverged;
+    with it 0.65 / 0.61 deg, x/y/z within 0.2 mm; 0.03 s still diverges)."""
     pnn, pnh, phh = P[i]
     S = pnn + r
     k1, k2 = pnn / S, pnh / S
-    nu[i] += k1 * innov
+    nu[i] += (k1 - g * k2) * innov
     H[i] += k2 * innov
     P[i] = ((1.0 - k1) * pnn, (1.0 - k1) * pnh, phh - k2 * pnh)
 
@@ -535,8 +543,9 @@ def _veh_pos_update(vf, prm, t_s, p_m, v_m, hist, Ts, Mbar):
     z = mtv(R_h, v_m)
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rv = prm.velocity_noise_m_s ** 2
+    age = max(0.0, vf.t - t_s)
     for i in range(3):
-        _kf_scalar(nu, H, P, i, z[i] - nu_h[i], rv)
+        _kf_scalar(nu, H, P, i, z[i] - nu_h[i], rv, age / Mbar[i])
     kp = min(1.0, Ts / prm.position_tau_s)
     o = vf.off
     off = tuple(o[i] + kp * (p_m[i] - p_h[i] - o[i]) for i in range(3))
