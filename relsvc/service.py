@@ -6,8 +6,6 @@ take queued commands, run `core.step` (estimator -> TDC -> allocation), decide, 
 the tick record to the recorder's queue. Nothing here blocks on I/O: the link's sends are
 non-blocking (a send that would block is dropped and counted), the recorder's queue drops when
 full (counted), and the status is published by zenoh's own thread from the dict handed over.
-The helpers keep off the GIL while a tick runs: the MAVLink reader waits out each tick's window
-(relsvc/loopphase.py) and the recorder's writer is woken right after a tick.
 
 States
 - waiting:  no autopilot heartbeat yet, or its telemetry is older than the timeout.
@@ -32,7 +30,6 @@ import logging
 import math
 import os
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -40,7 +37,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
-from relsvc.loopphase import LoopPhase
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
@@ -364,12 +360,6 @@ class Service:
         gc.disable()            # ... and the collector runs after a tick, never inside one
         t0 = self.clock()
         cpu0 = time.process_time()
-        phase = None
-        if getattr(self.link, "clock", None) is self.clock and hasattr(self.link, "keep_off_ticks"):
-            # the MAVLink reader keeps off the GIL while a tick runs (relsvc/loopphase.py)
-            phase = LoopPhase()
-            phase.start(t0, self.period)
-            self.link.keep_off_ticks(phase)
         k = 0
         spin = 2e-4
         try:
@@ -398,12 +388,7 @@ class Service:
                     missed = int(late / self.period) + 1
                     self.figures.deadline_misses += missed
                     k += missed
-                if phase is not None:
-                    phase.done(k)
         finally:
-            if phase is not None:
-                self.link.keep_off_ticks(None)
-                phase.stop()
             self.wall_s = self.clock() - t0
             self.cpu_s = time.process_time() - cpu0
             gc.unfreeze()
@@ -491,6 +476,7 @@ def tune_process(priority: int, pin: bool = False) -> str:
     1.29-2.07 -> 0.89-1.34 ms, daemon CPU 17-19 -> 14.4 %).
     Then call `realtime_loop(priority)` from the loop's thread. Returns what was done."""
     global _LOOP_CPU
+    import sys
     sys.setswitchinterval(0.0005)
     helpers = try_realtime(max(1, priority - 1)) if priority > 0 else "off"
     _LOOP_CPU = None

@@ -568,7 +568,6 @@ class MavlinkLink:
         self._transport: _Transport | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._phase = None                  # a LoopPhase whose ticks the I/O thread keeps off
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_w, False)
         self.boot_clock = BootClock()
@@ -879,20 +878,10 @@ class MavlinkLink:
         return dict(self.interval_results)
 
     # -- the I/O thread -------------------------------------------------------------------------
-    def keep_off_ticks(self, phase) -> None:
-        """From now on the I/O thread waits while a tick of `phase` (a relsvc.loopphase.LoopPhase
-        on this link's clock) runs, and handles what arrived right after it; None: never waits."""
-        self._phase = phase
-
     def _run(self) -> None:
         tr = self._transport
         while not self._stop.is_set():
             now = self.clock()
-            ph = self._phase
-            left = None if ph is None else ph.until_window(now)
-            if left is not None and left <= 0.0:
-                ph.wait_tick(0.02)
-                continue
             with self._tx_lock:
                 tr.maintain(now)
             self._housekeeping(now)
@@ -900,16 +889,10 @@ class MavlinkLink:
             rl = [self._wake_r] + ([fd] if fd is not None else [])
             wl = [fd] if fd is not None and tr.tail else []
             try:
-                r, w, _ = select.select(rl, wl, [], 0.05 if left is None else min(0.05, left))
+                r, w, _ = select.select(rl, wl, [], 0.05)
             except (OSError, ValueError):
                 r, w = [], []
                 time.sleep(0.01)
-            if ph is not None and r:
-                # woken late (a VM's wake-up can take ~1 ms) into a tick's window: the data
-                # waits in the socket until the tick is done
-                left = ph.until_window(self.clock())
-                if left is not None and left <= 0.0:
-                    ph.wait_tick(0.02)
             if self._wake_r in r:
                 try:
                     os.read(self._wake_r, 4096)
