@@ -205,7 +205,9 @@ def realtime_factor(duration_s: float, repeats: int = 3) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run")
+    ap.add_argument("--duration", type=float, default=120.0,
+                    help="simulated seconds per run (default: the paper's whole mission, whose saturated "
+                         "start-up, ~1.3 s, then weighs in the percentiles as it does in a mission)")
     ap.add_argument("--cold-ticks", type=int, default=1500,
                     help="ticks replayed for tick_cold_us (10 ms each); 0 skips it")
     a = ap.parse_args(argv)
