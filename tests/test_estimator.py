@@ -245,15 +245,18 @@ def test_vehicle_twist_and_acceleration_converge_without_lag():
     assert nu0 is not None
 
 
-def test_vehicle_filter_converges_with_samples_20_ms_late():
-    """The same known motion with every telemetry sample delivered 20 ms after its stamp (a
-    sample per 20 ms: one always in flight). The filter's correction of a late sample must
-    account for the H correction acting on nu since the stamp: without that term this
-    diverged (errors ~1e20 within 20 s); with it the estimate is exact."""
+@pytest.mark.parametrize("late", [2, 4, 10])               # ticks between stamp and arrival
+def test_vehicle_filter_converges_with_late_samples(late):
+    """The same known motion with every telemetry sample delivered 20, 40 or 100 ms after its
+    stamp (a sample per 20 ms: 1, 2 or 5 always in flight). A late sample's correction must
+    account for the H correction acting on nu since the stamp (without that term, 20 ms
+    diverged: errors ~1e20 within 20 s) and be carried into the stored history, against which
+    the next sample's innovation is formed (without that, 40 ms diverged); with both the
+    estimate is exact."""
     prm = E.EstimatorParams(model_inertia=M)
     H0 = np.array([3.0, -2.0, 1.0, 0.1, -0.05, 0.02])
     st = E.initial_state(prm)
-    L, late = 0.01, 2                                        # ticks between stamp and arrival
+    L = 0.01
 
     def nu_of(t):
         return np.array([0.3 * math.sin(0.5 * t), 0.1 * t / (1 + t), -0.2 * math.cos(0.3 * t),

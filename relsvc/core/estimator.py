@@ -492,7 +492,7 @@ def _veh_att_update(vf, prm, t_s, R_m, w_m, hist, Ts, Mbar):
         for i in range(3, 6):
             P[i] = (rw, 0.0, Mbar[i] ** 2)      # H unknown at start: 1 rad/s^2 through Mbar
         nu = vf.nu[:3] + tuple(w_m)
-        return vf._replace(R=R_m, nu=nu, P=tuple(P), t_att=t_s, have_att=True)
+        return vf._replace(R=R_m, nu=nu, P=tuple(P), t_att=t_s, have_att=True), hist
     _, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
     # attitude: pull toward the measurement (world-frame error), Mahony integral on the bias
     d = log9(mmt(R_m, R_h))
@@ -506,31 +506,58 @@ def _veh_att_update(vf, prm, t_s, R_m, w_m, hist, Ts, Mbar):
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rw = (prm.rate_noise_deg_s * _DEG) ** 2
     age = max(0.0, vf.t - t_s)
+    corr = []
     for j in range(3):
         i = 3 + j
-        _kf_scalar(nu, H, P, i, z[j] - nu_h[i], rw, age / Mbar[i])
-    return vf._replace(R=R, bg=bg, nu=tuple(nu), H=tuple(H), P=tuple(P), t_att=t_s)
+        corr.append((i,) + _kf_scalar(nu, H, P, i, z[j] - nu_h[i], rw, age / Mbar[i]))
+    return (vf._replace(R=R, bg=bg, nu=tuple(nu), H=tuple(H), P=tuple(P), t_att=t_s),
+            _carry_back(hist, t_s, corr, Mbar))
 
 
 def _kf_scalar(nu, H, P, i, innov, r, g=0.0):
     """One axis's update with a sample `age` seconds old (g = age / M_e), its innovation
-    formed against the estimate at the sample's stamp. The correction of H has
-    acted on nu since then (nu_dot = (tau - H) / M_e), so nu also moves by -g dH: without
-    that term the correction of a late sample feeds back like a delayed loop, and the
-    rotational axes' fast H (rot_bandwidth_rad_s 120) made the loop diverge once samples were
-    20 ms old (--chain full, telemetry latency_s 0.01 / 0.02 s: pitch 0.59 deg / diverged;
-    with it 0.65 / 0.61 deg, x/y/z within 0.2 mm; 0.03 s still diverges)."""
+    formed against the estimate at the sample's stamp; returns (dnu, dH), the correction at the
+    stamp. The correction of H has acted on nu since then (nu_dot = (tau - H) / M_e), so nu also
+    moves by -g dH: without that term the correction of a late sample feeds back like a delayed
+    loop, and the rotational axes' fast H (rot_bandwidth_rad_s 120) made the loop diverge once
+    samples were 20 ms old (--chain full, telemetry latency_s 0.01 / 0.02 s: pitch 0.59 deg /
+    diverged; with it 0.65 / 0.61 deg, x/y/z within 0.2 mm). The same correction is carried into
+    the stored history (_carry_back)."""
     pnn, pnh, phh = P[i]
     S = pnn + r
     k1, k2 = pnn / S, pnh / S
-    nu[i] += (k1 - g * k2) * innov
-    H[i] += k2 * innov
+    dnu, dH = k1 * innov, k2 * innov
+    nu[i] += dnu - g * dH
+    H[i] += dH
     P[i] = ((1.0 - k1) * pnn, (1.0 - k1) * pnh, phh - k2 * pnh)
+    return dnu, dH
+
+
+def _carry_back(hist, t_s, corr, Mbar):
+    """The stored estimates from t_s on, corrected as if the sample of stamp t_s had been taken
+    in at its stamp: nu_i moves by dnu_i - (t - t_s) dH_i / M_e,i (`corr`: (i, dnu_i, dH_i)).
+    A later sample's innovation is then formed against an estimate that already holds this
+    correction. Without it, with more than one sample in flight (telemetry 30 ms or more late at
+    50 Hz), each was corrected for again and the filter diverged (a known motion with samples
+    40 ms late: errors ~1e20 within 20 s; with it, exact)."""
+    k = len(hist)
+    while k > 0 and hist[k - 1][0] >= t_s:
+        k -= 1
+    if k == len(hist):
+        return hist
+    fixed = []
+    for t, p, R, nu in hist[k:]:
+        dt = t - t_s
+        nu = list(nu)
+        for i, dnu, dH in corr:
+            nu[i] += dnu - dt * dH / Mbar[i]
+        fixed.append((t, p, R, tuple(nu)))
+    return hist[:k] + tuple(fixed)
 
 
 def _veh_pos_update(vf, prm, t_s, p_m, v_m, hist, Ts, Mbar):
     if not vf.have_att:
-        return vf            # cannot rotate v_W into B yet: wait for the first attitude
+        return vf, hist      # cannot rotate v_W into B yet: wait for the first attitude
     if not vf.have_vel:
         vB = mtv(vf.R, v_m)
         P = list(vf.P)
@@ -538,18 +565,21 @@ def _veh_pos_update(vf, prm, t_s, p_m, v_m, hist, Ts, Mbar):
         for i in range(3):
             # H unknown at start: 1 m/s^2 through Mbar as its 1-sigma
             P[i] = (rv, 0.0, Mbar[i] ** 2)
-        return vf._replace(nu=vB + vf.nu[3:], P=tuple(P), p_odo=p_m, off=_Z3, t_pos=t_s, have_vel=True)
+        return (vf._replace(nu=vB + vf.nu[3:], P=tuple(P), p_odo=p_m, off=_Z3, t_pos=t_s, have_vel=True),
+                hist)
     p_h, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
     z = mtv(R_h, v_m)
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rv = prm.velocity_noise_m_s ** 2
     age = max(0.0, vf.t - t_s)
+    corr = []
     for i in range(3):
-        _kf_scalar(nu, H, P, i, z[i] - nu_h[i], rv, age / Mbar[i])
+        corr.append((i,) + _kf_scalar(nu, H, P, i, z[i] - nu_h[i], rv, age / Mbar[i]))
     kp = min(1.0, Ts / prm.position_tau_s)
     o = vf.off
     off = tuple(o[i] + kp * (p_m[i] - p_h[i] - o[i]) for i in range(3))
-    return vf._replace(nu=tuple(nu), H=tuple(H), P=tuple(P), off=off, t_pos=t_s)
+    return (vf._replace(nu=tuple(nu), H=tuple(H), P=tuple(P), off=off, t_pos=t_s),
+            _carry_back(hist, t_s, corr, Mbar))
 
 
 def _new_vehicle(t):
@@ -1113,7 +1143,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         t_s, R_m, w_m = f
         if veh is not None:
             dt_s = min(max(t_s - veh.t_att, 0.0), 0.2) if veh.have_att else Ts
-            veh = _veh_att_update(veh, prm, t_s, R_m, w_m, hist, dt_s, Mb)
+            veh, hist = _veh_att_update(veh, prm, t_s, R_m, w_m, hist, dt_s, Mb)
         else:
             raw_att = f
         t_last = t_s
@@ -1127,7 +1157,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         t_s, p_m, v_m = f
         if veh is not None:
             dt_s = min(max(t_s - veh.t_pos, 0.0), 0.2) if veh.have_vel else Ts
-            veh = _veh_pos_update(veh, prm, t_s, p_m, v_m, hist, dt_s, Mb)
+            veh, hist = _veh_pos_update(veh, prm, t_s, p_m, v_m, hist, dt_s, Mb)
         else:
             raw_pos = f
         t_last = t_s
