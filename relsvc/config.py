@@ -320,7 +320,7 @@ class VehicleConfig:
     battery_voltage_v: float = num(16.0, positive=True, max=30.0)
     thrust_lag_s: float = num(0.08, min=0.0, max=1.0)    # T200 first-order lag (von Benzon: ~0.076 s dominant)
     # lead on the request against that lag (relsvc/core/allocation.py; full-chain pitch RMSE
-    # 1.11 -> 0.59 deg). It assumes thrust_lag_s is within ~2x of the real thrusters' lag
+    # 1.11 -> 0.65 deg). It assumes thrust_lag_s is within ~2x of the real thrusters' lag
     # (simulated: a real lag of 0.04 s holds, 0.03 s diverges); off if the lag is unknown.
     thrust_lag_lead: bool = boolean(True)
     # "read": use the PilotGain ArduSub reports (NAMED_VALUE_FLOAT) and scale commands by it;

@@ -3,10 +3,9 @@
 The simulated ArduSub (`relsvc sim`) runs in its own process, as SITL would: it speaks MAVLink
 on a TCP port, publishes the drifting object's pose on zenoh as a recognition module does, and
 (dry runs only) its true state on `relsvc/sim/truth` (JSON arrays of TRUTH_BATCH records), which
-the daemon records so that the
-errors are measured against the true motion. This process is the daemon, exactly as
-`relsvc run` builds it, plus a helper thread that does what the pilot would: wait for the links,
-arm, select MANUAL and send the engage command over zenoh.
+the daemon records so that the errors are measured against the true motion. This process is the
+daemon, exactly as `relsvc run` builds it, plus a helper thread that does what the pilot would:
+wait for the links, arm, select MANUAL and send the engage command over zenoh.
 
 The printed metrics are computed from the MCAP log the run wrote (relsvc.analysis), so
 `relsvc analyze LOG` gives the same numbers.

@@ -4,10 +4,10 @@ Writing. `Recorder.record(topic, data)` appends the record to a bounded queue an
 (a few microseconds; it wakes no thread): the control loop never waits on disk, JSON encoding or
 compression. The writer wakes when `kick()` is called (the daemon's loop does it every few ticks,
 right after a tick, so the writer works while the loop sleeps instead of competing with a tick
-for the GIL) or at the latest every `poll_s` (0.1 s; producers that never kick). When the queue is full the
-record is dropped and counted (per topic); drops are reported in `stats()`, logged, and written
-into the log itself on the `/relsvc/recorder` topic. The writer thread encodes each record as
-JSON (schema encoding `jsonschema`, message encoding `json`), compresses chunks with zstd and
+for the GIL) or at the latest every `poll_s` (0.1 s; producers that never kick). When the queue
+is full the record is dropped and counted (per topic); drops are reported in `stats()`, logged,
+and written into the log itself on the `/relsvc/recorder` topic. The writer thread encodes
+each record as JSON (schema encoding `jsonschema`, message encoding `json`), compresses chunks with zstd and
 closes the open chunk every `flush_interval_s` (mcap's Writer.flush), so a process killed with
 SIGKILL leaves a file readable up to its last flush. `close()` drains the queue and writes the
 summary, which makes the file indexed and complete.
