@@ -7,9 +7,9 @@ right after a tick, so the writer works while the loop sleeps instead of competi
 for the GIL) or at the latest every `poll_s` (0.1 s; producers that never kick). When the queue
 is full the record is dropped and counted (per topic); drops are reported in `stats()`, logged,
 and written into the log itself on the `/relsvc/recorder` topic. The writer thread encodes
-each record as JSON (schema encoding `jsonschema`, message encoding `json`), compresses chunks with zstd and
-closes the open chunk every `flush_interval_s` (mcap's Writer.flush), so a process killed with
-SIGKILL leaves a file readable up to its last flush. `close()` drains the queue and writes the
+each record as JSON (schema encoding `jsonschema`, message encoding `json`), compresses chunks
+with zstd and closes the open chunk every `flush_interval_s` (mcap's Writer.flush), so a
+process killed with SIGKILL leaves a file readable up to its last flush. `close()` drains the queue and writes the
 summary, which makes the file indexed and complete.
 
 Floats round-trip exactly: json encodes a float with repr(), the shortest string that reads
