@@ -9,8 +9,8 @@ is full the record is dropped and counted (per topic); drops are reported in `st
 and written into the log itself on the `/relsvc/recorder` topic. The writer thread encodes
 each record as JSON (schema encoding `jsonschema`, message encoding `json`), compresses chunks
 with zstd and closes the open chunk every `flush_interval_s` (mcap's Writer.flush), so a
-process killed with SIGKILL leaves a file readable up to its last flush. `close()` drains the queue and writes the
-summary, which makes the file indexed and complete.
+process killed with SIGKILL leaves a file readable up to its last flush. `close()` drains the
+queue and writes the summary, which makes the file indexed and complete.
 
 Floats round-trip exactly: json encodes a float with repr(), the shortest string that reads
 back as the same double, so a replay fed from the log sees the controller's inputs bit for bit.
