@@ -204,36 +204,48 @@ def test_duplicate_sample_is_out_of_order():
     assert E.rejections(st)["pose.out_of_order"] == 1 and E.accepted(st)["pose"] == 1
 
 
-def test_vehicle_twist_and_acceleration_converge_without_lag():
-    """A vehicle accelerating along a smooth known profile, with the wrench that produces it
-    under the filter's model (M nu_dot = tau - H, H = 3 N, 0.1 N m constant) and noise-free
-    telemetry: nu and nu_dot converge to the truth, and a wrench step moves the estimate in
-    the same tick (no low-pass lag)."""
+KNOWN_H = np.array([3.0, -2.0, 1.0, 0.1, -0.05, 0.02])       # H = 3 N, ..., 0.1 N m, ...
+
+
+def _known_nu(t):
+    return np.array([0.3 * math.sin(0.5 * t), 0.1 * t / (1 + t), -0.2 * math.cos(0.3 * t),
+                     0.02 * math.sin(0.7 * t), 0.0, 0.05 * math.sin(0.2 * t)])
+
+
+def _track_known_motion(late_ticks=0, ticks=3000, L=0.01):
+    """The vehicle filter fed a vehicle moving along _known_nu, with the wrench that produces it
+    under the filter's model (M nu_dot = tau - H, H = KNOWN_H), noise-free telemetry at 50 Hz
+    delivered `late_ticks` ticks after its stamp. Returns the largest errors after 20 s (nu,
+    nu_dot, H_B), and the parameters, state, estimate and wrench of the last tick."""
     prm = E.EstimatorParams(model_inertia=M)
-    H0 = np.array([3.0, -2.0, 1.0, 0.1, -0.05, 0.02])
     st = E.initial_state(prm)
-    L = 0.01
-
-    def nu_of(t):
-        return np.array([0.3 * math.sin(0.5 * t), 0.1 * t / (1 + t), -0.2 * math.cos(0.3 * t),
-                         0.02 * math.sin(0.7 * t), 0.0, 0.05 * math.sin(0.2 * t)])
-
     R = np.eye(3)
-    errs = []
-    for k in range(3000):
+    errs, in_flight = [], []
+    for k in range(ticks):
         t = k * L
-        nud = (nu_of(t) - nu_of(t - L)) / L                 # mean acceleration of the last period
-        tau = np.array(M) * nud + H0                         # the wrench that acted over it
-        att, pos = [], []
+        nud = (_known_nu(t) - _known_nu(t - L)) / L         # mean acceleration of the last period
+        tau = np.array(M) * nud + KNOWN_H                    # the wrench that acted over it
         if k % 2 == 0:
-            nu = nu_of(t)
-            att.append(AttitudeSample(t, t, R_to_quat(R), nu[3:].copy()))
-            pos.append(PositionSample(t, t, np.zeros(3), R @ nu[:3]))
+            nu = _known_nu(t)
+            t_rx = t + late_ticks * L
+            in_flight.append((k + late_ticks, AttitudeSample(t, t_rx, R_to_quat(R), nu[3:].copy()),
+                              PositionSample(t, t_rx, np.zeros(3), R @ nu[:3])))
+        att = [a for kk, a, _ in in_flight if kk == k]
+        pos = [p for kk, _, p in in_flight if kk == k]
+        in_flight = [x for x in in_flight if x[0] > k]
         st, e = E.update(prm, st, t, att, pos, [], tau, M)
-        R = R @ exp_so3(0.5 * (nu_of(t) + nu_of(t + L))[3:] * L)
+        R = R @ exp_so3(0.5 * (_known_nu(t) + _known_nu(t + L))[3:] * L)
         if t > 20.0:
-            errs.append(np.concatenate((e.nu - nu_of(t), e.nu_dot - nud, e.H_B - H0)))
-    err = np.abs(np.array(errs)).max(axis=0)
+            errs.append(np.concatenate((e.nu - _known_nu(t), e.nu_dot - nud, e.H_B - KNOWN_H)))
+    return np.abs(np.array(errs)).max(axis=0), prm, st, e, tau
+
+
+def test_vehicle_twist_and_acceleration_converge_without_lag():
+    """A vehicle accelerating along a smooth known profile with noise-free telemetry: nu and
+    nu_dot converge to the truth, and a wrench step moves the estimate in the same tick (no
+    low-pass lag)."""
+    err, prm, st, e, tau = _track_known_motion()
+    L = 0.01
     assert err[:3].max() < 2e-3 and err[3:6].max() < 2e-3        # m/s, rad/s
     assert err[6:9].max() < 0.02 and err[9:12].max() < 0.02      # m/s^2, rad/s^2
     assert err[12:15].max() < 0.3                                # N
@@ -253,34 +265,8 @@ def test_vehicle_filter_converges_with_late_samples(late):
     diverged: errors ~1e20 within 20 s) and be carried into the stored history, against which
     the next sample's innovation is formed (without that, 40 ms diverged); with both the
     estimate is exact."""
-    prm = E.EstimatorParams(model_inertia=M)
-    H0 = np.array([3.0, -2.0, 1.0, 0.1, -0.05, 0.02])
-    st = E.initial_state(prm)
-    L = 0.01
-
-    def nu_of(t):
-        return np.array([0.3 * math.sin(0.5 * t), 0.1 * t / (1 + t), -0.2 * math.cos(0.3 * t),
-                         0.02 * math.sin(0.7 * t), 0.0, 0.05 * math.sin(0.2 * t)])
-
-    R = np.eye(3)
-    errs, in_flight = [], []
-    for k in range(3000):
-        t = k * L
-        nud = (nu_of(t) - nu_of(t - L)) / L
-        tau = np.array(M) * nud + H0
-        if k % 2 == 0:
-            nu = nu_of(t)
-            in_flight.append((k + late, AttitudeSample(t, t + late * L, R_to_quat(R), nu[3:].copy()),
-                              PositionSample(t, t + late * L, np.zeros(3), R @ nu[:3])))
-        att = [a for kk, a, _ in in_flight if kk == k]
-        pos = [p for kk, _, p in in_flight if kk == k]
-        in_flight = [x for x in in_flight if x[0] > k]
-        st, e = E.update(prm, st, t, att, pos, [], tau, M)
-        R = R @ exp_so3(0.5 * (nu_of(t) + nu_of(t + L))[3:] * L)
-        if t > 20.0:
-            errs.append(np.concatenate((e.nu - nu_of(t), e.nu_dot - nud)))
-    err = np.abs(np.array(errs)).max(axis=0)
-    assert err[:6].max() < 2e-3 and err[6:].max() < 0.02
+    err = _track_known_motion(late)[0]
+    assert err[:6].max() < 2e-3 and err[6:12].max() < 0.02
 
 
 def test_params_are_checked():
