@@ -1133,34 +1133,10 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         veh = _veh_predict(veh, t, tau, Mb, qH)
         if veh.t != t:
             veh = veh._replace(t=t)
-    t_last = veh.t_att if veh is not None else (raw_att[0] if raw_att else -math.inf)
-    for s in (sorted(attitude, key=_stamp) if len(attitude) > 1 else attitude):
-        r, f = _parse_att(s, t, t_last, prm)
-        if r >= 0:
-            counts = _bump(counts, 0 * _NR + r)
-            continue
-        acc = _bump(acc, 0)
-        t_s, R_m, w_m = f
-        if veh is not None:
-            dt_s = min(max(t_s - veh.t_att, 0.0), 0.2) if veh.have_att else Ts
-            veh, hist = _veh_att_update(veh, prm, t_s, R_m, w_m, hist, dt_s, Mb)
-        else:
-            raw_att = f
-        t_last = t_s
-    t_last = veh.t_pos if veh is not None else (raw_pos[0] if raw_pos else -math.inf)
-    for s in (sorted(position, key=_stamp) if len(position) > 1 else position):
-        r, f = _parse_pos(s, t, t_last, prm)
-        if r >= 0:
-            counts = _bump(counts, 1 * _NR + r)
-            continue
-        acc = _bump(acc, 1)
-        t_s, p_m, v_m = f
-        if veh is not None:
-            dt_s = min(max(t_s - veh.t_pos, 0.0), 0.2) if veh.have_vel else Ts
-            veh, hist = _veh_pos_update(veh, prm, t_s, p_m, v_m, hist, dt_s, Mb)
-        else:
-            raw_pos = f
-        t_last = t_s
+    veh, raw_att, hist, counts, acc = _vehicle_stream(
+        0, attitude, _parse_att, _veh_att_update, veh, raw_att, hist, counts, acc, t, prm, Ts, Mb)
+    veh, raw_pos, hist, counts, acc = _vehicle_stream(
+        1, position, _parse_pos, _veh_pos_update, veh, raw_pos, hist, counts, acc, t, prm, Ts, Mb)
 
     if veh is not None:
         v_ready = veh.have_att and veh.have_vel
@@ -1288,6 +1264,31 @@ def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):
     d = log9(mmt(R_f, Ro))
     wo = (w_f[0] + k * d[0], w_f[1] + k * d[1], w_f[2] + k * d[2])
     return (t, po, vo, ortho9(Ro), wo)
+
+
+_VEHICLE_STREAM_FIELDS = (("t_att", "have_att"), ("t_pos", "have_vel"))
+
+
+def _vehicle_stream(k, samples, parse, apply, veh, raw, hist, counts, acc, t, prm, Ts, Mb):
+    """Stream k's samples (0 attitude, 1 position) in stamp order: refused ones counted,
+    accepted ones applied to the vehicle filter (or kept as the raw newest without one).
+    Returns (veh, raw, hist, counts, acc)."""
+    stamp, have = _VEHICLE_STREAM_FIELDS[k]
+    t_last = getattr(veh, stamp) if veh is not None else (raw[0] if raw else -math.inf)
+    for s in (sorted(samples, key=_stamp) if len(samples) > 1 else samples):
+        r, f = parse(s, t, t_last, prm)
+        if r >= 0:
+            counts = _bump(counts, k * _NR + r)
+            continue
+        acc = _bump(acc, k)
+        t_s = f[0]
+        if veh is not None:
+            dt_s = min(max(t_s - getattr(veh, stamp), 0.0), 0.2) if getattr(veh, have) else Ts
+            veh, hist = apply(veh, prm, t_s, f[1], f[2], hist, dt_s, Mb)
+        else:
+            raw = f
+        t_last = t_s
+    return veh, raw, hist, counts, acc
 
 
 def _bump(counts: tuple, i: int) -> tuple:
