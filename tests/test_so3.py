@@ -129,7 +129,7 @@ def test_rotation_error_float_form_is_eq28():
 def test_float_array_field_reads_as_an_array_made_once():
     from dataclasses import dataclass
 
-    from relsvc.core.so3 import FloatArray, raw
+    from relsvc.core.views import FloatArray, raw
 
     @dataclass(frozen=True)
     class T:

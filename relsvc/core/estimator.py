@@ -114,8 +114,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .relative import ObjectF, ObjectMotion
-from .so3 import FloatArray, exp9, log9, mm, mmt, mtv, mv, ortho9, quat9
+from .views import Estimate, ObjectF  # noqa: F401 (Estimate re-exported)
+from .so3 import exp9, log9, mm, mmt, mtv, mv, ortho9, quat9
 
 STREAMS = ("attitude", "position", "pose")
 REASONS = ("malformed", "nonfinite", "not_rotation", "future", "stale", "out_of_order")
@@ -289,26 +289,6 @@ class EstimatorState(NamedTuple):
     raw_att: object          # newest accepted samples (raw vehicle model)
     raw_pos: object
     out: object = None       # (t, p, v, R, w): the output stage's pose and its rates
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """The vectors are arrays to readers (so3.FloatArray: the filters' floats until first read)."""
-    ready: bool                  # vehicle and object both estimated
-    p_WB: np.ndarray | None = FloatArray()
-    R_WB: np.ndarray | None = FloatArray((3, 3))
-    nu: np.ndarray | None = FloatArray()
-    nu_dot: np.ndarray | None = FloatArray()        # acceleration over the last period for eq. (25); None: difference nu
-    obj: ObjectMotion | None
-    pose_age_s: float            # t - stamp of the newest accepted pose (inf before the first)
-    pose_stale: bool
-    pose_lost: bool
-    sigma_p_m: float             # predicted 1-sigma of the object's position (per axis)
-    sigma_theta_rad: float       # and of its attitude
-    H_B: np.ndarray | None = FloatArray()           # the vehicle filter's lumped term (eq. 12)
-    # the ready estimate in plain floats, as the law computes with it (step.py): (p_WB, R_WB
-    # row-major 9, nu, nu_dot or None, relative.ObjectF); None when not ready
-    floats: tuple | None = None
 
 
 def initial_state(params: EstimatorParams | None = None) -> EstimatorState:

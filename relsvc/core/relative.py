@@ -9,78 +9,11 @@ their numpy forms (arrays in, arrays out) for everything else.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 
-from .so3 import FloatArray, cross3, mm, mtv, mv, r9, raw, skew, transpose9, vec
-
-
-@dataclass(frozen=True)
-class ObjectMotion:
-    """Pose and motion of the object frame {C}, all expressed in {W}. Arrays to readers
-    (so3.FloatArray: the estimator fills them with floats)."""
-    p_WC: np.ndarray = FloatArray()             # position of C in W [m]
-    R_WC: np.ndarray = FloatArray((3, 3))       # maps C into W
-    v_WC: np.ndarray = FloatArray()             # vC_W, linear velocity of C's origin [m/s]
-    a_WC: np.ndarray = FloatArray()             # aC_W, linear acceleration [m/s^2]
-    w_WC: np.ndarray = FloatArray()             # wC_W, angular velocity of C [rad/s]
-    dw_WC: np.ndarray = FloatArray()            # dwC_W, angular acceleration [rad/s^2]
-
-    @staticmethod
-    def still(p_WC, R_WC) -> "ObjectMotion":
-        z = np.zeros(3)
-        return ObjectMotion(np.asarray(p_WC, float), np.asarray(R_WC, float), z, z, z, z)
-
-    @property
-    def floats(self) -> "ObjectF":
-        return ObjectF(vec(raw(self, "p_WC")), r9(raw(self, "R_WC")), vec(raw(self, "v_WC")),
-                       vec(raw(self, "a_WC")), vec(raw(self, "w_WC")), vec(raw(self, "dw_WC")))
-
-
-class ObjectF(NamedTuple):
-    """ObjectMotion in plain floats (R_WC row-major 9)."""
-    p_WC: tuple
-    R_WC: tuple
-    v_WC: tuple
-    a_WC: tuple
-    w_WC: tuple
-    dw_WC: tuple
-
-    def motion(self) -> ObjectMotion:
-        return ObjectMotion(*self)
-
-
-@dataclass(frozen=True)
-class Relative:
-    """The relative pose and twist of B in C at one instant (eq. 5-7). Arrays to readers
-    (so3.FloatArray: relative_f's floats)."""
-    P: np.ndarray = FloatArray()            # eq. (7): R_CW (p_WB - p_WC)
-    R_CB: np.ndarray = FloatArray((3, 3))   # R_CW R_WB
-    R_CW: np.ndarray = FloatArray((3, 3))
-    wC: np.ndarray = FloatArray()           # object's angular velocity in C: R_CW wC_W
-    zeta: np.ndarray = FloatArray()         # eq. (6b), 6-vector
-    Cnu: np.ndarray = FloatArray()          # eq. (5): J nu + zeta = [dP/dt; angular velocity of B rel. C, in C]
-
-    @staticmethod
-    def of(r: "RelativeF") -> "Relative":
-        return Relative(*r)
-
-    @property
-    def floats(self) -> "RelativeF":
-        return RelativeF(vec(raw(self, "P")), r9(raw(self, "R_CB")), r9(raw(self, "R_CW")),
-                         vec(raw(self, "wC")), vec(raw(self, "zeta")), vec(raw(self, "Cnu")))
-
-
-class RelativeF(NamedTuple):
-    """Relative in plain floats (matrices row-major 9)."""
-    P: tuple
-    R_CB: tuple
-    R_CW: tuple
-    wC: tuple
-    zeta: tuple
-    Cnu: tuple
+from .so3 import cross3, mm, mtv, mv, r9, skew, transpose9, vec
+from .views import ObjectF, ObjectMotion, Relative, RelativeF  # noqa: F401 (re-exported)
 
 
 _Z3 = (0.0, 0.0, 0.0)

@@ -140,41 +140,6 @@ def r9(R) -> tuple:
     """The row-major 9 floats of a 3x3 array (or nested rows); a 9-sequence as a tuple."""
     return tuple(np.ravel(R).tolist()) if isinstance(R, np.ndarray) or len(R) != 9 else tuple(R)
 
-
-class FloatArray:
-    """A dataclass field (a descriptor) that the per-tick code fills with plain floats (a
-    tuple; a row-major 9-tuple for a 3x3) and every reader sees as a float numpy array: the
-    array is made on the first read and kept. A tick's outputs cost no numpy call until they
-    are read (the daemon reads most of them for its log after the command is sent, some never).
-    Arrays given are kept as they are; `raw(obj, name)` is the stored value, unconverted."""
-
-    def __init__(self, shape: tuple | None = None):
-        self.shape = shape
-
-    def __set_name__(self, owner, name):
-        self.name = name
-
-    def __get__(self, obj, owner=None):
-        if obj is None:
-            raise AttributeError(self.name)     # no class-level default: a required field
-        d = obj.__dict__
-        v = d[self.name]
-        if type(v) is not np.ndarray and v is not None:
-            v = np.array(v, dtype=float)
-            if self.shape is not None:
-                v = v.reshape(self.shape)
-            d[self.name] = v
-        return v
-
-    def __set__(self, obj, value):
-        obj.__dict__[self.name] = value
-
-
-def raw(obj, name: str):
-    """The value stored in a FloatArray field: a tuple of floats or an array, as given."""
-    return obj.__dict__[name]
-
-
 def np33(A) -> np.ndarray:
     """The 3x3 array of a row-major 9-sequence."""
     return np.array(A, dtype=float).reshape(3, 3)

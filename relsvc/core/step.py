@@ -15,7 +15,8 @@ import numpy as np
 from .estimator import initial_state as estimator_initial_state
 from .estimator import update as estimator_update
 from .relative import ObjectMotion, Relative, coupling_f, relative_f
-from .so3 import FloatArray, r9, vec
+from .so3 import r9, vec
+from .views import FloatArray
 from .tdc import TdcGains, TdcState, TdcTerms, tdc_law
 from .trajectory import Petal, RefSample
 

@@ -14,8 +14,8 @@ from functools import cached_property
 
 import numpy as np
 
-from .relative import RelativeF
-from .so3 import FloatArray, mmt, mtv
+from .so3 import mmt, mtv
+from .views import RelativeF, TdcTerms  # noqa: F401 (re-exported)
 
 _Z6 = (0.0,) * 6
 
@@ -47,16 +47,6 @@ class TdcState:
     nu_prev: tuple = _Z6            # nu(t-L)
     coupling_prev: tuple = _Z6      # (J^-1 Jdot nu + J^-1 zeta_dot)(t-L)
     primed: bool = False            # False until one tick has run
-
-
-@dataclass(frozen=True)
-class TdcTerms:
-    """Arrays to readers (so3.FloatArray: tdc_law's floats)."""
-    tau: np.ndarray = FloatArray()          # the requested wrench in B, eq. (26)
-    H_hat: np.ndarray = FloatArray()        # eq. (25)
-    Cmu: np.ndarray = FloatArray()          # eq. (27)
-    Cx_e: np.ndarray = FloatArray()         # [P_d - P; R_e]
-    Cxdot_e: np.ndarray = FloatArray()      # Cnu_d - Cnu
 
 
 def rotation_error_f(R, R_d) -> tuple:

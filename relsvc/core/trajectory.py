@@ -10,37 +10,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .so3 import FloatArray, r9, raw, vec
+from .views import RefSample
 
 _I3 = np.eye(3)
 _Z3 = np.zeros(3)
 _I9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 _Z3f = (0.0, 0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class RefSample:
-    """Arrays to readers (so3.FloatArray: a reference may give plain floats)."""
-    P_d: np.ndarray = FloatArray()          # desired position of B in C [m]
-    v_d: np.ndarray = FloatArray()          # dP_d/dt [m/s]
-    a_d: np.ndarray = FloatArray()          # d2P_d/dt2 [m/s^2]
-    R_d: np.ndarray = FloatArray((3, 3))    # desired R_CB
-    w_d: np.ndarray = FloatArray()          # desired angular velocity of B relative to C, in C [rad/s]
-    dw_d: np.ndarray = FloatArray()         # its derivative [rad/s^2]
-
-    @property
-    def floats(self) -> tuple:
-        """(P_d, R_d row-major 9, Cnu_d, Cx_dd_d) in plain floats, for the law (tdc.tdc_law)."""
-        return (vec(raw(self, "P_d")), r9(raw(self, "R_d")), vec(raw(self, "v_d")) + vec(raw(self, "w_d")),
-                vec(raw(self, "a_d")) + vec(raw(self, "dw_d")))
-
-    @property
-    def Cnu_d(self) -> np.ndarray:
-        return np.concatenate((self.v_d, self.w_d))
-
-    @property
-    def Cx_dd_d(self) -> np.ndarray:
-        return np.concatenate((self.a_d, self.dw_d))
 
 
 @dataclass(frozen=True)

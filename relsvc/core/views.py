@@ -1,0 +1,171 @@
+"""What the law's outputs look like to their readers: the records whose vector fields are
+filled with plain floats by the per-tick code and read as numpy arrays (FloatArray).
+
+This module is never compiled (see setup.py): FloatArray is a descriptor, and the records that
+use it are plain dataclasses. The per-tick modules construct them and hand them on.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from .so3 import r9, vec
+
+
+class FloatArray:
+    """A dataclass field (a descriptor) that the per-tick code fills with plain floats (a
+    tuple; a row-major 9-tuple for a 3x3) and every reader sees as a float numpy array: the
+    array is made on the first read and kept. A tick's outputs cost no numpy call until they
+    are read (the daemon reads most of them for its log after the command is sent, some never).
+    Arrays given are kept as they are; `raw(obj, name)` is the stored value, unconverted."""
+
+    def __init__(self, shape: tuple | None = None):
+        self.shape = shape
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            raise AttributeError(self.name)     # no class-level default: a required field
+        d = obj.__dict__
+        v = d[self.name]
+        if type(v) is not np.ndarray and v is not None:
+            v = np.array(v, dtype=float)
+            if self.shape is not None:
+                v = v.reshape(self.shape)
+            d[self.name] = v
+        return v
+
+    def __set__(self, obj, value):
+        obj.__dict__[self.name] = value
+
+
+def raw(obj, name: str):
+    """The value stored in a FloatArray field: a tuple of floats or an array, as given."""
+    return obj.__dict__[name]
+
+
+@dataclass(frozen=True)
+class ObjectMotion:
+    """Pose and motion of the object frame {C}, all expressed in {W}. Arrays to readers
+    (so3.FloatArray: the estimator fills them with floats)."""
+    p_WC: np.ndarray = FloatArray()             # position of C in W [m]
+    R_WC: np.ndarray = FloatArray((3, 3))       # maps C into W
+    v_WC: np.ndarray = FloatArray()             # vC_W, linear velocity of C's origin [m/s]
+    a_WC: np.ndarray = FloatArray()             # aC_W, linear acceleration [m/s^2]
+    w_WC: np.ndarray = FloatArray()             # wC_W, angular velocity of C [rad/s]
+    dw_WC: np.ndarray = FloatArray()            # dwC_W, angular acceleration [rad/s^2]
+
+    @staticmethod
+    def still(p_WC, R_WC) -> "ObjectMotion":
+        z = np.zeros(3)
+        return ObjectMotion(np.asarray(p_WC, float), np.asarray(R_WC, float), z, z, z, z)
+
+    @property
+    def floats(self) -> "ObjectF":
+        return ObjectF(vec(raw(self, "p_WC")), r9(raw(self, "R_WC")), vec(raw(self, "v_WC")),
+                       vec(raw(self, "a_WC")), vec(raw(self, "w_WC")), vec(raw(self, "dw_WC")))
+
+
+class ObjectF(NamedTuple):
+    """ObjectMotion in plain floats (R_WC row-major 9)."""
+    p_WC: tuple
+    R_WC: tuple
+    v_WC: tuple
+    a_WC: tuple
+    w_WC: tuple
+    dw_WC: tuple
+
+    def motion(self) -> ObjectMotion:
+        return ObjectMotion(*self)
+
+
+@dataclass(frozen=True)
+class Relative:
+    """The relative pose and twist of B in C at one instant (eq. 5-7). Arrays to readers
+    (so3.FloatArray: relative_f's floats)."""
+    P: np.ndarray = FloatArray()            # eq. (7): R_CW (p_WB - p_WC)
+    R_CB: np.ndarray = FloatArray((3, 3))   # R_CW R_WB
+    R_CW: np.ndarray = FloatArray((3, 3))
+    wC: np.ndarray = FloatArray()           # object's angular velocity in C: R_CW wC_W
+    zeta: np.ndarray = FloatArray()         # eq. (6b), 6-vector
+    Cnu: np.ndarray = FloatArray()          # eq. (5): J nu + zeta = [dP/dt; angular velocity of B rel. C, in C]
+
+    @staticmethod
+    def of(r: "RelativeF") -> "Relative":
+        return Relative(*r)
+
+    @property
+    def floats(self) -> "RelativeF":
+        return RelativeF(vec(raw(self, "P")), r9(raw(self, "R_CB")), r9(raw(self, "R_CW")),
+                         vec(raw(self, "wC")), vec(raw(self, "zeta")), vec(raw(self, "Cnu")))
+
+
+class RelativeF(NamedTuple):
+    """Relative in plain floats (matrices row-major 9)."""
+    P: tuple
+    R_CB: tuple
+    R_CW: tuple
+    wC: tuple
+    zeta: tuple
+    Cnu: tuple
+
+
+@dataclass(frozen=True)
+class TdcTerms:
+    """Arrays to readers (so3.FloatArray: tdc_law's floats)."""
+    tau: np.ndarray = FloatArray()          # the requested wrench in B, eq. (26)
+    H_hat: np.ndarray = FloatArray()        # eq. (25)
+    Cmu: np.ndarray = FloatArray()          # eq. (27)
+    Cx_e: np.ndarray = FloatArray()         # [P_d - P; R_e]
+    Cxdot_e: np.ndarray = FloatArray()      # Cnu_d - Cnu
+
+
+@dataclass(frozen=True)
+class RefSample:
+    """Arrays to readers (so3.FloatArray: a reference may give plain floats)."""
+    P_d: np.ndarray = FloatArray()          # desired position of B in C [m]
+    v_d: np.ndarray = FloatArray()          # dP_d/dt [m/s]
+    a_d: np.ndarray = FloatArray()          # d2P_d/dt2 [m/s^2]
+    R_d: np.ndarray = FloatArray((3, 3))    # desired R_CB
+    w_d: np.ndarray = FloatArray()          # desired angular velocity of B relative to C, in C [rad/s]
+    dw_d: np.ndarray = FloatArray()         # its derivative [rad/s^2]
+
+    @property
+    def floats(self) -> tuple:
+        """(P_d, R_d row-major 9, Cnu_d, Cx_dd_d) in plain floats, for the law (tdc.tdc_law)."""
+        return (vec(raw(self, "P_d")), r9(raw(self, "R_d")), vec(raw(self, "v_d")) + vec(raw(self, "w_d")),
+                vec(raw(self, "a_d")) + vec(raw(self, "dw_d")))
+
+    @property
+    def Cnu_d(self) -> np.ndarray:
+        return np.concatenate((self.v_d, self.w_d))
+
+    @property
+    def Cx_dd_d(self) -> np.ndarray:
+        return np.concatenate((self.a_d, self.dw_d))
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The vectors are arrays to readers (so3.FloatArray: the filters' floats until first read)."""
+    ready: bool                  # vehicle and object both estimated
+    p_WB: np.ndarray | None = FloatArray()
+    R_WB: np.ndarray | None = FloatArray((3, 3))
+    nu: np.ndarray | None = FloatArray()
+    nu_dot: np.ndarray | None = FloatArray()        # acceleration over the last period for eq. (25); None: difference nu
+    obj: ObjectMotion | None
+    pose_age_s: float            # t - stamp of the newest accepted pose (inf before the first)
+    pose_stale: bool
+    pose_lost: bool
+    sigma_p_m: float             # predicted 1-sigma of the object's position (per axis)
+    sigma_theta_rad: float       # and of its attitude
+    H_B: np.ndarray | None = FloatArray()           # the vehicle filter's lumped term (eq. 12)
+    # the ready estimate in plain floats, as the law computes with it (step.py): (p_WB, R_WB
+    # row-major 9, nu, nu_dot or None, relative.ObjectF); None when not ready
+    floats: tuple | None = None
+
+
