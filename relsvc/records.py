@@ -2,8 +2,8 @@
 
 The replay tool must reproduce every tick bit for bit from a log, so what `step` consumed is
 logged as a plain tree of dicts, lists, floats, ints, strings and None, and read back into the
-same dataclasses and numpy arrays. JSON writes floats with repr(), which round-trips every
-finite float64 exactly.
+same dataclasses and numpy arrays (fields annotated np.ndarray or views.FloatArray). JSON
+writes floats with repr(), which round-trips every finite float64 exactly.
 
 A dataclass becomes a dict with its fields plus "_type" (its class name); numpy arrays become
 (nested) lists; tuples become lists. Decoding looks "_type" up among the dataclasses of
@@ -64,7 +64,7 @@ def decode(x: Any) -> Any:
                 continue                      # a field added later keeps its default
             v = x[f.name]
             ann = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
-            if "ndarray" in ann and isinstance(v, list):
+            if ("ndarray" in ann or "FloatArray" in ann) and isinstance(v, list):
                 kwargs[f.name] = np.array(v, dtype=float)
             else:
                 kwargs[f.name] = decode(v)

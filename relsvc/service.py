@@ -37,6 +37,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
+from relsvc.core.views import raw
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
@@ -287,8 +288,8 @@ class Service:
             elif est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
                 age = math.inf if est is None else est.pose_age_s
                 self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
-            elif out.rel is not None and math.hypot(*out.rel.P) > fs.max_relative_distance_m:
-                self._set_mode(now, FAILSAFE, f"object {math.hypot(*out.rel.P):.1f} m away "
+            elif out.rel is not None and math.hypot(*raw(out.rel, "P")) > fs.max_relative_distance_m:
+                self._set_mode(now, FAILSAFE, f"object {math.hypot(*raw(out.rel, 'P')):.1f} m away "
                                f"(limit {fs.max_relative_distance_m} m)")
 
         sent_at, sent = None, None

@@ -8,14 +8,16 @@ and compare it field by field with the logged one.
 A record: seq, t_ns, deadline_ns, state, reason, reset (the controller state was replaced by
 `disengaged_state` before this tick's step), inputs (the StepInputs given to step; encoded by
 the recorder's writer thread with relsvc.records.encode), reference, tau_req, tau_applied,
-timing, and when present error_C (the controller's view), commands, estimate. Arrays stay
-numpy arrays here: the recorder converts them on its own thread, off the control loop.
+timing, and when present error_C (the controller's view), commands, estimate. The vectors
+are the law's own float tuples (views.raw: no numpy array is made for the log), matrices as
+three rows; numpy arrays where a caller gave arrays. The recorder encodes them on its thread.
 """
 from __future__ import annotations
 
 import math
 
-from relsvc.core.so3 import R_to_quat
+from relsvc.core.so3 import quat_of9, r9
+from relsvc.core.views import raw
 
 TICK_TOPIC = "/relsvc/tick"
 
@@ -29,20 +31,27 @@ def timing_record(now: float, deadline: float, t_computed: float, sent_at: float
             "sample_age_us": None if sample_t is None else (now - sample_t) * 1e6}
 
 
+def _rows(R):
+    """A 3x3 as three rows: a row-major 9-tuple split, an array as it is."""
+    return (R[0:3], R[3:6], R[6:9]) if type(R) is tuple and len(R) == 9 else R
+
+
 def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: str, reset: bool,
                 inputs, out, sent, sent_ok: bool, timing: dict) -> tuple[dict, list]:
     """(record, transforms): the tick record and the /tf transforms of this tick, each as
     (t_ns, parent, child, p, q_wxyz) for Recorder.record_tf (the caller may write them for
     only some ticks: they are for Foxglove's 3D view, not for the analysis or the replay)."""
+    ref = out.ref
     rec = {"seq": seq, "t_ns": t_ns, "deadline_ns": deadline_ns, "state": state,
            "reason": reason, "reset": reset, "inputs": inputs,
-           "reference": {"t_ref": inputs.t_ref, "P_d": out.ref.P_d, "R_d": out.ref.R_d,
-                         "v_d": out.ref.v_d},
-           "tau_req": out.tau_req, "tau_applied": out.tau_applied, "timing": timing}
+           "reference": {"t_ref": inputs.t_ref, "P_d": raw(ref, "P_d"), "R_d": _rows(raw(ref, "R_d")),
+                         "v_d": raw(ref, "v_d")},
+           "tau_req": raw(out, "tau_req"), "tau_applied": raw(out, "tau_applied"), "timing": timing}
     tfs = []
     if out.terms is not None:
-        rec["error_C"] = {"Cx_e": out.terms.Cx_e, "Cxdot_e": out.terms.Cxdot_e, "P": out.rel.P,
-                          "R_CB": out.rel.R_CB}
+        terms, rel = out.terms, out.rel
+        rec["error_C"] = {"Cx_e": raw(terms, "Cx_e"), "Cxdot_e": raw(terms, "Cxdot_e"), "P": raw(rel, "P"),
+                          "R_CB": _rows(raw(rel, "R_CB"))}
     if out.commands is not None:
         c = out.commands
         rec["commands"] = {"manual": c.manual, "rc_pwm": c.rc_pwm, "motor_pwm": c.motor_pwm,
@@ -53,9 +62,11 @@ def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: st
              "pose_age_s": est.pose_age_s if math.isfinite(est.pose_age_s) else None,
              "pose_stale": est.pose_stale, "sigma_p_m": est.sigma_p_m}
         if est.ready:
-            e.update(p_WB=est.p_WB, q_WB=R_to_quat(est.R_WB), nu=est.nu, p_WC=est.obj.p_WC,
-                     q_WC=R_to_quat(est.obj.R_WC), v_WC=est.obj.v_WC, w_WC=est.obj.w_WC)
-            tfs.append((t_ns, "world", "body", est.p_WB, e["q_WB"]))
-            tfs.append((t_ns, "world", "object", est.obj.p_WC, e["q_WC"]))
+            obj = est.obj
+            p_WB, p_WC = raw(est, "p_WB"), raw(obj, "p_WC")
+            e.update(p_WB=p_WB, q_WB=quat_of9(r9(raw(est, "R_WB"))), nu=raw(est, "nu"), p_WC=p_WC,
+                     q_WC=quat_of9(r9(raw(obj, "R_WC"))), v_WC=raw(obj, "v_WC"), w_WC=raw(obj, "w_WC"))
+            tfs.append((t_ns, "world", "body", p_WB, e["q_WB"]))
+            tfs.append((t_ns, "world", "object", p_WC, e["q_WC"]))
         rec["estimate"] = e
     return rec, tfs

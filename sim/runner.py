@@ -83,8 +83,10 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
     diverged = None
     for k in range(n):
         t = k * dt
-        if not all(map(math.isfinite, plant.x)) or abs(plant.x[0]) + abs(plant.x[1]) + abs(plant.x[2]) > 1e4:
-            diverged = t        # the loop went unstable (e.g. the raw estimator): stop, say when
+        if not all(map(math.isfinite, plant.x)) or max(map(abs, plant.x)) > 1e4:
+            # the loop went unstable (e.g. the raw estimator): stop, say when; 10 km or 10 km/s
+            # (rad/s) is no vehicle, and stopping there keeps the plant's floats from overflowing
+            diverged = t
             break
         obj = sc.obj.motion(t)
         veh = VehicleState(plant.p_WB, plant.R_WB, plant.nu)

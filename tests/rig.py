@@ -79,7 +79,7 @@ class Rig:
                  cfg_changes=None):
         cfg, (self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port) = rig_config(cfg_changes)
         self.cfg = cfg
-        self.ticks: list = []               # (now, mode, telemetry rx time) per tick
+        self.ticks: list = []               # (now, mode, oldest telemetry rx time) per tick
         self._closed = False
         self.side = SimSide(cfg, self.mav_port, self.sim_zenoh_port, sim_cfg)
         self.sim, self.zs = self.side.sim, self.side.zs
@@ -108,8 +108,9 @@ class Rig:
         self.side.poses_on = v
 
     def _on_tick(self, svc, now):
-        att = svc.link.attitude
-        self.ticks.append((now, svc.mode, None if att is None else att.t_rx))
+        # the older of the two telemetry streams: the one whose age the failsafe watches
+        att, pos = svc.link.attitude, svc.link.position
+        self.ticks.append((now, svc.mode, None if att is None or pos is None else min(att.t_rx, pos.t_rx)))
 
     def command(self, cmd: dict) -> dict:
         return send_command(self.cfg, self.daemon_zenoh_port, cmd)

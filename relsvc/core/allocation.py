@@ -32,21 +32,31 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_right
-_mul = float.__mul__     # sum(map(_mul, a, b)): a dot product of short float rows, fast
 from dataclasses import dataclass, field
+from typing import Any, Final, Optional, Sequence
 
 import numpy as np
 
 AXES = ("X", "Y", "Z", "K", "M", "N")
-X, Y, Z, K, M, N = range(6)
+X: Final = 0
+Y: Final = 1
+Z: Final = 2
+K: Final = 3
+M: Final = 4
+N: Final = 5
 # pilot inputs of the motor library, in this order everywhere here
-ROLL, PITCH, YAW, THR, FWD, LAT = range(6)
+ROLL: Final = 0
+PITCH: Final = 1
+YAW: Final = 2
+THR: Final = 3
+FWD: Final = 4
+LAT: Final = 5
 PILOT_AXES = ("roll", "pitch", "yaw", "throttle", "forward", "lateral")
 # RC channel (1-based) of each pilot input (ArduSub radio.cpp; ardusub.md section 2)
 CHANNEL_OF = (2, 1, 4, 3, 5, 6)
 
-FRAME_VECTORED = 1          # FRAME_CONFIG 1, SUB_FRAME_VECTORED: BlueROV2, 6 thrusters
-FRAME_VECTORED_6DOF = 2     # FRAME_CONFIG 2, SUB_FRAME_VECTORED_6DOF: BlueROV2 Heavy, 8 thrusters
+FRAME_VECTORED: Final = 1          # FRAME_CONFIG 1, SUB_FRAME_VECTORED: BlueROV2, 6 thrusters
+FRAME_VECTORED_6DOF: Final = 2     # FRAME_CONFIG 2, SUB_FRAME_VECTORED_6DOF: BlueROV2 Heavy, 8 thrusters
 
 # AP_Motors6DOF factor tables (roll, pitch, yaw, throttle, forward, lateral), ardusub.md s. 3
 _HZ = ((0, 0, 1, 0, -1, 1), (0, 0, -1, 0, -1, -1), (0, 0, -1, 0, 1, 1), (0, 0, 1, 0, 1, -1))
@@ -55,7 +65,7 @@ MIX_FACTORS = {
     FRAME_VECTORED_6DOF: _HZ + ((1, -1, 0, -1, 0, 0), (-1, -1, 0, -1, 0, 0),
                                 (1, 1, 0, -1, 0, 0), (-1, 1, 0, -1, 0, 0)),
 }
-_FWD_COUPLING_DIRECTION = (-1, -1, 1, 1, 0, 0, 0, 0)
+_FWD_COUPLING_DIRECTION: Final = (-1, -1, 1, 1, 0, 0, 0, 0)
 
 # (motors, pilot inputs, wrench axes) of each mixing group, in solve order
 _GROUPS = {
@@ -67,8 +77,19 @@ _GROUPS = {
 
 _F32 = np.float32
 
+# the per-tick containers (plain tuples; fixed length where the length is fixed)
+Floats = tuple[float, ...]
+# channel offsets (pwm - 1500) in pilot-input order: ints, floats only in the ablations
+Offsets = tuple[Any, ...]
+# a command on its way: (arrival time [s], channel offsets, static thrust setpoints [N])
+_Inflight = tuple[float, Offsets, Floats]
+# a group solution: thrusts F, motor outputs y, pilot inputs u, root lambda
+_Sol = tuple[list[float], list[float], list[float], float]
+# inverse(): u, target, scales, warm starts, setpoint, lead scales
+_Inverse = tuple[list[float], list[float], Floats, Floats, list[float], Floats]
 
-def _f32_channel(x, scale, base):
+
+def _f32_channel(x: np.ndarray, scale: float, base: float) -> np.ndarray:
     """ArduSub's trunc(float32(x * scale) + base) for arrays of integers x (int16 cast)."""
     v = np.asarray(x, dtype=np.float32) * np.float32(scale) + np.float32(base)
     return np.trunc(v).astype(np.int64)
@@ -76,15 +97,20 @@ def _f32_channel(x, scale, base):
 
 @dataclass(frozen=True)
 class _Group:
-    motors: tuple
-    inputs: tuple
-    axes: tuple
-    P: tuple          # k x p: F0 = P tau_g (least-norm thrusts)
-    n: tuple          # k: null vector of T_g (empty if k == p)
-    m: tuple          # k: normal of the mixer's range (empty if k == p)
-    Apinv: tuple      # p x k: u = Apinv y
-    dirs: tuple       # MOT_n_DIRECTION of the motors
-    mn: tuple = ()    # m_i n_i
+    motors: tuple[int, ...]
+    inputs: tuple[int, ...]
+    axes: tuple[int, ...]
+    P: tuple[Floats, ...]       # k x p: F0 = P tau_g (least-norm thrusts)
+    n: Floats                   # k: null vector of T_g (empty if k == p)
+    m: Floats                   # k: normal of the mixer's range (empty if k == p)
+    Apinv: tuple[Floats, ...]   # p x k: u = Apinv y
+    dirs: tuple[int, ...]       # MOT_n_DIRECTION of the motors
+    mn: Floats = ()             # m_i n_i
+    # the inverse thrust curve (Allocation._build_curves: inv_F, inv_Y, inv_S), kept here too
+    # so that a group solve needs no lookups
+    inv_F: Floats = ()
+    inv_Y: Floats = ()
+    inv_S: Floats = ()
 
 
 @dataclass(frozen=True)
@@ -92,25 +118,25 @@ class ManualTables:
     """For one pilot gain: per target RC channel value 1100..1900, the MANUAL_CONTROL value that
     makes ArduSub produce it (or the nearest it can) and the channel it really produces."""
     gain: float
-    rpy_cmd: tuple
-    rpy_chan: tuple
-    thr_cmd: tuple
-    thr_chan: tuple
-    lo: tuple         # per pilot input: lowest channel offset from 1500 reachable
-    hi: tuple
+    rpy_cmd: tuple[int, ...]
+    rpy_chan: tuple[int, ...]
+    thr_cmd: tuple[int, ...]
+    thr_chan: tuple[int, ...]
+    lo: tuple[int, ...]         # per pilot input: lowest channel offset from 1500 reachable
+    hi: tuple[int, ...]
 
 
 @dataclass(frozen=True)
 class AllocState:
     k: int = 0                          # ticks since start; the tick's time is k * period_s
-    F: tuple = ()                       # modelled thrust of each thruster at t_k [N]
-    in_force: tuple = ()                # channel offsets (pwm - 1500) the vehicle is using
-    sp: tuple = ()                      # static thrust of in_force [N]
-    inflight: tuple = ()                # ((arrival_s, offsets, setpoints), ...) not yet read
-    lam: tuple = (0.0, 0.0)             # warm starts of the group roots
-    tables: ManualTables | None = None
+    F: Floats = ()                      # modelled thrust of each thruster at t_k [N]
+    in_force: Offsets = ()              # channel offsets (pwm - 1500) the vehicle is using
+    sp: Floats = ()                     # static thrust of in_force [N]
+    inflight: tuple[_Inflight, ...] = ()  # ((arrival_s, offsets, setpoints), ...) not yet read
+    lam: Floats = (0.0, 0.0)            # warm starts of the group roots
+    tables: Optional[ManualTables] = None
     announced: bool = False
-    lead_lp: tuple = ()                 # lag compensation: low-passed request (6) [N, N m]
+    lead_lp: Floats = ()                # lag compensation: low-passed request (6) [N, N m]
 
 
 @dataclass(frozen=True)
@@ -120,11 +146,12 @@ class ActuationCommands:
     channels: tuple         # ch1..ch6 as ArduSub will compute them [us]
     motor_pwm: tuple        # per motor, as AP_Motors6DOF will output them [us]
     tau_target: np.ndarray  # the wrench aimed at after saturation (the request where feasible)
-    saturated: tuple        # per wrench axis X..N: True if its request was reduced
-    scale: tuple            # per mixing group: the factor its request was scaled by
-    notice: str | None = None   # set once (first tick): unactuated axes
-    tau_setpoint: np.ndarray | None = None  # the static wrench aimed at: tau_target + lag lead
-    lead_scale: tuple = ()  # per mixing group: the share of the lag lead kept (1: all, 0: none)
+    saturated: tuple[Any, ...]  # per wrench axis X..N: True if its request was reduced (bool;
+                                # numpy.bool_ when the request was an array)
+    scale: Floats           # per mixing group: the factor its request was scaled by
+    notice: Optional[str] = None   # set once (first tick): unactuated axes
+    tau_setpoint: Optional[np.ndarray] = None  # the static wrench aimed at: tau_target + lag lead
+    lead_scale: Floats = ()  # per mixing group: the share of the lag lead kept (1: all, 0: none)
 
 
 @dataclass(frozen=True)
@@ -137,14 +164,14 @@ class Allocation:
                                     # positive-mixer-output direction (MOT_n_DIRECTION applied)
     curve_pwm_us: tuple             # T200 static curve at the working voltage (increasing PWM)
     curve_thrust_N: tuple
-    directions: tuple = ()          # MOT_n_DIRECTION, default all +1
+    directions: tuple[int, ...] = ()  # MOT_n_DIRECTION, default all +1
     pilot_gain: float = 0.5         # PilotGain in force (JS_GAIN_DEFAULT 0.5 at boot)
     thr_gain: float = 1.0           # JS_THR_GAIN
     fv_cplng_k: float = 1.0         # MOT_FV_CPLNG_K (vectored frame only)
     command_mode: str = "manual_control"    # or "rc_override" (full range, no pilot gain)
     period_s: float = 0.01          # control period L
     lag_s: float = 0.08             # modelled first-order thrust lag (0: none)
-    read_period_s: float | None = 0.02  # ArduSub's RC read (None: commands act on arrival)
+    read_period_s: Optional[float] = 0.02  # ArduSub's RC read (None: commands act on arrival)
     read_phase_s: float = 0.0       # time of one RC read on the allocation's clock
     latency_s: float = 0.0          # transport delay of a command
     # Lag compensation (allocate()): time constant of the lead's low-pass in units of lag_s
@@ -154,15 +181,15 @@ class Allocation:
     # half the modelled one (0.04 s against 0.08) 1.25 diverges (pitch 11.5 deg) while 2 keeps
     # 0.59 (none: 1.07); 3 costs 0.04 deg and survives no more (2 and 3 both diverge at a real
     # 0.03 s, which the uncompensated loop survives: 1.07 deg).
-    lead_filter_lags: float | None = 2.0
+    lead_filter_lags: Optional[float] = 2.0
     quantize: bool = True           # False: continuous channels and PWMs (ablation)
     limits: bool = True             # False: no channel, mixer or PWM limits (ablation)
-    _c: dict = field(default=None, repr=False, compare=False)
+    _c: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     # -- construction ------------------------------------------------------------------------
     @staticmethod
-    def from_layout(frame: int, positions, push_directions, curve_pwm_us, curve_thrust_N,
-                    **kw) -> "Allocation":
+    def from_layout(frame: int, positions: Any, push_directions: Any, curve_pwm_us: Any,
+                    curve_thrust_N: Any, **kw: Any) -> "Allocation":
         """T from thruster positions and the directions each motor pushes for a PWM above 1500
         (column i = [d_i; r_i x d_i]); with MOT_n_DIRECTION = -1 that motor's mixer output is
         reversed, so its positive-output direction is -d_i."""
@@ -176,7 +203,7 @@ class Allocation:
                           tuple(float(p) for p in curve_pwm_us),
                           tuple(float(f) for f in curve_thrust_N), **kw)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.frame not in MIX_FACTORS:
             raise ValueError(f"unsupported FRAME_CONFIG {self.frame!r}: use {FRAME_VECTORED} or "
                              f"{FRAME_VECTORED_6DOF}")
@@ -202,7 +229,7 @@ class Allocation:
             raise ValueError("read_period_s must be positive or None")
         if self.lead_filter_lags is not None and not self.lead_filter_lags > 0:
             raise ValueError("lead_filter_lags must be positive or None")
-        c = {}
+        c: dict[str, Any] = {}
         c["fac"] = fac
         if self.lead_filter_lags is not None and self.lag_s > 0.0:
             c["lead_gain"] = 1.0 / self.lead_filter_lags          # lag_s / tau_f
@@ -211,10 +238,10 @@ class Allocation:
             c["lead_gain"] = c["lead_alpha"] = 0.0
         c["Trows"] = tuple(tuple(float(v) for v in row) for row in T)
         c.update(self._build_curves())
-        groups = []
-        used_axes = set()
+        groups: list[_Group] = []
+        used_axes: set[int] = set()
         for motors, inputs, axes in _GROUPS[self.frame]:
-            groups.append(self._build_group(T, fac, motors, inputs, axes))
+            groups.append(self._build_group(T, fac, motors, inputs, axes, c))
             used_axes.update(axes)
         # the groups must not feed back: later groups may not push on earlier groups' axes
         for gi, g in enumerate(groups):
@@ -226,11 +253,12 @@ class Allocation:
         c["unactuated"] = tuple(a for a in range(6) if a not in used_axes)
         # coupling of each group's thrusts into later groups' axes
         c["coupling"] = tuple(
-            tuple(tuple(tuple(T[a, i] for i in g.motors) for a in h.axes) for h in groups[gi + 1:])
+            tuple(tuple(tuple(float(T[a, i]) for i in g.motors) for a in h.axes)
+                  for h in groups[gi + 1:])
             for gi, g in enumerate(groups))
         object.__setattr__(self, "_c", c)
 
-    def _build_curves(self) -> dict:
+    def _build_curves(self) -> dict[str, Any]:
         pwm = np.asarray(self.curve_pwm_us, float)
         F = np.asarray(self.curve_thrust_N, float)
         if pwm.ndim != 1 or pwm.shape != F.shape or len(pwm) < 4 or np.any(np.diff(pwm) <= 0):
@@ -280,8 +308,14 @@ class Allocation:
             "F_max": float(F[-1]), "F_min": float(F[0]),
         }
 
-    def _build_group(self, T, fac, motors, inputs, axes) -> _Group:
+    def _build_group(self, T: np.ndarray, fac: Any, motors: tuple[int, ...],
+                     inputs: tuple[int, ...], axes: tuple[int, ...], c: dict[str, Any]) -> _Group:
         Tg = T[np.ix_(axes, motors)]
+        inv = (c["inv_F"], c["inv_Y"], c["inv_S"])
+
+        def rows(a: np.ndarray) -> tuple[Floats, ...]:
+            return tuple(tuple(float(v) for v in row) for row in a)
+
         A = np.array([[fac[i][j] for j in inputs] for i in motors], float)
         k, p = len(motors), len(inputs)
         dirs = tuple(self.directions[i] for i in motors)
@@ -289,8 +323,8 @@ class Allocation:
             raise ValueError(f"motors {tuple(i + 1 for i in motors)} cannot produce axes "
                              f"{tuple(AXES[a] for a in axes)}")
         if k == p:
-            return _Group(motors, inputs, axes, tuple(map(tuple, np.linalg.inv(Tg))), (), (),
-                          tuple(map(tuple, np.linalg.inv(A))), dirs)
+            return _Group(motors, inputs, axes, rows(np.linalg.inv(Tg)), (), (),
+                          rows(np.linalg.inv(A)), dirs, (), *inv)
         if k != p + 1:
             raise ValueError("a mixing group must have as many motors as inputs, or one more")
         n = np.linalg.svd(Tg)[2][-1]
@@ -300,14 +334,14 @@ class Allocation:
         if np.any(mvec * n <= 1e-9):
             raise ValueError(f"motors {tuple(i + 1 for i in motors)}: geometry and mixing disagree "
                              "(the scalar root would not be monotone)")
-        return _Group(motors, inputs, axes, tuple(map(tuple, np.linalg.pinv(Tg))),
+        return _Group(motors, inputs, axes, rows(np.linalg.pinv(Tg)),
                       tuple(float(v) for v in n), tuple(float(v) for v in mvec),
-                      tuple(map(tuple, np.linalg.pinv(A))), dirs,
-                      tuple(float(a * b) for a, b in zip(mvec, n)))
+                      rows(np.linalg.pinv(A)), dirs,
+                      tuple(float(a * b) for a, b in zip(mvec, n)), *inv)
 
     # -- what the controller should know -----------------------------------------------------
     @property
-    def unactuated_axes(self) -> tuple:
+    def unactuated_axes(self) -> tuple[str, ...]:
         """Wrench axes no pilot input can command (pitch M on SUB_FRAME_VECTORED)."""
         return tuple(AXES[a] for a in self._c["unactuated"])
 
@@ -330,7 +364,8 @@ class Allocation:
         tc = np.clip(_f32_channel(zs, thr_scale, thr_base), 1100, 1900)
         targets = np.arange(1100, 1901)
 
-        def table(cmds, chans, neutral):
+        def table(cmds: np.ndarray, chans: np.ndarray, neutral: int
+                  ) -> tuple[tuple[int, ...], tuple[int, ...]]:
             idx = np.clip(np.searchsorted(chans, targets, "left"), 0, len(chans) - 1)
             prev = np.clip(idx - 1, 0, len(chans) - 1)
             pick = np.where(np.abs(chans[prev] - targets) < np.abs(chans[idx] - targets), prev, idx)
@@ -344,8 +379,8 @@ class Allocation:
 
         rpy_cmd, rpy_chan = table(xs, rc, 0)
         thr_cmd, thr_chan = table(zs, tc, 500)
-        lo = [-400] * 6
-        hi = [400] * 6
+        lo: list[int] = [-400] * 6
+        hi: list[int] = [400] * 6
         for u in (YAW, FWD, LAT):
             lo[u], hi[u] = int(rc[0]) - 1500, int(rc[-1]) - 1500
         lo[THR], hi[THR] = int(tc[0]) - 1500, int(tc[-1]) - 1500
@@ -364,11 +399,13 @@ class Allocation:
         return rest
 
     # -- the inverse, one group ----------------------------------------------------------------
-    def _inv_thrust(self, F: float, d: int):
+    def _inv_thrust(self, F: float, d: int) -> tuple[float, float]:
         """Motor output y (pre-direction, -1..1 = 1100..1900 us) giving thrust F along the
         motor's positive-output direction, and dy/dF. Linear beyond the table."""
         c = self._c
-        Ft, Yt, S = c["inv_F"], c["inv_Y"], c["inv_S"]
+        Ft: Floats = c["inv_F"]
+        Yt: Floats = c["inv_Y"]
+        S: Floats = c["inv_S"]
         x = F * d
         j = bisect_right(Ft, x) - 1
         if j < 0:
@@ -378,24 +415,31 @@ class Allocation:
         s = S[j]
         return d * (Yt[j] + (x - Ft[j]) * s), s
 
-    def _solve_group(self, g: _Group, tau_g, lam0: float):
+    def _solve_group(self, g: _Group, tau_g: list[float], lam0: float) -> _Sol:
         """Exact thrusts F, motor outputs y, pilot inputs u for the group wrench tau_g.
 
         phi(lam) = m . G(F0 + lam n) is piecewise linear and increasing: a Newton step that
         stays inside the same linear piece of every motor's curve is the exact root, so a
         warm start from the previous tick usually needs one evaluation."""
-        c = self._c
-        Ft, Yt, S = c["inv_F"], c["inv_Y"], c["inv_S"]
+        Ft, Yt, S = g.inv_F, g.inv_Y, g.inv_S
         jmax = len(S) - 1
         kk = len(g.motors)
-        F0 = [sum(map(_mul, row, tau_g)) for row in g.P]
+        # F0 = P tau_g; each row a left fold from 0 as sum() would do it
+        F0: list[float] = []
+        for row in g.P:
+            acc = 0.0
+            for q in range(len(row)):
+                acc += row[q] * tau_g[q]
+            F0.append(acc)
         dirs = g.dirs
-        rng = range(kk)
+        y: list[float]
+        F: list[float]
+        lam: float
         if not g.n:
             F = F0
             lam = 0.0
             y = []
-            for i in rng:
+            for i in range(kk):
                 d = dirs[i]
                 x = F[i] * d
                 j = bisect_right(Ft, x) - 1
@@ -403,12 +447,15 @@ class Allocation:
                 y.append(d * (Yt[j] + (x - Ft[j]) * S[j]))
         else:
             n, m, mn = g.n, g.m, g.mn
-            lam, lo, hi = lam0, -math.inf, math.inf
+            lam = lam0
+            lo = -math.inf
+            hi = math.inf
             js = [0] * kk
             y = [0.0] * kk
             for _ in range(60):
-                ph = dph = 0.0
-                for i in rng:
+                ph = 0.0
+                dph = 0.0
+                for i in range(kk):
                     d = dirs[i]
                     x = (F0[i] + lam * n[i]) * d
                     j = bisect_right(Ft, x) - 1
@@ -428,7 +475,7 @@ class Allocation:
                 new = lam - ph / dph
                 # exact if every motor stays on its linear piece
                 same = True
-                for i in rng:
+                for i in range(kk):
                     x = (F0[i] + new * n[i]) * dirs[i]
                     j = js[i]
                     if not ((j == 0 or x >= Ft[j]) and (j == jmax or x <= Ft[j + 1])):
@@ -436,7 +483,7 @@ class Allocation:
                         break
                 if same:
                     lam = new
-                    for i in rng:
+                    for i in range(kk):
                         d = dirs[i]
                         j = js[i]
                         y[i] = d * (Yt[j] + ((F0[i] + lam * n[i]) * d - Ft[j]) * S[j])
@@ -447,53 +494,74 @@ class Allocation:
                 if new == lam:
                     break
                 lam = new
-            F = [F0[i] + lam * n[i] for i in rng]
-        u = [sum(map(_mul, row, y)) for row in g.Apinv]
+            F = [F0[i] + lam * n[i] for i in range(kk)]
+        # u = Apinv y, the same left folds
+        u: list[float] = []
+        for row in g.Apinv:
+            acc = 0.0
+            for q in range(len(row)):
+                acc += row[q] * y[q]
+            u.append(acc)
         return F, y, u, lam
 
-    def _excess(self, g: _Group, y, u, lo, hi) -> float:
+    def _excess(self, g: _Group, y: list[float], u: list[float], lo: tuple[int, ...],
+                hi: tuple[int, ...]) -> float:
         """How far the group's solution is outside its limits (<= 1 inside): motor outputs
         within +-1 (no clipping, no 6DOF normalisation), pilot inputs within their range."""
         if not self.limits:
             return 0.0
-        r = max(max(y), -min(y))
-        for a, v in zip(g.inputs, u):
-            v *= 400.0
+        # max(max(y), -min(y)), with max()'s and min()'s comparisons
+        ymax = ymin = y[0]
+        for v in y:
+            if v > ymax:
+                ymax = v
+            if v < ymin:
+                ymin = v
+        r = max(ymax, -ymin)
+        inputs = g.inputs
+        for q in range(min(len(inputs), len(u))):
+            a = inputs[q]
+            v = u[q] * 400.0
             if v > 0.0:
                 h = hi[a]
-                q = v / h if h > 0 else math.inf
+                e = v / h if h > 0 else math.inf
             elif v < 0.0:
                 h = lo[a]
-                q = v / h if h < 0 else math.inf
+                e = v / h if h < 0 else math.inf
             else:
                 continue
-            if q > r:
-                r = q
+            if e > r:
+                r = e
         return r
 
-    def _scaled_solve(self, g, base, offset, lam0, lo, hi, extra=None, sol1=None):
-        """Largest s in [0, 1] with the group request s * base - offset within limits (extra:
-        an additional limit function of u, returning an excess ratio). Returns
+    def _excess_at(self, g: _Group, sol: _Sol, lo: tuple[int, ...], hi: tuple[int, ...],
+                   fj: int, fwd_lim: float) -> float:
+        """_excess, and with fj >= 0 the forward/vertical coupling limit on pilot input fj
+        (|u_fj| within fwd_lim) as an additional excess ratio."""
+        e = self._excess(g, sol[1], sol[2], lo, hi)
+        if fj >= 0:
+            e = max(e, _fwd_excess(sol[2], fj, fwd_lim))
+        return e
+
+    def _scaled_solve(self, g: _Group, base: list[float], offset: list[float], lam0: float,
+                      lo: tuple[int, ...], hi: tuple[int, ...], fj: int = -1,
+                      fwd_lim: float = 0.0, sol1: Optional[_Sol] = None
+                      ) -> tuple[Optional[float], _Sol]:
+        """Largest s in [0, 1] with the group request s * base - offset within limits (fj >= 0:
+        the additional limit |u[fj]| <= fwd_lim, see _fwd_excess). Returns
         (s, (F, y, u, lam)), or (None, the solution at s = 0) if even s = 0 is outside.
         `sol1`: the solution at s = 1 when the caller has it already."""
+        nb = len(base)
         # the common case first: the request itself is within limits
         if sol1 is None:
-            sol1 = self._solve_group(g, [b - o for b, o in zip(base, offset)], lam0)
-        e1 = self._excess(g, sol1[1], sol1[2], lo, hi)
-        if extra is not None:
-            e1 = max(e1, extra(sol1[2]))
+            sol1 = self._solve_group(g, [base[i] - offset[i] for i in range(nb)], lam0)
+        e1 = self._excess_at(g, sol1, lo, hi, fj, fwd_lim)
         if e1 <= 1.0:
             return 1.0, sol1
 
-        def at(s):
-            tg = [s * b - o for b, o in zip(base, offset)]
-            F, y, u, lam = self._solve_group(g, tg, lam0)
-            e = self._excess(g, y, u, lo, hi)
-            if extra is not None:
-                e = max(e, extra(u))
-            return e, (F, y, u, lam)
-
-        e0, sol0 = at(0.0)
+        # the solution at s and its excess
+        sol0 = self._solve_group(g, [0.0 * base[i] - offset[i] for i in range(nb)], lam0)
+        e0 = self._excess_at(g, sol0, lo, hi, fj, fwd_lim)
         if e0 > 1.0:
             return None, sol0
         # regula falsi (Illinois) on e(s) - 1 between a feasible s_lo and an infeasible s_hi
@@ -504,7 +572,8 @@ class Allocation:
             s = s_lo - f_lo * (s_hi - s_lo) / (f_hi - f_lo)
             if not s_lo < s < s_hi:
                 s = 0.5 * (s_lo + s_hi)
-            e, sol = at(s)
+            sol = self._solve_group(g, [s * base[i] - offset[i] for i in range(nb)], lam0)
+            e = self._excess_at(g, sol, lo, hi, fj, fwd_lim)
             f = e - 1.0
             if f <= 0.0:
                 s_lo, f_lo, best = s, f, sol
@@ -524,7 +593,8 @@ class Allocation:
                 break
         return s_lo, best
 
-    def inverse(self, tau_req, state: AllocState, lead=None):
+    def inverse(self, tau_req: Any, state: AllocState, lead: Optional[list[float]] = None
+                ) -> _Inverse:
         """Pilot inputs u (6, in units of 400 us of channel), the target wrench after
         saturation, the scale of each group, the new warm starts, the static wrench the
         commands aim at (the target plus what was kept of `lead`) and the share of `lead`
@@ -534,7 +604,10 @@ class Allocation:
         has priority: each group takes tau + s lead with the largest s in [0, 1] its limits
         allow, and only if the request alone is out of reach is it scaled as without lead."""
         tables = state.tables
+        lo: tuple[int, ...]
+        hi: tuple[int, ...]
         if self.command_mode == "manual_control":
+            assert tables is not None
             lo, hi = tables.lo, tables.hi
         else:
             lo, hi = (-400,) * 6, (400,) * 6
@@ -556,83 +629,119 @@ class Allocation:
             return self._inverse_uniform(tau, state, lo, hi)
         return res
 
-    def _request_first(self, tau, state, lo, hi, fwd_lim, lead):
+    def _request_first(self, tau: list[float], state: AllocState, lo: tuple[int, ...],
+                       hi: tuple[int, ...], fwd_lim: Optional[float],
+                       lead: Optional[list[float]]) -> Optional[_Inverse]:
         """_inverse_pass with the lead, unless the lead cuts the request: within a group the
         lead only takes what the request leaves, but an earlier group's lead also couples into
         later groups' axes (the horizontals sit 8.5 cm below the centre: K, M)."""
         res = self._inverse_pass(tau, state, lo, hi, fwd_lim, lead)
         if lead is not None and (res is None or _lead_may_cut(res[2], res[5])):
             plain = self._inverse_pass(tau, state, lo, hi, fwd_lim, None)
-            if res is None or (plain is not None and any(a > b for a, b in zip(plain[2], res[2]))):
+            if res is None:
                 res = plain
+            elif plain is not None:
+                ps, rs = plain[2], res[2]
+                for i in range(min(len(ps), len(rs))):
+                    if ps[i] > rs[i]:
+                        res = plain
+                        break
         return res
 
-    def _inverse_pass(self, tau, state, lo, hi, fwd_lim, lead):
+    def _inverse_pass(self, tau: list[float], state: AllocState, lo: tuple[int, ...],
+                      hi: tuple[int, ...], fwd_lim: Optional[float],
+                      lead: Optional[list[float]]) -> Optional[_Inverse]:
         c = self._c
-        groups = c["groups"]
+        groups: tuple[_Group, ...] = c["groups"]
+        coupling: tuple[tuple[tuple[Floats, ...], ...], ...] = c["coupling"]
         u = [0.0] * 6
         target = [0.0] * 6
         setpoint = [0.0] * 6
-        scales = []
-        lead_scales = []
-        lams = []
+        scales: list[float] = []
+        lead_scales: list[float] = []
+        lams: list[float] = []
         offsets = [[0.0] * len(g.axes) for g in groups]   # wrench earlier groups put on later ones
-        sol_u = {}
-        for gi, g in enumerate(groups):
-            base = [tau[a] for a in g.axes]
-            extra = None
+        sol_F: list[list[float]] = []
+        for gi in range(len(groups)):
+            g = groups[gi]
+            axes = g.axes
+            na = len(axes)
+            base = [tau[a] for a in axes]
+            # the forward/vertical coupling limit on the forward input, if this group has it
+            fj = -1
             if fwd_lim is not None and FWD in g.inputs:
                 fj = g.inputs.index(FWD)
-                lim = fwd_lim
-                extra = (lambda uu, lim=lim, fj=fj: abs(uu[fj]) / lim if lim > 0 else
-                         (math.inf if abs(uu[fj]) > 1e-12 else 0.0))
-            res = None
+            flim = 0.0 if fwd_lim is None else fwd_lim
+            res: Optional[tuple[Optional[float], _Sol]] = None
             sl = 0.0
-            request_sol = None          # the request's own solution, once solved
-            lead_g = None if lead is None else [lead[a] for a in g.axes]
-            if lead_g is not None and any(lead_g):
+            request_sol: Optional[_Sol] = None      # the request's own solution, once solved
+            lead_g: Optional[list[float]] = None
+            if lead is not None:
+                lead_g = [lead[a] for a in axes]
+            if lead_g is not None and _any_nonzero(lead_g):
                 # tau_g + sl lead_g - offset: sl = 0 is the request itself
-                sl, sol = self._scaled_solve(g, lead_g, [o - b for o, b in zip(offsets[gi], base)],
-                                             state.lam[gi], lo, hi, extra)
-                if sl is not None:
+                og = offsets[gi]
+                s_lead, sol = self._scaled_solve(g, lead_g, [og[j] - base[j] for j in range(na)],
+                                                 state.lam[gi], lo, hi, fj, flim)
+                if s_lead is not None:
+                    sl = s_lead
                     res = (1.0, sol)
                 else:
                     request_sol = sol
             if res is None:
                 sl = 0.0
-                res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, extra,
+                res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, fj, flim,
                                          sol1=request_sol)
-            if res[0] is None:
+            s_opt, (F, y, ug, lam) = res
+            if s_opt is None:
                 return None
-            s, (F, y, ug, lam) = res
+            s = s_opt
             scales.append(s)
             lead_scales.append(sl)
             lams.append(lam)
-            for j, a in enumerate(g.inputs):
-                u[a] = ug[j]
-            for j, a in enumerate(g.axes):
+            inputs = g.inputs
+            for j in range(min(len(inputs), len(ug))):
+                u[inputs[j]] = ug[j]
+            for j in range(na):
+                a = axes[j]
                 target[a] = s * base[j]
-                setpoint[a] = target[a] + (sl * lead_g[j] if sl else 0.0)
-            for hj, cpl in enumerate(c["coupling"][gi]):
-                h = groups[gi + 1 + hj]
-                for ai in range(len(h.axes)):
-                    offsets[gi + 1 + hj][ai] += sum(cc * f for cc, f in zip(cpl[ai], F))
-            sol_u[gi] = F
+                setpoint[a] = target[a] + (sl * lead_g[j] if sl and lead_g is not None else 0.0)
+            cg = coupling[gi]
+            for hj in range(len(cg)):
+                cpl = cg[hj]
+                oh = offsets[gi + 1 + hj]
+                for ai in range(len(groups[gi + 1 + hj].axes)):
+                    row = cpl[ai]
+                    acc = 0.0
+                    for q in range(min(len(row), len(F))):
+                        acc += row[q] * F[q]
+                    oh[ai] += acc
+            sol_F.append(F)
         # unactuated axes get whatever the actuated ones produce
-        for a in c["unactuated"]:
-            target[a] = setpoint[a] = sum(c["Trows"][a][i] * f for gi, F in sol_u.items()
-                                          for i, f in zip(groups[gi].motors, F))
+        unactuated: tuple[int, ...] = c["unactuated"]
+        if unactuated:
+            Trows: tuple[Floats, ...] = c["Trows"]
+            for a in unactuated:
+                Ta = Trows[a]
+                acc = 0.0
+                for gi in range(len(sol_F)):
+                    motors = groups[gi].motors
+                    Fg = sol_F[gi]
+                    for q in range(min(len(motors), len(Fg))):
+                        acc += Ta[motors[q]] * Fg[q]
+                target[a] = setpoint[a] = acc
         return u, target, tuple(scales), tuple(lams), setpoint, tuple(lead_scales)
 
-    def _inverse_uniform(self, tau, state, lo, hi):
+    def _inverse_uniform(self, tau: list[float], state: AllocState, lo: tuple[int, ...],
+                         hi: tuple[int, ...]) -> _Inverse:
         """Fallback: one factor on the whole (actuated) request, by bisection (zero is always
         feasible)."""
-        groups = self._c["groups"]
+        groups: tuple[_Group, ...] = self._c["groups"]
 
-        def at(s):
+        def at(s: float) -> Optional[tuple[list[float], dict[int, tuple[list[float], float]]]]:
             u = [0.0] * 6
             offsets = [[0.0] * len(g.axes) for g in groups]
-            Fs = {}
+            Fs: dict[int, tuple[list[float], float]] = {}
             for gi, g in enumerate(groups):
                 tg = [s * tau[a] - o for a, o in zip(g.axes, offsets[gi])]
                 F, y, ug, lam = self._solve_group(g, tg, state.lam[gi])
@@ -658,6 +767,7 @@ class Allocation:
                 s_lo, best = s, r
             if s_hi - s_lo < 1e-6:
                 break
+        assert best is not None     # s = 0 is always feasible
         u, Fs = best
         target = [s_lo * v for v in tau]
         for a in self._c["unactuated"]:
@@ -667,17 +777,25 @@ class Allocation:
                 list(target), tuple(0.0 for _ in groups))
 
     # -- commands ------------------------------------------------------------------------------
-    def commands_for(self, u, tables: ManualTables | None):
+    def commands_for(self, u: Sequence[float], tables: Optional[ManualTables]
+                     ) -> tuple[Offsets, tuple[Any, ...], tuple[Any, ...]]:
         """Pilot inputs -> (channel offsets the vehicle will use, MANUAL_CONTROL, RC override).
 
         The channel wanted is rounded to the nearest microsecond and the MANUAL_CONTROL value
         chosen that makes ArduSub's truncating float32 formula land on it exactly."""
         mc = self.command_mode == "manual_control"
         if self.quantize and self.limits:
-            fl = math.floor
-            cv = [min(max(int(fl(v * 400.0 + 0.5)), -400), 400) + 400 for v in u]  # 1100..1900 -> 0..800
-            r0, p0, y0, t0, f0, l0 = cv
+            # 1100..1900 -> 0..800
+            r0 = _channel_index(u[ROLL])
+            p0 = _channel_index(u[PITCH])
+            y0 = _channel_index(u[YAW])
+            t0 = _channel_index(u[THR])
+            f0 = _channel_index(u[FWD])
+            l0 = _channel_index(u[LAT])
+            offs: tuple[int, int, int, int, int, int]
+            manual: tuple[int, int, int, int, int, int]
             if mc:
+                assert tables is not None
                 rcm, rch, tcm, tch = tables.rpy_cmd, tables.rpy_chan, tables.thr_cmd, tables.thr_chan
                 offs = (r0 - 400, p0 - 400, rch[y0] - 1500, tch[t0] - 1500, rch[f0] - 1500,
                         rch[l0] - 1500)
@@ -688,8 +806,13 @@ class Allocation:
             rc = (1500 + offs[1], 1500 + offs[0], 1500 + offs[3], 1500 + offs[2], 1500 + offs[4],
                   1500 + offs[5], 65535, 65535)
             return offs, manual, rc
-        offs = [0] * 6
-        manual = [0, 0, 500, 0, 0, 0]
+        return self._commands_ablation(u, tables, mc)
+
+    def _commands_ablation(self, u: Sequence[float], tables: Optional[ManualTables], mc: bool
+                           ) -> tuple[Offsets, tuple[Any, ...], tuple[Any, ...]]:
+        """commands_for() without quantization and/or limits (ablations)."""
+        offs: list[Any] = [0] * 6
+        manual: list[Any] = [0, 0, 500, 0, 0, 0]
         if mc and tables is not None:
             g32 = float(_F32(tables.gain))
             rpy_scale = float(_F32(0.4 * g32))
@@ -706,7 +829,7 @@ class Allocation:
                 offs[a] = want
                 if mc:
                     scale = rpy_scale if a in (YAW, FWD, LAT) else thr_scale if a == THR else 1.0
-                    cmd = want / scale + (500.0 if a == THR else 0.0)
+                    cmd: Any = want / scale + (500.0 if a == THR else 0.0)
                     if self.quantize:   # unlimited but integer: the int16 ArduSub would truncate
                         cmd = int(math.floor(cmd + 0.5))
                         base = 1500 if a != THR else int(_F32(1500) - _F32(500) * _F32(thr_scale))
@@ -716,6 +839,7 @@ class Allocation:
                 continue
             cval = min(max(int(math.floor(want + 0.5)) + 1500, 1100), 1900)
             if mc:
+                assert tables is not None
                 j = cval - 1100
                 if a in (YAW, FWD, LAT):
                     cmd, got = tables.rpy_cmd[j], tables.rpy_chan[j]
@@ -734,31 +858,51 @@ class Allocation:
         return tuple(offs), tuple(manual), tuple(rc)
 
     # -- the forward model -------------------------------------------------------------------
-    def motor_pwms(self, offs) -> tuple:
+    def motor_pwms(self, offs: Sequence[Any]) -> tuple[Any, ...]:
         """Channel offsets (pwm - 1500, roll..lateral) -> motor PWMs, as AP_Motors6DOF in
         MANUAL mode. Exact integer arithmetic while nothing clips (outputs are then sums of
         +-1 times channel offsets); the float32 formulas when it does."""
-        fac = self._c["fac"]
-        dirs = self.directions
+        if self.quantize and self.limits:
+            # integer channel offsets (a quantized chain has nothing else)
+            return self._motor_pwms_int(offs[0], offs[1], offs[2], offs[3], offs[4], offs[5])
         if self.limits:     # norm_input is constrained to -1..1 (an RC override may exceed)
             offs = [o if -400 <= o <= 400 else (400 if o > 0 else -400) for o in offs]
-        if self.quantize and self.limits:
-            o0, o1, o2, o3, o4, o5 = offs
-            ys = [r[0] * o0 + r[1] * o1 + r[2] * o2 + r[3] * o3 + r[4] * o4 + r[5] * o5 for r in fac]
-            clip = any(abs(v) > 400 for v in ys)
-            if self.frame == FRAME_VECTORED:
-                lim = 400.0 - self.fv_cplng_k * abs(offs[THR])
-                clip = clip or abs(offs[FWD]) > lim
-            if not clip:
-                return tuple(1500 + d * v for d, v in zip(dirs, ys))
-            return self._motor_pwms_f32(offs)
         # ablations: continuous / unlimited, in float64
         norm = [o / 400.0 for o in offs]
         out = self._mix_float(norm)
         return tuple((1500.0 + 400.0 * o) if not self.quantize else int(1500.0 + 400.0 * o)
                      for o in out)
 
-    def _mix_float(self, nrm):
+    def _motor_pwms_int(self, o0: int, o1: int, o2: int, o3: int, o4: int, o5: int
+                        ) -> tuple[int, ...]:
+        """motor_pwms() of a quantized chain with limits, on integer channel offsets."""
+        # norm_input is constrained to -1..1 (an RC override may exceed)
+        o0 = _clamp400(o0)
+        o1 = _clamp400(o1)
+        o2 = _clamp400(o2)
+        o3 = _clamp400(o3)
+        o4 = _clamp400(o4)
+        o5 = _clamp400(o5)
+        fac: tuple[tuple[int, ...], ...] = self._c["fac"]
+        dirs = self.directions
+        ys: list[int] = []
+        clip = False
+        for r in fac:
+            v = r[0] * o0 + r[1] * o1 + r[2] * o2 + r[3] * o3 + r[4] * o4 + r[5] * o5
+            if abs(v) > 400:
+                clip = True
+            ys.append(v)
+        if self.frame == FRAME_VECTORED:
+            lim = 400.0 - self.fv_cplng_k * abs(o3)
+            clip = clip or abs(o4) > lim
+        if not clip:
+            pw: list[int] = []
+            for i in range(min(len(dirs), len(ys))):
+                pw.append(1500 + dirs[i] * ys[i])
+            return tuple(pw)
+        return self._motor_pwms_f32([o0, o1, o2, o3, o4, o5])
+
+    def _mix_float(self, nrm: list[float]) -> list[float]:
         fac = self._c["fac"]
         dirs = self.directions
         lim_on = self.limits
@@ -783,7 +927,7 @@ class Allocation:
             out = [min(max(o, -1.0), 1.0) for o in out]
         return out
 
-    def _motor_pwms_f32(self, offs) -> tuple:
+    def _motor_pwms_f32(self, offs: list[int]) -> tuple[int, ...]:
         """The clipped / normalised cases in float32, following AP_Motors6DOF's expressions."""
         f = np.array(self._c["fac"], dtype=np.float32)
         nrm = [_F32(o) / _F32(400) for o in offs]
@@ -812,13 +956,16 @@ class Allocation:
             out = np.clip(rev * (rpy + (thr * f[:, 3] + fwi * f[:, 4] + lt * f[:, 5])), -one, one)
         return tuple(int(_F32(1500) + o * _F32(400)) for o in out)
 
-    def static_thrust(self, pwms) -> tuple:
+    def static_thrust(self, pwms: Sequence[Any]) -> Floats:
         """T200 thrust [N] of each motor along its positive-output direction."""
         c = self._c
         dirs = self.directions
         if self.quantize and self.limits:
-            tab = c["fwd_int"]
-            return tuple(d * tab[int(p) - 1100] for d, p in zip(dirs, pwms))
+            tab: Floats = c["fwd_int"]
+            res: list[float] = []
+            for i in range(min(len(dirs), len(pwms))):
+                res.append(dirs[i] * tab[int(pwms[i]) - 1100])
+            return tuple(res)
         cp, cF = c["curve_p"], c["curve_F"]
         res = []
         for d, p in zip(dirs, pwms):
@@ -830,7 +977,7 @@ class Allocation:
             res.append(d * v)
         return tuple(res)
 
-    def static_wrench(self, pwms) -> np.ndarray:
+    def static_wrench(self, pwms: Sequence[Any]) -> np.ndarray:
         """The steady-state wrench of a set of motor PWMs (no lag)."""
         Fs = self.static_thrust(pwms)
         return np.array([sum(a * f for a, f in zip(row, Fs)) for row in self._c["Trows"]])
@@ -840,7 +987,8 @@ class Allocation:
         return self.static_wrench(self.motor_pwms(tuple(o - 1500 for o in _offsets_of(commands))))
 
     # -- the protocol --------------------------------------------------------------------------
-    def allocate(self, state: AllocState, tau_req, pilot_gain: float | None = None):
+    def allocate(self, state: AllocState, tau_req: Any, pilot_gain: Optional[float] = None
+                 ) -> tuple[AllocState, ActuationCommands, np.ndarray]:
         """One control tick: invert tau_req into commands and predict the mean wrench they
         deliver over [t_k, t_k + period_s] (50 Hz read, lag, everything).
 
@@ -862,55 +1010,61 @@ class Allocation:
         delivered, lead included (equations.md: tau(t-L) is the wrench produced)."""
         if pilot_gain is not None and self.command_mode == "manual_control" and \
                 (state.tables is None or pilot_gain != state.tables.gain):
-            state = _replace(state, tables=self.manual_tables(float(pilot_gain)))
-        Tr = self._c["Trows"]
+            state = _replace(state, self.manual_tables(float(pilot_gain)))
+        c = self._c
+        Tr: tuple[Floats, ...] = c["Trows"]
         L = self.period_s
         t0 = state.k * L
         t1 = t0 + L
-        lead = None
+        tau = [float(v) for v in tau_req]
+        lead: Optional[list[float]] = None
         ylp = state.lead_lp
-        if self._c["lead_gain"] > 0.0:
+        kg: float = c["lead_gain"]
+        if kg > 0.0:
             if not ylp:
                 ylp = (0.0,) * 6                 # at rest: nothing asked before
-            kg = self._c["lead_gain"]
-            lead = [kg * (float(t) - y) for t, y in zip(tau_req, ylp)]
-        u, target, scales, lams, setpoint, lead_scales = self.inverse(tau_req, state, lead)
+            lead = [kg * (tau[i] - ylp[i]) for i in range(min(len(tau), len(ylp)))]
+        u, target, scales, lams, setpoint, lead_scales = self.inverse(tau, state, lead)
         offs, manual, rc = self.commands_for(u, state.tables)
         pwms = self.motor_pwms(offs)
         sp_new = self.static_thrust(pwms)
-        queue = list(state.inflight) + [(t0 + self.latency_s, offs, sp_new)]
+        queue = list(state.inflight)
+        queue.append((t0 + self.latency_s, offs, sp_new))
         F = list(state.F)
         acc = [0.0] * len(F)
         in_force, sp = self._walk(F, state.in_force, state.sp, queue, t0, t1, acc)
         Fm = [a / L for a in acc]
-        tau_applied = np.array([sum(map(_mul, row, Fm)) for row in Tr])
-        sat = [False] * 6
-        for gi, g in enumerate(self._c["groups"]):
+        tau_applied = np.array([_dot(row, Fm) for row in Tr])
+        # bool, or numpy.bool_ when tau_req is an array (the comparison is made on tau_req)
+        sat: list[Any] = [False] * 6
+        groups: tuple[_Group, ...] = c["groups"]
+        for gi in range(len(groups)):
             if scales[gi] < 1.0:
-                for a in g.axes:
+                for a in groups[gi].axes:
                     sat[a] = tau_req[a] != 0.0
-        sat = tuple(sat)
         notice = None
-        if not state.announced and self._c["unactuated"]:
+        if not state.announced and c["unactuated"]:
             notice = (f"FRAME_CONFIG {self.frame}: axis {', '.join(self.unactuated_axes)} is not "
                       "actuated; requests on it are ignored and it takes what the other axes produce")
-        cmds = ActuationCommands(manual, rc, tuple(rc[:6]), pwms, np.array(target), sat, scales,
+        cmds = ActuationCommands(manual, rc, rc[:6], pwms, np.array(target), tuple(sat), scales,
                                  notice, np.array(setpoint), lead_scales)
         if lead is not None:
             # the lead's low-pass follows the request as the allocation could take it (after
             # saturation), so that a saturated stretch leaves no lead behind it
-            a = self._c["lead_alpha"]
-            ylp = tuple(y + a * (t - y) for y, t in zip(ylp, target))
+            al: float = c["lead_alpha"]
+            ylp = tuple([ylp[i] + al * (target[i] - ylp[i])
+                         for i in range(min(len(ylp), len(target)))])
         new_state = AllocState(state.k + 1, tuple(F), in_force, sp, tuple(queue), lams,
                                state.tables, True, ylp)
         return new_state, cmds, tau_applied
 
-    def _walk(self, F, in_force, sp, queue, t_from, t_to, acc):
+    def _walk(self, F: list[float], in_force: Offsets, sp: Floats, queue: list[_Inflight],
+              t_from: float, t_to: float, acc: list[float]) -> tuple[Offsets, Floats]:
         """Run the modelled chain over [t_from, t_to): the commands in `queue` (arrival order)
         are taken up at each RC read (or on arrival), the newest winning; F (modified in
         place) follows the setpoints through the lag, acc (added to) gets its integral.
         Returns the (in_force, sp) in force at t_to; `queue` keeps what was not read."""
-        events = []
+        events: list[float] = []
         rp = self.read_period_s
         if rp is None:
             events = [q[0] for q in queue if q[0] < t_to - 1e-12]
@@ -928,7 +1082,7 @@ class Allocation:
             if te > tcur:
                 _lag_segment(F, sp, te - tcur, lag, acc)
                 tcur = te
-            newest = None
+            newest: Optional[_Inflight] = None
             while queue and queue[0][0] <= te + 1e-12:
                 newest = queue.pop(0)
             if newest is not None:
@@ -938,16 +1092,57 @@ class Allocation:
         return in_force, sp
 
 
-def _lead_may_cut(scales, lead_scales) -> bool:
+def _dot(row: Floats, v: list[float]) -> float:
+    """sum(a * b for a, b in zip(row, v)): the left fold from 0 that sum() makes."""
+    acc = 0.0
+    for i in range(min(len(row), len(v))):
+        acc += row[i] * v[i]
+    return acc
+
+
+def _any_nonzero(v: list[float]) -> bool:
+    """any(v) on floats."""
+    for x in v:
+        if x != 0.0:
+            return True
+    return False
+
+
+def _channel_index(v: float) -> int:
+    """Pilot input (units of 400 us) -> channel rounded to 1 us, 1100..1900 as 0..800."""
+    return min(max(int(math.floor(v * 400.0 + 0.5)), -400), 400) + 400
+
+
+def _clamp400(o: int) -> int:
+    """An integer channel offset constrained to -400..400 (norm_input within -1..1)."""
+    return o if -400 <= o <= 400 else (400 if o > 0 else -400)
+
+
+def _fwd_excess(u: list[float], fj: int, lim: float) -> float:
+    """The forward/vertical coupling limit as an excess ratio: |u[fj]| against lim."""
+    return (abs(u[fj]) / lim if lim > 0 else
+            (math.inf if abs(u[fj]) > 1e-12 else 0.0))
+
+
+def _lead_may_cut(scales: Floats, lead_scales: Floats) -> bool:
     """Whether a pass without the lead could keep more of the request: only if a group that
     took some lead (its thrusts then differ from the plain pass's) comes before a group whose
     request was scaled. A group that took none solved exactly the plain pass's request, so
     the plain pass would repeat it (it was half the cost of a saturated tick: 18-40 group
     solves instead of 9-20)."""
-    return any(lead_scales[i] > 0.0 and min(scales[i + 1:]) < 1.0 for i in range(len(scales) - 1))
+    for i in range(len(scales) - 1):
+        if lead_scales[i] > 0.0:
+            # min(scales[i + 1:]) < 1.0, with min()'s comparisons
+            lowest = scales[i + 1]
+            for j in range(i + 2, len(scales)):
+                if scales[j] < lowest:
+                    lowest = scales[j]
+            if lowest < 1.0:
+                return True
+    return False
 
 
-def _lag_segment(F, sp, h, lag, acc):
+def _lag_segment(F: list[float], sp: Floats, h: float, lag: float, acc: list[float]) -> None:
     """First-order lag over h with constant setpoints: F <- sp + (F - sp) e^{-h/lag};
     acc += integral of F over the segment (exact)."""
     if lag <= 0.0:
@@ -963,12 +1158,13 @@ def _lag_segment(F, sp, h, lag, acc):
         F[i] = sp[i] + d * e
 
 
-def _replace(state: AllocState, **kw) -> AllocState:
-    d = {f: getattr(state, f) for f in state.__dataclass_fields__}
-    d.update(kw)
-    return AllocState(**d)
+def _replace(state: AllocState, tables: Optional[ManualTables]) -> AllocState:
+    """state with other pilot-gain tables (the constructor: no dataclasses.replace per tick)."""
+    return AllocState(state.k, state.F, state.in_force, state.sp, state.inflight, state.lam,
+                      tables, state.announced, state.lead_lp)
 
 
-def _offsets_of(commands: ActuationCommands):
+def _offsets_of(commands: ActuationCommands) -> tuple[Any, ...]:
     """Channel values in pilot-input order (roll, pitch, yaw, throttle, forward, lateral)."""
-    return tuple(commands.channels[CHANNEL_OF[a] - 1] for a in range(6))
+    ch = commands.channels      # ch1..ch6; CHANNEL_OF = (2, 1, 4, 3, 5, 6)
+    return (ch[1], ch[0], ch[3], ch[2], ch[4], ch[5])

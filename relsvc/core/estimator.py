@@ -107,22 +107,44 @@ coast_accel_after_s (Singer-like coasting), the prediction stops advancing after
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from operator import add
-from typing import NamedTuple
+from typing import Any, Final, NamedTuple, Optional, Tuple, Union, cast
 
 import numpy as np
 
 from .views import Estimate, ObjectF  # noqa: F401 (Estimate re-exported)
-from .so3 import exp9, log9, mm, mmt, mtv, mv, ortho9, quat9
+from .so3 import M9, V3, V6, exp9, log9, mm, mmt, mtv, mv, ortho9, quat9
+
+# plain-float shapes (V3, V6 and the row-major 3x3 M9 from so3.py)
+V4 = Tuple[float, float, float, float]
+P3 = Tuple[float, float, float]              # a vehicle axis's covariance (P_nn, P_nH, P_HH)
+P6x3 = Tuple[P3, P3, P3, P3, P3, P3]
+S6 = Tuple[float, float, float, float, float, float]           # symmetric 3x3, 6 distinct
+S10 = Tuple[float, float, float, float, float, float, float, float, float, float]   # 4x4, 10
+F4 = Tuple[V4, V4, V4, V4]                    # the wave transition, rows
+X4 = Tuple[V3, V3, V3, V3]                    # four 3-vectors (value and its rates)
+HistEntry = Tuple[float, V3, M9, V6]          # (t, p_odo, R_WB, nu)
+Hist = Tuple[HistEntry, ...]
+Counts = Tuple[int, ...]
+Corr = Tuple[int, float, float]               # (axis, dnu, dH)
+PoseSample = Tuple[float, V3, M9]             # (t, p_W, R_WC)
+AttSample = Tuple[float, M9, V3]              # (t, R_WB, w_B)
+PosSample = Tuple[float, V3, V3]              # (t, p_W, v_W)
+Pred = Tuple[V3, V3, V3, M9, V3, V3, float, float]   # p, v, a, R, w, dw, sigma_p, sigma_theta
+Out = Tuple[float, V3, V3, M9, V3]            # the output stage: (t, p, v, R, w)
 
 STREAMS = ("attitude", "position", "pose")
 REASONS = ("malformed", "nonfinite", "not_rotation", "future", "stale", "out_of_order")
-_NR = len(REASONS)
-_DEG = math.pi / 180.0
-_I9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
-_Z3 = (0.0, 0.0, 0.0)
+_NR: Final = len(REASONS)
+_DEG: Final = math.pi / 180.0
+# (not Final: mypyc leaves a Final fixed-length tuple of floats unset, "value for final name
+# ... was not set" at its first use)
+_I9: M9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+_Z3: V3 = (0.0, 0.0, 0.0)
+_Z6: V6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+_Estimate: Final[Any] = Estimate   # its vector fields take the floats as they are (views.FloatArray)
 
 @dataclass(frozen=True)
 class EstimatorParams:
@@ -133,7 +155,7 @@ class EstimatorParams:
     # default is the BlueROV2 Heavy of Wu 2018 (shared/reference/bluerov2.md 1a: m 11.5 kg,
     # I 0.16 kg m^2, added mass 5.5/12.7/14.57 kg, 0.12 kg m^2); None: the law's Mbar, which
     # the module docstring shows to be far too small for this filter.
-    model_inertia: tuple | None = (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)
+    model_inertia: Sequence[float] | None = (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)
     # vehicle telemetry, as the filter assumes it (sim/sensors.py defaults)
     telemetry_rate_hz: float = 50.0
     velocity_noise_m_s: float = 0.02
@@ -162,7 +184,7 @@ class EstimatorParams:
     drift_ang_rad_s2: float = 0.001
     wave_adapt_tau_s: float = 20.0      # memory of the period estimate; 0: keep wave_period_s
     wave_track_tau_s: float = 4.0       # the slow mean the period tracker measures deviations from
-    wave_period_range_s: tuple = (3.0, 30.0)
+    wave_period_range_s: Sequence[float] = (3.0, 30.0)
     # output stage: the pose handed to the law follows the filter's with this time constant
     # while its velocity is the pose's own derivative (see _follow); 0 disables it
     output_tau_s: float = 0.45
@@ -179,7 +201,7 @@ class EstimatorParams:
     coast_accel_tau_s: float = 0.3
     history_s: float = 0.6
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.vehicle_model not in ("kf", "raw"):
             raise ValueError(f"estimator.vehicle_model {self.vehicle_model!r}: 'kf' or 'raw'")
         if self.object_model not in ("kf", "kf4", "wave", "poly", "raw"):
@@ -218,9 +240,16 @@ class EstimatorParams:
         return max(2, int(round(self.history_s / self.L)) + 1)
 
     @cached_property
-    def model(self) -> tuple:
+    def model(self) -> tuple[V6, V6]:
         """(inertia, H random-walk intensity) of the twist filter when model_inertia is set."""
+        assert self.model_inertia is not None
         return _model(self, self.model_inertia)
+
+    @cached_property
+    def period_range(self) -> tuple[float, float]:
+        """wave_period_range_s as two floats (config may give a list)."""
+        lo, hi = self.wave_period_range_s
+        return float(lo), float(hi)
 
     @staticmethod
     def raw() -> "EstimatorParams":
@@ -232,63 +261,63 @@ class EstimatorParams:
 
 class VehicleFilter(NamedTuple):
     t: float                 # time of the state (last tick)
-    nu: tuple                # body twist estimate, 6
-    H: tuple                 # eq. (12) lumped term per axis, 6 [N, N m]
-    P: tuple                 # per-axis covariance (P_nn, P_nH, P_HH), 6 triples
-    R: tuple                 # R_WB, 9
-    bg: tuple                # rate bias estimate, 3 [rad/s]
-    p_odo: tuple             # integral of R v: the frame the object is tracked in (body mode)
-    off: tuple               # LOCAL_POSITION_NED - p_odo, followed slowly
+    nu: V6                   # body twist estimate, 6
+    H: V6                    # eq. (12) lumped term per axis, 6 [N, N m]
+    P: P6x3                  # per-axis covariance (P_nn, P_nH, P_HH), 6 triples
+    R: M9                    # R_WB, 9
+    bg: V3                   # rate bias estimate, 3 [rad/s]
+    p_odo: V3                # integral of R v: the frame the object is tracked in (body mode)
+    off: V3                  # LOCAL_POSITION_NED - p_odo, followed slowly
     t_att: float             # newest accepted attitude stamp
     t_pos: float
     have_att: bool
     have_vel: bool
-    nu_dot: tuple            # model acceleration over the last period, 6
+    nu_dot: V6               # model acceleration over the last period, 6
 
 
 class ObjectKF(NamedTuple):
     t: float                 # time of the state = newest accepted measurement
-    p: tuple
-    v: tuple
-    a: tuple
-    Pp: tuple                # shared per-axis 3x3 covariance (00, 01, 02, 11, 12, 22)
-    R: tuple                 # R_WC
-    w: tuple                 # in W
-    dw: tuple
-    PR: tuple
+    p: V3
+    v: V3
+    a: V3
+    Pp: S6                   # shared per-axis 3x3 covariance (00, 01, 02, 11, 12, 22)
+    R: M9                    # R_WC
+    w: V3                    # in W
+    dw: V3
+    PR: S6
 
 
 class ObjectPoly(NamedTuple):
     t: float                 # newest sample time (the fit's origin)
-    buf: tuple               # ((t, p, R), ...) within the window
-    c: tuple                 # (p0, v, a) at t, 3-tuples
-    Rref: tuple
-    cr: tuple                # (phi0, w, dw)
-    sig: tuple               # (x^T (X^T X)^-1 x evaluated needs the inverse) -> the 3x3 inverse, 9
+    buf: Tuple[PoseSample, ...]   # ((t, p, R), ...) within the window
+    c: Tuple[V3, V3, V3]     # (p0, v, a) at t, 3-tuples
+    Rref: M9
+    cr: Tuple[V3, V3, V3]    # (phi0, w, dw)
+    sig: M9                  # (x^T (X^T X)^-1 x evaluated needs the inverse) -> the 3x3 inverse, 9
 
 
 class ObjectRaw(NamedTuple):
     t: float
-    buf: tuple               # last three ((t, p_W, R_WC))
-    p: tuple
-    v: tuple
-    a: tuple
-    R: tuple
-    w: tuple
-    dw: tuple
+    buf: Tuple[PoseSample, ...]   # last three ((t, p_W, R_WC))
+    p: V3
+    v: V3
+    a: V3
+    R: M9
+    w: V3
+    dw: V3
 
 
 class EstimatorState(NamedTuple):
     t: float                 # last update instant
-    veh: object              # VehicleFilter | None
-    hist: tuple              # ((t, p_odo, R_WB), ...) newest last
-    obj: object              # ObjectKF | ObjectPoly | ObjectRaw | None
+    veh: Optional[VehicleFilter]
+    hist: Hist               # ((t, p_odo, R_WB, nu), ...) newest last
+    obj: Optional[ObjectModel]   # ObjectKF | ObjectKFn | ObjectWave | ObjectPoly | ObjectRaw
     t_pose: float            # newest accepted pose stamp
-    counts: tuple            # rejections, len(STREAMS) * len(REASONS)
-    accepted: tuple          # accepted samples per stream
-    raw_att: object          # newest accepted samples (raw vehicle model)
-    raw_pos: object
-    out: object = None       # (t, p, v, R, w): the output stage's pose and its rates
+    counts: Counts           # rejections, len(STREAMS) * len(REASONS)
+    accepted: Counts         # accepted samples per stream
+    raw_att: Optional[AttSample]   # newest accepted samples (raw vehicle model)
+    raw_pos: Optional[PosSample]
+    out: Optional[Out] = None      # (t, p, v, R, w): the output stage's pose and its rates
 
 
 def initial_state(params: EstimatorParams | None = None) -> EstimatorState:
@@ -296,30 +325,31 @@ def initial_state(params: EstimatorParams | None = None) -> EstimatorState:
                           (0,) * len(STREAMS), None, None)
 
 
-def rejections(state: EstimatorState) -> dict:
+def rejections(state: EstimatorState) -> dict[str, int]:
     """{'pose.stale': n, ...} for every stream and reason (zeros included)."""
     return {f"{s}.{r}": state.counts[i * _NR + j]
             for i, s in enumerate(STREAMS) for j, r in enumerate(REASONS)}
 
 
-def accepted(state: EstimatorState) -> dict:
+def accepted(state: EstimatorState) -> dict[str, int]:
     return dict(zip(STREAMS, state.accepted))
 
 
 # ------------------------------------------------------------------------------------------
 # sample checks: each returns a reason index or -1 and the converted fields
 
-def _fin(*xs) -> bool:
-    for x in xs:
-        if not math.isfinite(x):
-            return False
-    return True
+def _fin3(v: V3) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
 
 
-_F64 = np.dtype(np.float64)
+def _fin4(v: V4) -> bool:
+    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2]) and math.isfinite(v[3])
 
 
-def _vec(a, n):
+_F64: Final[Any] = np.dtype(np.float64)
+
+
+def _vec(a: Any, n: int) -> tuple[float, ...]:
     if type(a) is np.ndarray and a.dtype is _F64 and a.shape == (n,):
         return tuple(a.tolist())         # the decoders' and sensors' own form: no copy
     v = np.asarray(a, dtype=float).reshape(-1)
@@ -328,32 +358,43 @@ def _vec(a, n):
     return tuple(v.tolist())
 
 
-def _check_time(t, t_rx, t_now, t_last, max_age, tol):
+def _vec3(a: Any) -> V3:
+    x, y, z = _vec(a, 3)
+    return (x, y, z)
+
+
+def _vec4(a: Any) -> V4:
+    w, x, y, z = _vec(a, 4)
+    return (w, x, y, z)
+
+
+def _check_time(t: object, t_rx: object, t_now: float, t_last: float, max_age: float, tol: float) -> int:
     if not isinstance(t, (int, float)) or not isinstance(t_rx, (int, float)):
         return 0
-    if not _fin(t, t_rx):
+    ts, trx = float(t), float(t_rx)     # exact for stamps; the comparisons below are unchanged
+    if not (math.isfinite(ts) and math.isfinite(trx)):
         return 1
-    if t > t_now + tol or t > t_rx + tol:
+    if ts > t_now + tol or ts > trx + tol:
         return 3
-    if t_now - t > max_age:
+    if t_now - ts > max_age:
         return 4
-    if t <= t_last:
+    if ts <= t_last:
         return 5
     return -1
 
 
-def _check_quat(q, tol):
+def _check_quat(q: V4, tol: float) -> bool:
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     return abs(n - 1.0) <= tol
 
 
-def _parse_att(s, t_now, t_last, prm):
+def _parse_att(s: Any, t_now: float, t_last: float, prm: EstimatorParams) -> tuple[int, AttSample | None]:
     try:
         t, t_rx = s.t, s.t_rx
-        q, w = _vec(s.q_WB, 4), _vec(s.w_B, 3)
+        q, w = _vec4(s.q_WB), _vec3(s.w_B)
     except (AttributeError, TypeError, ValueError):
         return 0, None
-    if not _fin(*q, *w):
+    if not (_fin4(q) and _fin3(w)):
         return 1, None
     r = _check_time(t, t_rx, t_now, t_last, prm.max_telemetry_age_s, prm.future_tolerance_s)
     if r == 1 or r == 0:
@@ -363,46 +404,53 @@ def _parse_att(s, t_now, t_last, prm):
     return r, (float(t), quat9(q), w)
 
 
-def _parse_pos(s, t_now, t_last, prm):
+def _parse_pos(s: Any, t_now: float, t_last: float, prm: EstimatorParams) -> tuple[int, PosSample | None]:
     try:
         t, t_rx = s.t, s.t_rx
-        p, v = _vec(s.p_W, 3), _vec(s.v_W, 3)
+        p, v = _vec3(s.p_W), _vec3(s.v_W)
     except (AttributeError, TypeError, ValueError):
         return 0, None
-    if not _fin(*p, *v):
+    if not (_fin3(p) and _fin3(v)):
         return 1, None
     r = _check_time(t, t_rx, t_now, t_last, prm.max_telemetry_age_s, prm.future_tolerance_s)
     return r, (float(t), p, v)
 
 
-def _parse_pose(s, t_now, t_last, prm):
+def _parse_pose(s: Any, t_now: float, t_last: float, prm: EstimatorParams
+                ) -> tuple[int, tuple[float, str, V3, M9] | None]:
     try:
         t, t_rx, frame = s.t, s.t_rx, s.frame
-        p, q = _vec(s.p, 3), _vec(s.q, 4)
+        p, q = _vec3(s.p), _vec4(s.q)
     except (AttributeError, TypeError, ValueError):
         return 0, None
     if frame not in ("body", "world"):
         return 0, None
-    if not _fin(*p, *q):
+    if not (_fin3(p) and _fin4(q)):
         return 1, None
     r = _check_time(t, t_rx, t_now, t_last, prm.max_pose_age_s, prm.future_tolerance_s)
     if r == 1 or r == 0:
         return r, None
     if not _check_quat(q, prm.quat_norm_tolerance):
         return 2, None
-    return r, (float(t), frame, p, quat9(q))
+    return r, (float(t), "body" if frame == "body" else "world", p, quat9(q))
 
 
 # ------------------------------------------------------------------------------------------
 # vehicle
 
-def _model(prm: EstimatorParams, Mbar):
+def _model(prm: EstimatorParams, Mbar: Sequence[float]) -> tuple[V6, V6]:
     """The twist filter's inertia (6 floats) and its H random-walk intensity q_H."""
-    Mb = tuple(map(float, Mbar))
+    Mb = _v6(Mbar)
     return Mb, _veh_noise(prm, Mb)[1]
 
 
-def _veh_noise(prm: EstimatorParams, Mbar):
+def _v6(x: Sequence[float]) -> V6:
+    """Six floats of any 6-sequence (numbers, numpy scalars or an array)."""
+    a, b, c, d, e, f = map(float, x)
+    return (a, b, c, d, e, f)
+
+
+def _veh_noise(prm: EstimatorParams, Mbar: V6) -> tuple[V6, V6]:
     """Per-axis measurement variance r and H random-walk intensity q_H.
     For a random-walk disturbance seen through a velocity measurement the steady-state filter's
     bandwidth is omega = (q_H / (Mbar^2 r Ts))^(1/4): q_H is set from the bandwidth asked for."""
@@ -415,7 +463,14 @@ def _veh_noise(prm: EstimatorParams, Mbar):
                                       kw * Mbar[3] * Mbar[3], kw * Mbar[4] * Mbar[4], kw * Mbar[5] * Mbar[5])
 
 
-def _veh_predict(vf: VehicleFilter, t: float, tau, Mbar, qH) -> VehicleFilter:
+def _p_predict(p: P3, dt: float, M: float, q: float) -> P3:
+    """One axis's covariance over dt (g = dt / M_e)."""
+    pnn, pnh, phh = p
+    g = dt / M
+    return (pnn - 2.0 * g * pnh + g * g * phh, pnh - g * phh, phh + q * dt)
+
+
+def _veh_predict(vf: VehicleFilter, t: float, tau: V6, Mbar: V6, qH: V6) -> VehicleFilter:
     dt = t - vf.t
     if not dt > 0.0:
         return vf
@@ -425,23 +480,21 @@ def _veh_predict(vf: VehicleFilter, t: float, tau, Mbar, qH) -> VehicleFilter:
            (tau[3] - H[3]) / Mbar[3], (tau[4] - H[4]) / Mbar[4], (tau[5] - H[5]) / Mbar[5])
     nu_n = (nu[0] + acc[0] * dt, nu[1] + acc[1] * dt, nu[2] + acc[2] * dt,
             nu[3] + acc[3] * dt, nu[4] + acc[4] * dt, nu[5] + acc[5] * dt)
-    Pn = []
-    for i in range(6):
-        pnn, pnh, phh = P[i]
-        g = dt / Mbar[i]
-        Pn.append((pnn - 2.0 * g * pnh + g * g * phh, pnh - g * phh, phh + qH[i] * dt))
+    Pn = (_p_predict(P[0], dt, Mbar[0], qH[0]), _p_predict(P[1], dt, Mbar[1], qH[1]),
+          _p_predict(P[2], dt, Mbar[2], qH[2]), _p_predict(P[3], dt, Mbar[3], qH[3]),
+          _p_predict(P[4], dt, Mbar[4], qH[4]), _p_predict(P[5], dt, Mbar[5], qH[5]))
     R = vf.R
     # p_odo: integral of R v over the period (midpoint velocity, start attitude)
     vm = (0.5 * (nu[0] + nu_n[0]), 0.5 * (nu[1] + nu_n[1]), 0.5 * (nu[2] + nu_n[2]))
     dp = mv(R, vm)
     po = vf.p_odo
     R = mm(R, exp9(0.5 * (nu[3] + nu_n[3]) * dt, 0.5 * (nu[4] + nu_n[4]) * dt, 0.5 * (nu[5] + nu_n[5]) * dt))
-    return VehicleFilter(t, nu_n, H, tuple(Pn), R, vf.bg,
+    return VehicleFilter(t, nu_n, H, Pn, R, vf.bg,
                          (po[0] + dp[0] * dt, po[1] + dp[1] * dt, po[2] + dp[2] * dt), vf.off,
                          vf.t_att, vf.t_pos, vf.have_att, vf.have_vel, acc)
 
 
-def _hist_at(hist, t, now):
+def _hist_at(hist: Hist, t: float, now: HistEntry) -> tuple[V3, M9, V6]:
     """(p_odo, R_WB, nu) at t from the tick history plus `now` = (t, p, R, nu), linear between
     ticks (R: the nearer tick; ticks are 10 ms apart, the vehicle turns < 0.01 rad in that);
     clamped to the ends."""
@@ -458,21 +511,24 @@ def _hist_at(hist, t, now):
             p = (a[1][0] + s * (b[1][0] - a[1][0]), a[1][1] + s * (b[1][1] - a[1][1]),
                  a[1][2] + s * (b[1][2] - a[1][2]))
             na, nb = a[3], b[3]
-            nu = tuple([na[i] + s * (nb[i] - na[i]) for i in range(6)])
+            nu = (na[0] + s * (nb[0] - na[0]), na[1] + s * (nb[1] - na[1]), na[2] + s * (nb[2] - na[2]),
+                  na[3] + s * (nb[3] - na[3]), na[4] + s * (nb[4] - na[4]), na[5] + s * (nb[5] - na[5]))
             return p, (b[2] if s >= 0.5 else a[2]), nu
         b = a
     h = hist[0]
     return h[1], h[2], h[3]
 
 
-def _veh_att_update(vf, prm, t_s, R_m, w_m, hist, Ts, Mbar):
+def _veh_att_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, R_m: M9, w_m: V3, hist: Hist,
+                    Ts: float, Mbar: V6) -> tuple[VehicleFilter, Hist]:
     if not vf.have_att:
-        P = list(vf.P)
+        P0 = vf.P
         rw = (prm.rate_noise_deg_s * _DEG) ** 2
-        for i in range(3, 6):
-            P[i] = (rw, 0.0, Mbar[i] ** 2)      # H unknown at start: 1 rad/s^2 through Mbar
-        nu = vf.nu[:3] + tuple(w_m)
-        return vf._replace(R=R_m, nu=nu, P=tuple(P), t_att=t_s, have_att=True), hist
+        # H unknown at start: 1 rad/s^2 through Mbar
+        P0 = (P0[0], P0[1], P0[2], (rw, 0.0, Mbar[3] ** 2), (rw, 0.0, Mbar[4] ** 2), (rw, 0.0, Mbar[5] ** 2))
+        n0 = vf.nu
+        return VehicleFilter(vf.t, (n0[0], n0[1], n0[2], w_m[0], w_m[1], w_m[2]), vf.H, P0, R_m, vf.bg, vf.p_odo, vf.off, t_s, vf.t_pos, True,
+                             vf.have_vel, vf.nu_dot), hist
     _, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
     # attitude: pull toward the measurement (world-frame error), Mahony integral on the bias
     d = log9(mmt(R_m, R_h))
@@ -486,15 +542,26 @@ def _veh_att_update(vf, prm, t_s, R_m, w_m, hist, Ts, Mbar):
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rw = (prm.rate_noise_deg_s * _DEG) ** 2
     age = max(0.0, vf.t - t_s)
-    corr = []
+    corr: list[Corr] = []
     for j in range(3):
         i = 3 + j
-        corr.append((i,) + _kf_scalar(nu, H, P, i, z[j] - nu_h[i], rw, age / Mbar[i]))
-    return (vf._replace(R=R, bg=bg, nu=tuple(nu), H=tuple(H), P=tuple(P), t_att=t_s),
+        dnu, dH = _kf_scalar(nu, H, P, i, z[j] - nu_h[i], rw, age / Mbar[i])
+        corr.append((i, dnu, dH))
+    return (VehicleFilter(vf.t, _l6(nu), _l6(H), _p6(P), R, bg, vf.p_odo, vf.off, t_s, vf.t_pos,
+                          vf.have_att, vf.have_vel, vf.nu_dot),
             _carry_back(hist, t_s, corr, Mbar))
 
 
-def _kf_scalar(nu, H, P, i, innov, r, g=0.0):
+def _l6(x: list[float]) -> V6:
+    return (x[0], x[1], x[2], x[3], x[4], x[5])
+
+
+def _p6(x: list[P3]) -> P6x3:
+    return (x[0], x[1], x[2], x[3], x[4], x[5])
+
+
+def _kf_scalar(nu: list[float], H: list[float], P: list[P3], i: int, innov: float, r: float,
+               g: float = 0.0) -> tuple[float, float]:
     """One axis's update with a sample `age` seconds old (g = age / M_e), its innovation
     formed against the estimate at the sample's stamp; returns (dnu, dH), the correction at the
     stamp. The correction of H has acted on nu since then (nu_dot = (tau - H) / M_e), so nu also
@@ -513,7 +580,7 @@ def _kf_scalar(nu, H, P, i, innov, r, g=0.0):
     return dnu, dH
 
 
-def _carry_back(hist, t_s, corr, Mbar):
+def _carry_back(hist: Hist, t_s: float, corr: list[Corr], Mbar: V6) -> Hist:
     """The stored estimates from t_s on, corrected as if the sample of stamp t_s had been taken
     in at its stamp: nu_i moves by dnu_i - (t - t_s) dH_i / M_e,i (`corr`: (i, dnu_i, dH_i)).
     A later sample's innovation is then formed against an estimate that already holds this
@@ -525,60 +592,66 @@ def _carry_back(hist, t_s, corr, Mbar):
         k -= 1
     if k == len(hist):
         return hist
-    fixed = []
-    for t, p, R, nu in hist[k:]:
+    fixed: list[HistEntry] = []
+    for j in range(k, len(hist)):
+        t, p, R, nu0 = hist[j]
         dt = t - t_s
-        nu = list(nu)
+        nu = list(nu0)
         for i, dnu, dH in corr:
             nu[i] += dnu - dt * dH / Mbar[i]
-        fixed.append((t, p, R, tuple(nu)))
+        fixed.append((t, p, R, _l6(nu)))
     return hist[:k] + tuple(fixed)
 
 
-def _veh_pos_update(vf, prm, t_s, p_m, v_m, hist, Ts, Mbar):
+def _veh_pos_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, p_m: V3, v_m: V3, hist: Hist,
+                    Ts: float, Mbar: V6) -> tuple[VehicleFilter, Hist]:
     if not vf.have_att:
         return vf, hist      # cannot rotate v_W into B yet: wait for the first attitude
     if not vf.have_vel:
         vB = mtv(vf.R, v_m)
-        P = list(vf.P)
+        P0 = vf.P
         rv = prm.velocity_noise_m_s ** 2
-        for i in range(3):
-            # H unknown at start: 1 m/s^2 through Mbar as its 1-sigma
-            P[i] = (rv, 0.0, Mbar[i] ** 2)
-        return (vf._replace(nu=vB + vf.nu[3:], P=tuple(P), p_odo=p_m, off=_Z3, t_pos=t_s, have_vel=True),
+        # H unknown at start: 1 m/s^2 through Mbar as its 1-sigma
+        P0 = ((rv, 0.0, Mbar[0] ** 2), (rv, 0.0, Mbar[1] ** 2), (rv, 0.0, Mbar[2] ** 2), P0[3], P0[4], P0[5])
+        n0 = vf.nu
+        return (VehicleFilter(vf.t, (vB[0], vB[1], vB[2], n0[3], n0[4], n0[5]), vf.H, P0, vf.R, vf.bg, p_m, _Z3,
+                              vf.t_att, t_s, vf.have_att, True, vf.nu_dot),
                 hist)
     p_h, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
     z = mtv(R_h, v_m)
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rv = prm.velocity_noise_m_s ** 2
     age = max(0.0, vf.t - t_s)
-    corr = []
+    corr: list[Corr] = []
     for i in range(3):
-        corr.append((i,) + _kf_scalar(nu, H, P, i, z[i] - nu_h[i], rv, age / Mbar[i]))
+        dnu, dH = _kf_scalar(nu, H, P, i, z[i] - nu_h[i], rv, age / Mbar[i])
+        corr.append((i, dnu, dH))
     kp = min(1.0, Ts / prm.position_tau_s)
     o = vf.off
-    off = tuple(o[i] + kp * (p_m[i] - p_h[i] - o[i]) for i in range(3))
-    return (vf._replace(nu=tuple(nu), H=tuple(H), P=tuple(P), off=off, t_pos=t_s),
+    off = (o[0] + kp * (p_m[0] - p_h[0] - o[0]), o[1] + kp * (p_m[1] - p_h[1] - o[1]),
+           o[2] + kp * (p_m[2] - p_h[2] - o[2]))
+    return (VehicleFilter(vf.t, _l6(nu), _l6(H), _p6(P), vf.R, vf.bg, vf.p_odo, off, vf.t_att, t_s,
+                          vf.have_att, vf.have_vel, vf.nu_dot),
             _carry_back(hist, t_s, corr, Mbar))
 
 
-def _new_vehicle(t):
+def _new_vehicle(t: float) -> VehicleFilter:
     # covariances are set by the first attitude / velocity sample (_veh_att_update, _veh_pos_update)
-    return VehicleFilter(t, (0.0,) * 6, (0.0,) * 6, (_Z3,) * 6, _I9, _Z3, _Z3, _Z3,
-                         -math.inf, -math.inf, False, False, (0.0,) * 6)
+    return VehicleFilter(t, _Z6, _Z6, (_Z3, _Z3, _Z3, _Z3, _Z3, _Z3), _I9, _Z3, _Z3, _Z3,
+                         -math.inf, -math.inf, False, False, _Z6)
 
 
 # ------------------------------------------------------------------------------------------
 # object models
 
-def _ca_Q(q, dt):
+def _ca_Q(q: float, dt: float) -> S6:
     """Continuous white-jerk process noise of the constant-acceleration model over dt."""
     d2 = dt * dt
     d3 = d2 * dt
     return (q * d3 * d2 / 20.0, q * d2 * d2 / 8.0, q * d3 / 6.0, q * d3 / 3.0, q * d2 / 2.0, q * dt)
 
 
-def _ca_predict_P(P, dt, dt_q, q):
+def _ca_predict_P(P: S6, dt: float, dt_q: float, q: float) -> S6:
     p00, p01, p02, p11, p12, p22 = P
     h = 0.5 * dt * dt
     # F = [[1, dt, h], [0, 1, dt], [0, 0, 1]]; F P F^T
@@ -591,7 +664,7 @@ def _ca_predict_P(P, dt, dt_q, q):
     return (a00 + Q[0], a01 + Q[1], a02 + Q[2], a11 + Q[3], a12 + Q[4], p22 + Q[5])
 
 
-def _ca_var0(P, dt, dt_q, q):
+def _ca_var0(P: S6, dt: float, dt_q: float, q: float) -> float:
     """The (0, 0) element of _ca_predict_P: the predicted variance of the value itself."""
     p00, p01, p02, p11, p12, p22 = P
     h = 0.5 * dt * dt
@@ -600,7 +673,7 @@ def _ca_var0(P, dt, dt_q, q):
             + q * d5 / 20.0)
 
 
-def _ca_gain(P, r):
+def _ca_gain(P: S6, r: float) -> tuple[V3, S6]:
     S = P[0] + r
     k = (P[0] / S, P[1] / S, P[2] / S)
     p00, p01, p02, p11, p12, p22 = P
@@ -609,7 +682,7 @@ def _ca_gain(P, r):
     return k, Pn
 
 
-def _kf_new(t, p, R, prm):
+def _kf_new(t: float, p: V3, R: M9, prm: EstimatorParams) -> ObjectKF:
     rp = prm.pose_position_noise_m ** 2
     ra = (prm.pose_angle_noise_deg * _DEG) ** 2
     # unknown motion at the first sample: 0.5 m/s, 0.3 m/s^2, 0.3 rad/s, 0.3 rad/s^2 (1 sigma)
@@ -617,7 +690,7 @@ def _kf_new(t, p, R, prm):
                     (ra, 0.0, 0.0, 0.09, 0.0, 0.09))
 
 
-def _coast(dt, prm):
+def _coast(dt: float, prm: EstimatorParams) -> V3:
     """Gains (g0, g1, g2) of the acceleration in the predicted (a, v, p) over dt. Constant
     acceleration for up to coast_accel_after_s (the normal sample spacing), then the
     acceleration decays with coast_accel_tau_s (the mean of a Singer model): a noisy
@@ -632,7 +705,7 @@ def _coast(dt, prm):
     return e, T0 + tau * (1.0 - e), 0.5 * T0 * T0 + T0 * s_ + tau * s_ - tau * tau * (1.0 - e)
 
 
-def _kf_update(o: ObjectKF, t, p_m, R_m, prm) -> ObjectKF:
+def _kf_update(o: ObjectKF, t: float, p_m: V3, R_m: M9, prm: EstimatorParams) -> ObjectKF:
     dt_q = min(t - o.t, 60.0)
     dt = min(dt_q, prm.max_coast_s)
     g0, g1, h = _coast(dt, prm)
@@ -658,7 +731,7 @@ def _kf_update(o: ObjectKF, t, p_m, R_m, prm) -> ObjectKF:
     return ObjectKF(t, p, v, a, Pp, R, w, dw, PR)
 
 
-def _kf_predict(o: ObjectKF, t, prm):
+def _kf_predict(o: ObjectKF, t: float, prm: EstimatorParams) -> Pred:
     dt_q = max(0.0, t - o.t)
     dt = min(dt_q, prm.max_coast_s)
     g0, g1, h = _coast(dt, prm)
@@ -680,19 +753,19 @@ class ObjectKFn(NamedTuple):
     the value and its first n-1 derivatives, with one n x n covariance shared by the three axes
     (same model, same noise)."""
     t: float
-    X: tuple                 # n 3-tuples: position and its derivatives
-    P: tuple                 # n x n, tuple of row tuples
-    R: tuple
-    XR: tuple                # n 3-tuples: (0, w, dw, ddw); the first is the error angle, reset to 0
-    PR: tuple
+    X: Tuple[V3, ...]        # n 3-tuples: position and its derivatives
+    P: Tuple[Tuple[float, ...], ...]    # n x n, tuple of row tuples
+    R: M9
+    XR: Tuple[V3, ...]       # n 3-tuples: (0, w, dw, ddw); the first is the error angle, reset to 0
+    PR: Tuple[Tuple[float, ...], ...]
 
 
-def _Fn(n, dt):
+def _Fn(n: int, dt: float) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(dt ** (j - i) / math.factorial(j - i) if j >= i else 0.0 for j in range(n))
                  for i in range(n))
 
 
-def _Qn(n, dt, q):
+def _Qn(n: int, dt: float, q: float) -> tuple[tuple[float, ...], ...]:
     """Continuous white noise of intensity q on the n-th derivative, integrated over dt."""
     Q = []
     for i in range(n):
@@ -702,29 +775,57 @@ def _Qn(n, dt, q):
     return tuple(Q)
 
 
-def _Pn_predict(P, dt, dt_q, q):
+def _Pn_predict(P: tuple[tuple[float, ...], ...], dt: float, dt_q: float, q: float
+                ) -> tuple[tuple[float, ...], ...]:
     n = len(P)
     F = _Fn(n, dt)
     Q = _Qn(n, dt_q, q)
-    FP = [[sum(F[i][k] * P[k][j] for k in range(i, n)) for j in range(n)] for i in range(n)]
-    return tuple(tuple(sum(FP[i][k] * F[j][k] for k in range(j, n)) + Q[i][j] for j in range(n))
+    FP = [[_dot(F[i], P, j, i, n) for j in range(n)] for i in range(n)]
+    return tuple(tuple(_dot_rows(FP[i], F[j], j, n) + Q[i][j] for j in range(n))
                  for i in range(n))
 
 
-def _Xn_predict(X, dt):
+def _dot(a: tuple[float, ...], B: tuple[tuple[float, ...], ...], j: int, k0: int, n: int) -> float:
+    """sum(a[k] * B[k][j] for k in range(k0, n)), the same left fold from 0"""
+    s = 0.0
+    for k in range(k0, n):
+        s += a[k] * B[k][j]
+    return s
+
+
+def _dot_rows(a: list[float], b: tuple[float, ...], k0: int, n: int) -> float:
+    """sum(a[k] * b[k] for k in range(k0, n)), the same left fold from 0"""
+    s = 0.0
+    for k in range(k0, n):
+        s += a[k] * b[k]
+    return s
+
+
+def _Xn_predict(X: tuple[V3, ...], dt: float) -> tuple[V3, ...]:
     n = len(X)
     F = _Fn(n, dt)
-    return tuple(tuple(sum(F[i][k] * X[k][ax] for k in range(i, n)) for ax in range(3)) for i in range(n))
+    out: list[V3] = []
+    for i in range(n):
+        Fi = F[i]
+        x0 = x1 = x2 = 0.0            # sum(F[i][k] * X[k][ax] for k in range(i, n)): same fold
+        for k in range(i, n):
+            f, xk = Fi[k], X[k]
+            x0 += f * xk[0]
+            x1 += f * xk[1]
+            x2 += f * xk[2]
+        out.append((x0, x1, x2))
+    return tuple(out)
 
 
-def _Kn_update(P, r):
+def _Kn_update(P: tuple[tuple[float, ...], ...], r: float
+               ) -> tuple[tuple[float, ...], tuple[tuple[float, ...], ...]]:
     n = len(P)
     S = P[0][0] + r
     K = tuple(P[i][0] / S for i in range(n))
     return K, tuple(tuple(P[i][j] - K[i] * P[0][j] for j in range(n)) for i in range(n))
 
 
-def _kfn_new(t, p, R, prm, n=4):
+def _kfn_new(t: float, p: V3, R: M9, prm: EstimatorParams, n: int = 4) -> ObjectKFn:
     rp = prm.pose_position_noise_m ** 2
     ra = (prm.pose_angle_noise_deg * _DEG) ** 2
     # first sample: unknown motion, 1-sigma 0.5 m/s, 0.3 m/s^2, 0.3 m/s^3 (angles 0.3 rad/s, ...)
@@ -736,30 +837,30 @@ def _kfn_new(t, p, R, prm, n=4):
     return ObjectKFn(t, (p,) + Z, P, R, (_Z3,) + Z, PR)
 
 
-def _kfn_update(o: ObjectKFn, t, p_m, R_m, prm) -> ObjectKFn:
+def _kfn_update(o: ObjectKFn, t: float, p_m: V3, R_m: M9, prm: EstimatorParams) -> ObjectKFn:
     dt_q = min(t - o.t, 60.0)
     dt = min(dt_q, prm.max_coast_s)
     n = len(o.X)
     X = _Xn_predict(o.X, dt)
     K, P = _Kn_update(_Pn_predict(o.P, dt, dt_q, prm.snap_m_s4 ** 2), prm.pose_position_noise_m ** 2)
-    e = tuple(p_m[ax] - X[0][ax] for ax in range(3))
-    X = tuple(tuple(X[i][ax] + K[i] * e[ax] for ax in range(3)) for i in range(n))
+    e = (p_m[0] - X[0][0], p_m[1] - X[0][1], p_m[2] - X[0][2])
+    X = tuple([_axpy(X[i], K[i], e) for i in range(n)])
     XR = _Xn_predict(o.XR, dt)
-    R = mm(exp9(*XR[0]), o.R)
+    R = mm(exp9(XR[0][0], XR[0][1], XR[0][2]), o.R)
     K, PR = _Kn_update(_Pn_predict(o.PR, dt, dt_q, prm.ang_snap_rad_s4 ** 2),
                        (prm.pose_angle_noise_deg * _DEG) ** 2)
     d = log9(mmt(R_m, R))
     R = ortho9(mm(exp9(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
-    XR = (_Z3,) + tuple(tuple(XR[i][ax] + K[i] * d[ax] for ax in range(3)) for i in range(1, n))
+    XR = (_Z3,) + tuple([_axpy(XR[i], K[i], d) for i in range(1, n)])
     return ObjectKFn(t, X, P, R, XR, PR)
 
 
-def _kfn_predict(o: ObjectKFn, t, prm):
+def _kfn_predict(o: ObjectKFn, t: float, prm: EstimatorParams) -> Pred:
     dt_q = max(0.0, t - o.t)
     dt = min(dt_q, prm.max_coast_s)
     X = _Xn_predict(o.X, dt)
     XR = _Xn_predict(o.XR, dt)
-    R = mm(exp9(*XR[0]), o.R)
+    R = mm(exp9(XR[0][0], XR[0][1], XR[0][2]), o.R)
     sp = _Pn_predict(o.P, dt, dt_q, prm.snap_m_s4 ** 2)[0][0]
     sr = _Pn_predict(o.PR, dt, dt_q, prm.ang_snap_rad_s4 ** 2)[0][0]
     return X[0], X[1], X[2], R, XR[1], XR[2], math.sqrt(sp), math.sqrt(sr)
@@ -777,24 +878,24 @@ def _kfn_predict(o: ObjectKFn, t, prm):
 
 class ObjectWave(NamedTuple):
     t: float
-    X: tuple                 # 4 3-tuples: p, v_drift, v_wave, a_wave
-    P: tuple                 # 4 x 4 symmetric: (00, 01, 02, 03, 11, 12, 13, 22, 23, 33)
-    R: tuple
-    XR: tuple                # (0, w_drift, w_wave, dw_wave); the first is the error angle, reset to 0
-    PR: tuple
+    X: X4                    # 4 3-tuples: p, v_drift, v_wave, a_wave
+    P: S10                   # 4 x 4 symmetric: (00, 01, 02, 03, 11, 12, 13, 22, 23, 33)
+    R: M9
+    XR: X4                   # (0, w_drift, w_wave, dw_wave); the first is the error angle, reset to 0
+    PR: S10
     w0: float                # wave frequency of the position group [rad/s]
     w0r: float               # and of the attitude group
-    trp: object              # WaveTrack of the position, None when not adapting
-    trr: object              # and of the attitude (rotation vector about the first sample)
-    R0: tuple                # that reference
+    trp: Optional[WaveTrack]   # WaveTrack of the position, None when not adapting
+    trr: Optional[WaveTrack]   # and of the attitude (rotation vector about the first sample)
+    R0: M9                   # that reference
 
 
-_GL5 = ((0.0469100770306680, 0.1184634425280945), (0.2307653449471585, 0.2393143352496832),
+_GL5: Final[tuple[tuple[float, float], ...]] = ((0.0469100770306680, 0.1184634425280945), (0.2307653449471585, 0.2393143352496832),
         (0.5, 0.2844444444444444), (0.7692346550528415, 0.2393143352496832),
         (0.9530899229693320, 0.1184634425280945))     # Gauss-Legendre nodes, weights on [0, 1]
 
 
-def _wave_F(dt, w0, z):
+def _wave_F(dt: float, w0: float, z: float) -> F4:
     """Closed-form transition over dt: the oscillator block Phi = exp(A2 dt), A2 = [[0, 1],
     [-w0^2, -2 z w0]] (underdamped), and the value's row [1, dt, i0, i1] with
     [i0, i1] = row 0 of A2^-1 (Phi - I) (the integral of u over dt)."""
@@ -809,7 +910,7 @@ def _wave_F(dt, w0, z):
     return ((1.0, dt, i0, i1), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, f00, f01), (0.0, 0.0, f10, f11))
 
 
-def _wave_Q1(h, w0, z, qu, qb):
+def _wave_Q1(h: float, w0: float, z: float, qu: float, qb: float) -> S10:
     """Process noise over h <= 0.5 s as the 10 distinct entries (00, 01, 02, 03, 11, 12, 13,
     22, 23, 33): the drift's random walk exactly, the oscillator's by 5-point Gauss-Legendre of
     int F(s) g g^T F(s)^T ds, g = e_3 (the column F(s) g = (i1, 0, f01, f11)), smooth over
@@ -836,7 +937,7 @@ def _wave_Q1(h, w0, z, qu, qb):
     return (q00 + qb * h2 * h / 3.0, qb * h2 / 2.0, q02, q03, qb * h, 0.0, 0.0, q22, q23, q33)
 
 
-def _fpf(F, P):
+def _fpf(F: F4, P: S10) -> S10:
     """F P F^T for the wave transition's structure, P and the result as 10 distinct entries."""
     (_, a1, a2, a3), _, (_, _, b2, b3), (_, _, c2, c3) = F
     p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = P
@@ -851,7 +952,7 @@ def _fpf(F, P):
             b2 * r22 + b3 * r23, c2 * r22 + c3 * r23, c2 * r32 + c3 * r33)
 
 
-def _wave_Q(dt, w0, z, qu, qb):
+def _wave_Q(dt: float, w0: float, z: float, qu: float, qb: float) -> S10:
     """Process noise over any dt (10 distinct entries): chained in <= 0.5 s steps,
     Q(a + h) = F(h) Q(a) F(h)^T + Q(h)."""
     n = max(1, int(math.ceil(dt / 0.5)))
@@ -861,17 +962,23 @@ def _wave_Q(dt, w0, z, qu, qb):
     if n > 1:
         F = _wave_F(h, w0, z)
         for _ in range(n - 1):
-            Q = tuple(map(add, _fpf(F, Q), Qh))
+            Q = _add10(_fpf(F, Q), Qh)
     return Q
 
 
-def _wave_q(rms, w0, z):
+def _add10(a: S10, b: S10) -> S10:
+    """a + b entrywise (as map(operator.add, a, b))"""
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5], a[6] + b[6],
+            a[7] + b[7], a[8] + b[8], a[9] + b[9])
+
+
+def _wave_q(rms: float, w0: float, z: float) -> float:
     """White-noise intensity on u' that keeps u at the given RMS: the stationary variance of
     the oscillator is q / (4 zeta w0^3), so q scales with the frequency cubed."""
     return 4.0 * z * w0 ** 3 * rms * rms
 
 
-def _wave_X(X, F):
+def _wave_X(X: X4, F: F4) -> X4:
     (a0, a1, a2, a3), _, (_, _, b2, b3), (_, _, c2, c3) = F
     x, b, u, du = X
     return ((x[0] + a1 * b[0] + a2 * u[0] + a3 * du[0], x[1] + a1 * b[1] + a2 * u[1] + a3 * du[1],
@@ -880,7 +987,7 @@ def _wave_X(X, F):
             (c2 * u[0] + c3 * du[0], c2 * u[1] + c3 * du[1], c2 * u[2] + c3 * du[2]))
 
 
-def _wave_new(t, p, R, prm):
+def _wave_new(t: float, p: V3, R: M9, prm: EstimatorParams) -> ObjectWave:
     rp = prm.pose_position_noise_m ** 2
     ra = (prm.pose_angle_noise_deg * _DEG) ** 2
     # unknown motion at the first sample, 1 sigma: drift 0.5 m/s (0.3 rad/s), wave 0.3 m/s
@@ -893,10 +1000,11 @@ def _wave_new(t, p, R, prm):
                       _track_new(p, prm) if ad else None, _track_new(_Z3, prm) if ad else None, R)
 
 
-def _wave_gain(P, F, dt_q, w0, z, qu, qb, r):
+def _wave_gain(P: S10, F: F4, dt_q: float, w0: float, z: float, qu: float, qb: float, r: float
+               ) -> tuple[V4, S10]:
     Pp = _fpf(F, P)
     if dt_q > 0.0:
-        Pp = tuple(map(add, Pp, _wave_Q(dt_q, w0, z, qu, qb)))
+        Pp = _add10(Pp, _wave_Q(dt_q, w0, z, qu, qb))
     p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = Pp
     S = p00 + r
     k0, k1, k2, k3 = p00 / S, p01 / S, p02 / S, p03 / S
@@ -908,19 +1016,19 @@ def _wave_gain(P, F, dt_q, w0, z, qu, qb, r):
 class WaveTrack(NamedTuple):
     """The dominant wave period of one group (position or attitude), from the measurements
     alone (not from the oscillator it tunes, see _track)."""
-    m: tuple                 # slow mean of the measured value per axis
-    r: tuple                 # its rate (a drifting object moves)
-    var: tuple               # mean square of the deviation per axis
-    s: tuple                 # Schmitt-trigger side per axis (+1 / -1 / 0 unknown)
-    tc: tuple                # time of the last crossing per axis
+    m: V3                    # slow mean of the measured value per axis
+    r: V3                    # its rate (a drifting object moves)
+    var: V3                  # mean square of the deviation per axis
+    s: Tuple[int, int, int]  # Schmitt-trigger side per axis (+1 / -1 / 0 unknown)
+    tc: V3                   # time of the last crossing per axis
     T: float                 # period estimate [s]
 
 
-def _track_new(y, prm):
-    return WaveTrack(tuple(y), _Z3, _Z3, (0, 0, 0), (-math.inf,) * 3, prm.wave_period_s)
+def _track_new(y: V3, prm: EstimatorParams) -> WaveTrack:
+    return WaveTrack(y, _Z3, _Z3, (0, 0, 0), (-math.inf, -math.inf, -math.inf), prm.wave_period_s)
 
 
-def _track(tr: WaveTrack, t, dt, y, sigma, prm) -> WaveTrack:
+def _track(tr: WaveTrack, t: float, dt: float, y: V3, sigma: float, prm: EstimatorParams) -> WaveTrack:
     """Half-periods between hysteresis crossings of the measured value's deviation from a slow
     mean (critically damped second order, time constant wave_track_tau_s: it follows a drift
     without lag and passes a wave longer than 2 pi tau / 3). Decoupled from the oscillator it
@@ -933,7 +1041,7 @@ def _track(tr: WaveTrack, t, dt, y, sigma, prm) -> WaveTrack:
     tau = prm.wave_track_tau_s
     k1, k2 = 2.0 / tau, 1.0 / (tau * tau)
     a = min(1.0, dt / prm.wave_adapt_tau_s)
-    lo, hi = prm.wave_period_range_s
+    lo, hi = prm.period_range
     m, r, var, s, tc, T = list(tr.m), list(tr.r), list(tr.var), list(tr.s), list(tr.tc), tr.T
     h3 = 4.0 * sigma
     for i in range(3):
@@ -952,15 +1060,16 @@ def _track(tr: WaveTrack, t, dt, y, sigma, prm) -> WaveTrack:
                 if 0.5 * lo <= half <= 0.5 * hi:
                     T += min(1.0, 2.0 * half / prm.wave_adapt_tau_s) * (2.0 * half - T)
             s[i], tc[i] = side, t
-    return WaveTrack(tuple(m), tuple(r), tuple(var), tuple(s), tuple(tc), T)
+    return WaveTrack((m[0], m[1], m[2]), (r[0], r[1], r[2]), (var[0], var[1], var[2]), (s[0], s[1], s[2]),
+                     (tc[0], tc[1], tc[2]), T)
 
 
-def _axpy(x, k, e):
+def _axpy(x: V3, k: float, e: V3) -> V3:
     """x + k e for 3-vectors"""
     return (x[0] + k * e[0], x[1] + k * e[1], x[2] + k * e[2])
 
 
-def _wave_update(o: ObjectWave, t, p_m, R_m, prm) -> ObjectWave:
+def _wave_update(o: ObjectWave, t: float, p_m: V3, R_m: M9, prm: EstimatorParams) -> ObjectWave:
     dt_q = min(t - o.t, 60.0)
     dt = min(dt_q, prm.max_coast_s)
     z = prm.wave_damping
@@ -969,24 +1078,24 @@ def _wave_update(o: ObjectWave, t, p_m, R_m, prm) -> ObjectWave:
     K, P = _wave_gain(o.P, F, dt_q, o.w0, z, _wave_q(prm.wave_rate_m_s, o.w0, z), prm.drift_acc_m_s2 ** 2,
                       prm.pose_position_noise_m ** 2)
     e = (p_m[0] - X[0][0], p_m[1] - X[0][1], p_m[2] - X[0][2])
-    X = tuple([_axpy(x, k, e) for x, k in zip(X, K)])
+    X = (_axpy(X[0], K[0], e), _axpy(X[1], K[1], e), _axpy(X[2], K[2], e), _axpy(X[3], K[3], e))
     F = _wave_F(dt, o.w0r, z)
     XR = _wave_X(o.XR, F)
-    R = mm(exp9(*XR[0]), o.R)
+    R = mm(exp9(XR[0][0], XR[0][1], XR[0][2]), o.R)
     K, PR = _wave_gain(o.PR, F, dt_q, o.w0r, z, _wave_q(prm.wave_ang_rate_rad_s, o.w0r, z), prm.drift_ang_rad_s2 ** 2,
                        (prm.pose_angle_noise_deg * _DEG) ** 2)
     d = log9(mmt(R_m, R))
     R = ortho9(mm(exp9(K[0] * d[0], K[0] * d[1], K[0] * d[2]), R))
     XR = (_Z3, _axpy(XR[1], K[1], d), _axpy(XR[2], K[2], d), _axpy(XR[3], K[3], d))
     trp, trr, w0, w0r = o.trp, o.trr, o.w0, o.w0r
-    if trp is not None and dt > 0.0:
+    if trp is not None and trr is not None and dt > 0.0:
         trp = _track(trp, t, dt, p_m, prm.pose_position_noise_m, prm)
         trr = _track(trr, t, dt, log9(mmt(R_m, o.R0)), prm.pose_angle_noise_deg * _DEG, prm)
         w0, w0r = 2.0 * math.pi / trp.T, 2.0 * math.pi / trr.T
     return ObjectWave(t, X, P, R, XR, PR, w0, w0r, trp, trr, o.R0)
 
 
-def _wave_var0(P, F, dt_q, w0, z, qu, qb):
+def _wave_var0(P: S10, F: F4, dt_q: float, w0: float, z: float, qu: float, qb: float) -> float:
     """The predicted variance of the value itself (the (0, 0) entry of F P F^T + Q)."""
     a, b, c, d = F[0]
     p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = P
@@ -1002,7 +1111,7 @@ def _wave_var0(P, F, dt_q, w0, z, qu, qb):
     return v + _wave_Q(dt_q, w0, z, qu, qb)[0]
 
 
-def _wave_predict(o: ObjectWave, t, prm):
+def _wave_predict(o: ObjectWave, t: float, prm: EstimatorParams) -> Pred:
     dt_q = max(0.0, t - o.t)
     dt = min(dt_q, prm.max_coast_s)
     z = prm.wave_damping
@@ -1010,7 +1119,7 @@ def _wave_predict(o: ObjectWave, t, prm):
     Fr = _wave_F(dt, o.w0r, z)
     p, vb, vu, au = _wave_X(o.X, F)
     th, wb, wu, dwu = _wave_X(o.XR, Fr)
-    R = mm(exp9(*th), o.R)
+    R = mm(exp9(th[0], th[1], th[2]), o.R)
     v = (vb[0] + vu[0], vb[1] + vu[1], vb[2] + vu[2])
     w = (wb[0] + wu[0], wb[1] + wu[1], wb[2] + wu[2])
     sp = _wave_var0(o.P, F, dt_q, o.w0, z, _wave_q(prm.wave_rate_m_s, o.w0, z), prm.drift_acc_m_s2 ** 2)
@@ -1018,7 +1127,7 @@ def _wave_predict(o: ObjectWave, t, prm):
     return p, v, au, R, w, dwu, math.sqrt(max(sp, 0.0)), math.sqrt(max(sr, 0.0))
 
 
-def _poly_fit(buf, prm):
+def _poly_fit(buf: tuple[PoseSample, ...], prm: EstimatorParams) -> tuple[tuple[V3, V3, V3], tuple[V3, V3, V3], M9]:
     """Least squares over the window: p(tau) = c0 + c1 tau + c2 tau^2 / 2, tau = t_i - t_newest;
     the orientation as rotation vectors phi_i = log(R_i R_newest^T), fitted the same way."""
     t_n, _, R_n = buf[-1]
@@ -1042,57 +1151,68 @@ def _poly_fit(buf, prm):
     Cf[:m] = C
     Xi = np.zeros((3, 3))
     Xi[:m, :m] = XtX_inv
-    c = tuple(tuple(float(x) for x in Cf[j, :3]) for j in range(3))
-    cr = tuple(tuple(float(x) for x in Cf[j, 3:]) for j in range(3))
-    return c, cr, tuple(float(x) for x in Xi.reshape(-1))
+    c = Cf.tolist()                     # the same floats as float(x) of each entry
+    c0, c1, c2 = c[0], c[1], c[2]
+    s0, s1, s2, s3, s4, s5, s6, s7, s8 = Xi.reshape(-1).tolist()
+    return (((c0[0], c0[1], c0[2]), (c1[0], c1[1], c1[2]), (c2[0], c2[1], c2[2])),
+            ((c0[3], c0[4], c0[5]), (c1[3], c1[4], c1[5]), (c2[3], c2[4], c2[5])),
+            (s0, s1, s2, s3, s4, s5, s6, s7, s8))
 
 
-def _poly_update(o: ObjectPoly | None, t, p_m, R_m, prm) -> ObjectPoly:
+def _poly_update(o: ObjectPoly | None, t: float, p_m: V3, R_m: M9, prm: EstimatorParams) -> ObjectPoly:
     buf = ((o.buf if o is not None else ()) + ((t, p_m, R_m),))
-    buf = tuple(b for b in buf if b[0] >= t - prm.poly_window_s)
+    buf = tuple([b for b in buf if b[0] >= t - prm.poly_window_s])
     c, cr, sig = _poly_fit(buf, prm)
     return ObjectPoly(t, buf, c, R_m, cr, sig)
 
 
-def _poly_predict(o: ObjectPoly, t, prm):
+def _poly_predict(o: ObjectPoly, t: float, prm: EstimatorParams) -> Pred:
     dt = min(max(0.0, t - o.t), prm.max_coast_s)
     h = 0.5 * dt * dt
     c0, c1, c2 = o.c
-    p = tuple(c0[i] + c1[i] * dt + c2[i] * h for i in range(3))
-    v = tuple(c1[i] + c2[i] * dt for i in range(3))
+    p = (c0[0] + c1[0] * dt + c2[0] * h, c0[1] + c1[1] * dt + c2[1] * h, c0[2] + c1[2] * dt + c2[2] * h)
+    v = (c1[0] + c2[0] * dt, c1[1] + c2[1] * dt, c1[2] + c2[2] * dt)
     r0, r1, r2 = o.cr
-    R = mm(exp9(*(r0[i] + r1[i] * dt + r2[i] * h for i in range(3))), o.Rref)
-    w = tuple(r1[i] + r2[i] * dt for i in range(3))
-    x = (1.0, dt, h)
+    R = mm(exp9(r0[0] + r1[0] * dt + r2[0] * h, r0[1] + r1[1] * dt + r2[1] * h, r0[2] + r1[2] * dt + r2[2] * h),
+           o.Rref)
+    w = (r1[0] + r2[0] * dt, r1[1] + r2[1] * dt, r1[2] + r2[2] * dt)
+    x0, x1, x2 = 1.0, dt, h
     S = o.sig
-    var = sum(x[i] * S[3 * i + j] * x[j] for i in range(3) for j in range(3))
+    # sum(x[i] S[3 i + j] x[j]) over i, then j: the same left fold from 0
+    var = (0.0 + x0 * S[0] * x0 + x0 * S[1] * x1 + x0 * S[2] * x2 + x1 * S[3] * x0 + x1 * S[4] * x1
+           + x1 * S[5] * x2 + x2 * S[6] * x0 + x2 * S[7] * x1 + x2 * S[8] * x2)
     sp = prm.pose_position_noise_m * math.sqrt(max(var, 0.0))
     sr = prm.pose_angle_noise_deg * _DEG * math.sqrt(max(var, 0.0))
     return p, v, c2, R, w, r2, sp, sr
 
 
-def _raw_update(o: ObjectRaw | None, t, p_m, R_m) -> ObjectRaw:
+def _raw_update(o: ObjectRaw | None, t: float, p_m: V3, R_m: M9) -> ObjectRaw:
     buf = ((o.buf if o is not None else ()) + ((t, p_m, R_m),))[-3:]
     v = a = w = dw = _Z3
     if len(buf) >= 2:
         (t1, p1, R1), (t2, p2, R2) = buf[-2], buf[-1]
-        v = tuple((p2[i] - p1[i]) / (t2 - t1) for i in range(3))
-        w = tuple(x / (t2 - t1) for x in log9(mmt(R2, R1)))
+        v = ((p2[0] - p1[0]) / (t2 - t1), (p2[1] - p1[1]) / (t2 - t1), (p2[2] - p1[2]) / (t2 - t1))
+        l0, l1, l2 = log9(mmt(R2, R1))
+        w = (l0 / (t2 - t1), l1 / (t2 - t1), l2 / (t2 - t1))
         if len(buf) == 3:
             t0, p0, R0 = buf[0]
-            v0 = tuple((p1[i] - p0[i]) / (t1 - t0) for i in range(3))
-            w0 = tuple(x / (t1 - t0) for x in log9(mmt(R1, R0)))
+            v0 = ((p1[0] - p0[0]) / (t1 - t0), (p1[1] - p0[1]) / (t1 - t0), (p1[2] - p0[2]) / (t1 - t0))
+            l0, l1, l2 = log9(mmt(R1, R0))
+            w0 = (l0 / (t1 - t0), l1 / (t1 - t0), l2 / (t1 - t0))
             m = 0.5 * (t2 - t0)
-            a = tuple((v[i] - v0[i]) / m for i in range(3))
-            dw = tuple((w[i] - w0[i]) / m for i in range(3))
+            a = ((v[0] - v0[0]) / m, (v[1] - v0[1]) / m, (v[2] - v0[2]) / m)
+            dw = ((w[0] - w0[0]) / m, (w[1] - w0[1]) / m, (w[2] - w0[2]) / m)
     return ObjectRaw(t, buf, p_m, v, a, R_m, w, dw)
 
 
 # ------------------------------------------------------------------------------------------
 
-def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=(), position=(),
-           poses=(), tau_prev=(0.0,) * 6, Mbar=(10.0, 10.0, 10.0, 0.3, 0.3, 0.3)
-           ) -> tuple[EstimatorState, Estimate]:
+ObjectModel = Union[ObjectKF, ObjectKFn, ObjectWave, ObjectPoly, ObjectRaw]
+
+
+def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: Sequence[Any] = (),
+           position: Sequence[Any] = (), poses: Sequence[Any] = (), tau_prev: Sequence[float] = _Z6,
+           Mbar: Sequence[float] = (10.0, 10.0, 10.0, 0.3, 0.3, 0.3)) -> tuple[EstimatorState, Estimate]:
     """One tick at controller time t with the samples that arrived since the last tick.
 
     tau_prev is the wrench that acted over the last period (tau(t-L) of eq. 25: after
@@ -1100,11 +1220,12 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     prm = params
     counts, acc = state.counts, state.accepted      # copied on the first change only
     t = float(t)
-    tau = tuple(map(float, tau_prev))
+    tau = _v6(tau_prev)
     Mb, qH = prm.model if prm.model_inertia is not None else _model(prm, Mbar)
     veh, hist, obj, t_pose = state.veh, state.hist, state.obj, state.t_pose
     raw_att, raw_pos = state.raw_att, state.raw_pos
     Ts = 1.0 / prm.telemetry_rate_hz
+    pW, RW, nu, off = _Z3, _I9, _Z6, _Z3      # the vehicle's pose and twist once v_ready
 
     # ---- vehicle --------------------------------------------------------------------------
     if prm.vehicle_model == "kf":
@@ -1112,11 +1233,12 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             veh = _new_vehicle(t)
         veh = _veh_predict(veh, t, tau, Mb, qH)
         if veh.t != t:
-            veh = veh._replace(t=t)
-    veh, raw_att, hist, counts, acc = _vehicle_stream(
-        0, attitude, _parse_att, _veh_att_update, veh, raw_att, hist, counts, acc, t, prm, Ts, Mb)
-    veh, raw_pos, hist, counts, acc = _vehicle_stream(
-        1, position, _parse_pos, _veh_pos_update, veh, raw_pos, hist, counts, acc, t, prm, Ts, Mb)
+            veh = VehicleFilter(t, veh.nu, veh.H, veh.P, veh.R, veh.bg, veh.p_odo, veh.off, veh.t_att,
+                                veh.t_pos, veh.have_att, veh.have_vel, veh.nu_dot)
+    veh, raw_att, _, hist, counts, acc = _vehicle_stream(
+        0, attitude, veh, raw_att, None, hist, counts, acc, t, prm, Ts, Mb)
+    veh, _, raw_pos, hist, counts, acc = _vehicle_stream(
+        1, position, veh, None, raw_pos, hist, counts, acc, t, prm, Ts, Mb)
 
     if veh is not None:
         v_ready = veh.have_att and veh.have_vel
@@ -1126,7 +1248,8 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             nd = ((tau[0] - Hv[0]) / Mb[0], (tau[1] - Hv[1]) / Mb[1], (tau[2] - Hv[2]) / Mb[2],
                   (tau[3] - Hv[3]) / Mb[3], (tau[4] - Hv[4]) / Mb[4], (tau[5] - Hv[5]) / Mb[5])
             if nd != veh.nu_dot:
-                veh = veh._replace(nu_dot=nd)
+                veh = VehicleFilter(veh.t, veh.nu, veh.H, veh.P, veh.R, veh.bg, veh.p_odo, veh.off, veh.t_att,
+                                    veh.t_pos, veh.have_att, veh.have_vel, nd)
             pW, RW, nu = veh.p_odo, veh.R, veh.nu
             n = prm.history_len
             hist = (hist if len(hist) < n else hist[len(hist) + 1 - n:]) + ((t, pW, RW, nu),)
@@ -1134,15 +1257,17 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     else:
         v_ready = raw_att is not None and raw_pos is not None
         if v_ready:
+            assert raw_att is not None and raw_pos is not None
             RW = raw_att[1]
             pW = raw_pos[1]
-            nu = mtv(RW, raw_pos[2]) + tuple(raw_att[2])
+            vB, wB = mtv(RW, raw_pos[2]), raw_att[2]
+            nu = (vB[0], vB[1], vB[2], wB[0], wB[1], wB[2])
             off = _Z3
 
     # ---- object ---------------------------------------------------------------------------
     for s in (sorted(poses, key=_stamp) if len(poses) > 1 else poses):
         r, f = _parse_pose(s, t, t_pose, prm)
-        if r >= 0:
+        if r >= 0 or f is None:
             counts = _bump(counts, 2 * _NR + r)
             continue
         if not v_ready and f[1] == "body":
@@ -1163,15 +1288,18 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
             pw = (p_m[0] - o_[0], p_m[1] - o_[1], p_m[2] - o_[2])
             Rw = R_m
         if prm.object_model == "kf":
-            obj = _kf_new(t_m, pw, Rw, prm) if obj is None else _kf_update(obj, t_m, pw, Rw, prm)
+            # (the state's object is the model's own NamedTuple: the casts are what it is)
+            obj = _kf_new(t_m, pw, Rw, prm) if obj is None else _kf_update(cast(ObjectKF, obj), t_m, pw, Rw, prm)
         elif prm.object_model == "kf4":
-            obj = _kfn_new(t_m, pw, Rw, prm) if obj is None else _kfn_update(obj, t_m, pw, Rw, prm)
+            obj = (_kfn_new(t_m, pw, Rw, prm) if obj is None
+                   else _kfn_update(cast(ObjectKFn, obj), t_m, pw, Rw, prm))
         elif prm.object_model == "wave":
-            obj = _wave_new(t_m, pw, Rw, prm) if obj is None else _wave_update(obj, t_m, pw, Rw, prm)
+            obj = (_wave_new(t_m, pw, Rw, prm) if obj is None
+                   else _wave_update(cast(ObjectWave, obj), t_m, pw, Rw, prm))
         elif prm.object_model == "poly":
-            obj = _poly_update(obj, t_m, pw, Rw, prm)
+            obj = _poly_update(cast(Optional[ObjectPoly], obj), t_m, pw, Rw, prm)
         else:
-            obj = _raw_update(obj, t_m, pw, Rw)
+            obj = _raw_update(cast(Optional[ObjectRaw], obj), t_m, pw, Rw)
         t_pose = t_m
 
     age = t - t_pose
@@ -1179,22 +1307,23 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
         new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
         # the vehicle alone may be ready (no pose yet): say what is known
         if v_ready:
-            vp = ((pW[0] + off[0], pW[1] + off[1], pW[2] + off[2]), RW, nu,
-                  None if veh is None else veh.nu_dot)
-        else:
-            vp = (None, None, None, None)
-        return new_state, Estimate(False, *vp, None, age, True, age > prm.max_coast_s,
-                                   math.inf, math.inf, None if veh is None or not v_ready else veh.H)
+            return new_state, _Estimate(False, (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2]), RW, nu,
+                                        None if veh is None else veh.nu_dot, None, age, True,
+                                        age > prm.max_coast_s, math.inf, math.inf,
+                                        None if veh is None else veh.H)
+        return new_state, _Estimate(False, None, None, None, None, None, age, True, age > prm.max_coast_s,
+                                    math.inf, math.inf, None)
     if prm.object_model == "kf":
-        p, v, a, R, w, dw, sp, sr = _kf_predict(obj, t, prm)
+        p, v, a, R, w, dw, sp, sr = _kf_predict(cast(ObjectKF, obj), t, prm)
     elif prm.object_model == "kf4":
-        p, v, a, R, w, dw, sp, sr = _kfn_predict(obj, t, prm)
+        p, v, a, R, w, dw, sp, sr = _kfn_predict(cast(ObjectKFn, obj), t, prm)
     elif prm.object_model == "wave":
-        p, v, a, R, w, dw, sp, sr = _wave_predict(obj, t, prm)
+        p, v, a, R, w, dw, sp, sr = _wave_predict(cast(ObjectWave, obj), t, prm)
     elif prm.object_model == "poly":
-        p, v, a, R, w, dw, sp, sr = _poly_predict(obj, t, prm)
+        p, v, a, R, w, dw, sp, sr = _poly_predict(cast(ObjectPoly, obj), t, prm)
     else:
-        p, v, a, R, w, dw = obj.p, obj.v, obj.a, obj.R, obj.w, obj.dw
+        ro = cast(ObjectRaw, obj)
+        p, v, a, R, w, dw = ro.p, ro.v, ro.a, ro.R, ro.w, ro.dw
         sp = prm.pose_position_noise_m
         sr = prm.pose_angle_noise_deg * _DEG
     out = state.out
@@ -1205,13 +1334,13 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude=()
     new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, out)
     pC, pB = (p[0] + off[0], p[1] + off[1], p[2] + off[2]), (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])
     of = ObjectF(pC, R, v, a, w, dw)
-    nd = veh.nu_dot if veh is not None else None
-    return new_state, Estimate(True, pB, RW, nu, nd, of.motion(), age, age > prm.stale_after_s,
-                               age > prm.max_coast_s, sp, sr, veh.H if veh is not None else None,
-                               (pB, RW, nu, nd, of))
+    ndo = veh.nu_dot if veh is not None else None
+    return new_state, _Estimate(True, pB, RW, nu, ndo, of.motion(), age, age > prm.stale_after_s,
+                                age > prm.max_coast_s, sp, sr, veh.H if veh is not None else None,
+                                (pB, RW, nu, ndo, of))
 
 
-def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):
+def _follow(out: Out | None, t: float, p_f: V3, v_f: V3, R_f: M9, w_f: V3, tau: float, tau_p: float) -> Out:
     """The output stage. A filter corrects its pose in jumps at each measurement, and its
     velocity is not the derivative of the pose it reports; the law (eq. 27) then sees a
     velocity error that is not the rate of its position error, and with KP = 9, KD = 12 a slow
@@ -1246,36 +1375,54 @@ def _follow(out, t, p_f, v_f, R_f, w_f, tau, tau_p):
     return (t, po, vo, ortho9(Ro), wo)
 
 
-_VEHICLE_STREAM_FIELDS = (("t_att", "have_att"), ("t_pos", "have_vel"))
-
-
-def _vehicle_stream(k, samples, parse, apply, veh, raw, hist, counts, acc, t, prm, Ts, Mb):
+def _vehicle_stream(k: int, samples: Sequence[Any], veh: VehicleFilter | None, raw_att: AttSample | None,
+                    raw_pos: PosSample | None, hist: Hist, counts: Counts, acc: Counts, t: float,
+                    prm: EstimatorParams, Ts: float, Mb: V6
+                    ) -> tuple[VehicleFilter | None, AttSample | None, PosSample | None, Hist, Counts, Counts]:
     """Stream k's samples (0 attitude, 1 position) in stamp order: refused ones counted,
     accepted ones applied to the vehicle filter (or kept as the raw newest without one).
-    Returns (veh, raw, hist, counts, acc)."""
-    stamp, have = _VEHICLE_STREAM_FIELDS[k]
-    t_last = getattr(veh, stamp) if veh is not None else (raw[0] if raw else -math.inf)
+    Returns (veh, raw_att, raw_pos, hist, counts, acc)."""
+    if veh is not None:
+        t_last = veh.t_att if k == 0 else veh.t_pos
+    else:
+        raw_t = (raw_att[0] if raw_att else -math.inf) if k == 0 else (raw_pos[0] if raw_pos else -math.inf)
+        t_last = raw_t
     for s in (sorted(samples, key=_stamp) if len(samples) > 1 else samples):
-        r, f = parse(s, t, t_last, prm)
+        fa: AttSample | None = None
+        fp: PosSample | None = None
+        if k == 0:
+            r, fa = _parse_att(s, t, t_last, prm)
+        else:
+            r, fp = _parse_pos(s, t, t_last, prm)
         if r >= 0:
             counts = _bump(counts, k * _NR + r)
             continue
         acc = _bump(acc, k)
-        t_s = f[0]
-        if veh is not None:
-            dt_s = min(max(t_s - getattr(veh, stamp), 0.0), 0.2) if getattr(veh, have) else Ts
-            veh, hist = apply(veh, prm, t_s, f[1], f[2], hist, dt_s, Mb)
+        if fa is not None:
+            t_s = fa[0]
+            if veh is not None:
+                dt_s = min(max(t_s - veh.t_att, 0.0), 0.2) if veh.have_att else Ts
+                veh, hist = _veh_att_update(veh, prm, t_s, fa[1], fa[2], hist, dt_s, Mb)
+            else:
+                raw_att = fa
+        elif fp is not None:
+            t_s = fp[0]
+            if veh is not None:
+                dt_s = min(max(t_s - veh.t_pos, 0.0), 0.2) if veh.have_vel else Ts
+                veh, hist = _veh_pos_update(veh, prm, t_s, fp[1], fp[2], hist, dt_s, Mb)
+            else:
+                raw_pos = fp
         else:
-            raw = f
+            continue                # (an accepted sample always has its fields)
         t_last = t_s
-    return veh, raw, hist, counts, acc
+    return veh, raw_att, raw_pos, hist, counts, acc
 
 
-def _bump(counts: tuple, i: int) -> tuple:
+def _bump(counts: Counts, i: int) -> Counts:
     return counts[:i] + (counts[i] + 1,) + counts[i + 1:]
 
 
-def _stamp(s):
+def _stamp(s: Any) -> float:
     """Sort key that never raises: malformed samples sort first and are refused one by one."""
     try:
         t = float(s.t)

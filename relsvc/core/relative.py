@@ -12,15 +12,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .so3 import cross3, mm, mtv, mv, r9, skew, transpose9, vec
+from .so3 import V3, V6, Floats, cross3, mm, mtv, mv, r9, skew, transpose9, vec
 from .views import ObjectF, ObjectMotion, Relative, RelativeF  # noqa: F401 (re-exported)
 
 
-_Z3 = (0.0, 0.0, 0.0)
-_Z6 = (0.0,) * 6
+_Z3: V3 = (0.0, 0.0, 0.0)
+_Z6: V6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-def relative_f(p_WB, R_WB, nu, obj: ObjectF, moving: bool = True) -> RelativeF:
+def relative_f(p_WB: Floats, R_WB: Floats, nu: Floats, obj: ObjectF, moving: bool = True) -> RelativeF:
     """Eq. (5)-(7); with moving=False the stationary-object forms of eq. (17) (zeta = 0).
     Plain floats: p_WB 3, R_WB row-major 9, nu 6."""
     R_CW = transpose9(obj.R_WC)
@@ -28,6 +28,9 @@ def relative_f(p_WB, R_WB, nu, obj: ObjectF, moving: bool = True) -> RelativeF:
     P = mv(R_CW, (p[0] - c[0], p[1] - c[1], p[2] - c[2]))         # eq. (7)
     R_CB = mm(R_CW, R_WB)
     v, w = mv(R_CB, nu[:3]), mv(R_CB, nu[3:])                      # J nu
+    wC: V3
+    zeta: V6
+    Cnu: V6
     if moving:
         wC = mv(R_CW, obj.w_WC)
         vC, wxP = mv(R_CW, obj.v_WC), cross3(wC, P)
@@ -62,7 +65,7 @@ def Jdot_of(R_CB, w, wC_B) -> np.ndarray:
     return Jd
 
 
-def Jinv_Jdot_nu(nu, wC_B) -> tuple:
+def Jinv_Jdot_nu(nu: Floats, wC_B: Floats) -> V6:
     """Eq. (15) applied to nu: [ (w - wC_B) x v ; (w - wC_B) x w ].
 
     For the stationary-object form, eq. (22), pass wC_B = 0: [w x v; 0].
@@ -72,7 +75,7 @@ def Jinv_Jdot_nu(nu, wC_B) -> tuple:
     return cross3(d, v) + cross3(d, w)
 
 
-def zeta_dot_f(obj: ObjectF, rel: RelativeF, v_B) -> tuple:
+def zeta_dot_f(obj: ObjectF, rel: RelativeF, v_B: Floats) -> V6:
     """Eq. (11), in C:
     [ 2 wC x (R_CW vC_W) - R_CW aC_W - dwC x P + wC x (wC x P) - wC x (R_CB v) ; -dwC ]."""
     R_CW, P, wC = rel.R_CW, rel.P, rel.wC
@@ -91,7 +94,7 @@ def zeta_dot(obj: ObjectMotion, rel: Relative, v_B) -> np.ndarray:
     return np.array(zeta_dot_f(obj.floats, rel.floats, vec(v_B)))
 
 
-def coupling_f(rel: RelativeF, nu, obj: ObjectF, moving: bool = True) -> tuple:
+def coupling_f(rel: RelativeF, nu: Floats, obj: ObjectF, moving: bool = True) -> V6:
     """J^-1 Jdot nu + J^-1 zeta_dot (eq. 15-16): the part of J^-1 Cnu_dot that is not nu_dot.
 
     With moving=False, the stationary-object form J0^-1 Jdot0 nu of eq. (22). Plain floats.

@@ -12,6 +12,7 @@ after a 10 ms sleep pays numpy's large dispatch machinery again with cold caches
 from __future__ import annotations
 
 import math
+from typing import Any, Tuple
 
 import numpy as np
 
@@ -24,8 +25,7 @@ def skew(a) -> np.ndarray:
 
 def cross(a, b) -> np.ndarray:
     """a x b for 3-vectors, as an array; np.cross costs ~15 us on 3-vectors, this ~0.5 us."""
-    return np.array(cross3(a.tolist() if isinstance(a, np.ndarray) else a,
-                           b.tolist() if isinstance(b, np.ndarray) else b))
+    return np.array(cross3(vec(a), vec(b)))
 
 
 def vee(S) -> np.ndarray:
@@ -48,24 +48,8 @@ def quat_to_R(q) -> np.ndarray:
 
 
 def R_to_quat(R) -> np.ndarray:
-    """(w, x, y, z) with w >= 0 (Shepperd's method, stable for every rotation)."""
-    R = np.asarray(R, dtype=float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0.0 else q
+    """(w, x, y, z) with w >= 0 (Shepperd's method, stable for every rotation: quat_of9)."""
+    return np.array(quat_of9(r9(np.asarray(R, dtype=float))))
 
 
 def euler_to_R(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -129,35 +113,43 @@ def is_rotation(R, tol: float = 1e-6) -> bool:
 
 
 # ------------------------------------------------------------------------------------------
-# plain-float forms: 3-vectors as 3-tuples, 3x3 as row-major 9-tuples (R9)
+# plain-float forms: 3-vectors as 3-tuples, 3x3 as row-major 9-tuples (R9). The fixed-length
+# tuple types are what mypyc compiles to unboxed C structs (setup.py): the per-tick code
+# returns them; inputs are any float tuple (Floats), so a vec() result is accepted.
 
-def vec(a) -> tuple:
+V3 = Tuple[float, float, float]
+V6 = Tuple[float, float, float, float, float, float]
+M9 = Tuple[float, float, float, float, float, float, float, float, float]
+Floats = Tuple[float, ...]
+
+def vec(a: Any) -> Floats:
     """The floats of a numpy vector as a tuple; a tuple as it is."""
     return tuple(a.tolist()) if isinstance(a, np.ndarray) else tuple(a)
 
 
-def r9(R) -> tuple:
+def r9(R: Any) -> Floats:
     """The row-major 9 floats of a 3x3 array (or nested rows); a 9-sequence as a tuple."""
     return tuple(np.ravel(R).tolist()) if isinstance(R, np.ndarray) or len(R) != 9 else tuple(R)
 
-def np33(A) -> np.ndarray:
+
+def np33(A: Any) -> np.ndarray:
     """The 3x3 array of a row-major 9-sequence."""
     return np.array(A, dtype=float).reshape(3, 3)
 
 
-def cross3(a, b) -> tuple:
+def cross3(a: Floats, b: Floats) -> V3:
     """a x b"""
     a0, a1, a2 = a
     b0, b1, b2 = b
     return (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
 
 
-def transpose9(A) -> tuple:
+def transpose9(A: Floats) -> M9:
     """A^T"""
     return (A[0], A[3], A[6], A[1], A[4], A[7], A[2], A[5], A[8])
 
 
-def mm(A, B) -> tuple:
+def mm(A: Floats, B: Floats) -> M9:
     """A B"""
     a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
     b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
@@ -166,7 +158,7 @@ def mm(A, B) -> tuple:
             a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8)
 
 
-def mmt(A, B) -> tuple:
+def mmt(A: Floats, B: Floats) -> M9:
     """A B^T"""
     a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
     b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
@@ -175,21 +167,21 @@ def mmt(A, B) -> tuple:
             a6 * b0 + a7 * b1 + a8 * b2, a6 * b3 + a7 * b4 + a8 * b5, a6 * b6 + a7 * b7 + a8 * b8)
 
 
-def mv(A, v) -> tuple:
+def mv(A: Floats, v: Floats) -> V3:
     """A v"""
     v0, v1, v2 = v
     return (A[0] * v0 + A[1] * v1 + A[2] * v2, A[3] * v0 + A[4] * v1 + A[5] * v2,
             A[6] * v0 + A[7] * v1 + A[8] * v2)
 
 
-def mtv(A, v) -> tuple:
+def mtv(A: Floats, v: Floats) -> V3:
     """A^T v"""
     v0, v1, v2 = v
     return (A[0] * v0 + A[3] * v1 + A[6] * v2, A[1] * v0 + A[4] * v1 + A[7] * v2,
             A[2] * v0 + A[5] * v1 + A[8] * v2)
 
 
-def exp9(x, y, z) -> tuple:
+def exp9(x: float, y: float, z: float) -> M9:
     """Rodrigues, R = I + a [v]x + b [v]x^2 with [v]x^2 = v v^T - |v|^2 I."""
     t2 = x * x + y * y + z * z
     if t2 < 1e-5:       # series: the dropped terms are below t2^2/120 = 1e-12
@@ -202,7 +194,7 @@ def exp9(x, y, z) -> tuple:
             -a * y + b * x * z, a * x + b * y * z, 1.0 + b * (z * z - t2))
 
 
-def log9(R) -> tuple:
+def log9(R: Floats) -> V3:
     """Rotation vector of an R9, |phi| in [0, pi]."""
     c = 0.5 * (R[0] + R[4] + R[8] - 1.0)
     c = -1.0 if c < -1.0 else (1.0 if c > 1.0 else c)
@@ -214,7 +206,7 @@ def log9(R) -> tuple:
     return (k * (R[7] - R[5]), k * (R[2] - R[6]), k * (R[3] - R[1]))
 
 
-def ortho9(R) -> tuple:
+def ortho9(R: Floats) -> M9:
     """Nearest-rotation repair (one Gram-Schmidt pass) against float drift of long products."""
     x0, x1, x2 = R[0], R[3], R[6]
     n = 1.0 / math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
@@ -228,7 +220,7 @@ def ortho9(R) -> tuple:
     return (x0, y0, z0, x1, y1, z1, x2, y2, z2)
 
 
-def quat9(q) -> tuple:
+def quat9(q: Floats) -> M9:
     """The R9 of a (w, x, y, z) quaternion of nonzero norm (normalised first)."""
     w, x, y, z = q
     n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
@@ -236,3 +228,25 @@ def quat9(q) -> tuple:
     return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
             2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
+def quat_of9(R: Floats) -> Tuple[float, float, float, float]:
+    """(w, x, y, z) with w >= 0 of an R9, by Shepperd's method (stable for every rotation)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    return (w / n, x / n, y / n, z / n)

@@ -7,11 +7,11 @@ use it are plain dataclasses. The per-tick modules construct them and hand them 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, Tuple
 
 import numpy as np
 
-from .so3 import r9, vec
+from .so3 import Floats, r9, vec
 
 
 class FloatArray:
@@ -21,13 +21,13 @@ class FloatArray:
     are read (the daemon reads most of them for its log after the command is sent, some never).
     Arrays given are kept as they are; `raw(obj, name)` is the stored value, unconverted."""
 
-    def __init__(self, shape: tuple | None = None):
+    def __init__(self, shape: tuple | None = None) -> None:
         self.shape = shape
 
-    def __set_name__(self, owner, name):
+    def __set_name__(self, owner: type, name: str) -> None:
         self.name = name
 
-    def __get__(self, obj, owner=None):
+    def __get__(self, obj: object, owner: object = None) -> Any:
         if obj is None:
             raise AttributeError(self.name)     # no class-level default: a required field
         d = obj.__dict__
@@ -39,11 +39,11 @@ class FloatArray:
             d[self.name] = v
         return v
 
-    def __set__(self, obj, value):
+    def __set__(self, obj: object, value: Any) -> None:
         obj.__dict__[self.name] = value
 
 
-def raw(obj, name: str):
+def raw(obj: object, name: str) -> Any:
     """The value stored in a FloatArray field: a tuple of floats or an array, as given."""
     return obj.__dict__[name]
 
@@ -52,12 +52,12 @@ def raw(obj, name: str):
 class ObjectMotion:
     """Pose and motion of the object frame {C}, all expressed in {W}. Arrays to readers
     (so3.FloatArray: the estimator fills them with floats)."""
-    p_WC: np.ndarray = FloatArray()             # position of C in W [m]
-    R_WC: np.ndarray = FloatArray((3, 3))       # maps C into W
-    v_WC: np.ndarray = FloatArray()             # vC_W, linear velocity of C's origin [m/s]
-    a_WC: np.ndarray = FloatArray()             # aC_W, linear acceleration [m/s^2]
-    w_WC: np.ndarray = FloatArray()             # wC_W, angular velocity of C [rad/s]
-    dw_WC: np.ndarray = FloatArray()            # dwC_W, angular acceleration [rad/s^2]
+    p_WC: FloatArray = FloatArray()             # position of C in W [m]
+    R_WC: FloatArray = FloatArray((3, 3))       # maps C into W
+    v_WC: FloatArray = FloatArray()             # vC_W, linear velocity of C's origin [m/s]
+    a_WC: FloatArray = FloatArray()             # aC_W, linear acceleration [m/s^2]
+    w_WC: FloatArray = FloatArray()             # wC_W, angular velocity of C [rad/s]
+    dw_WC: FloatArray = FloatArray()            # dwC_W, angular acceleration [rad/s^2]
 
     @staticmethod
     def still(p_WC, R_WC) -> "ObjectMotion":
@@ -72,12 +72,12 @@ class ObjectMotion:
 
 class ObjectF(NamedTuple):
     """ObjectMotion in plain floats (R_WC row-major 9)."""
-    p_WC: tuple
-    R_WC: tuple
-    v_WC: tuple
-    a_WC: tuple
-    w_WC: tuple
-    dw_WC: tuple
+    p_WC: Floats
+    R_WC: Floats
+    v_WC: Floats
+    a_WC: Floats
+    w_WC: Floats
+    dw_WC: Floats
 
     def motion(self) -> ObjectMotion:
         return ObjectMotion(*self)
@@ -87,12 +87,12 @@ class ObjectF(NamedTuple):
 class Relative:
     """The relative pose and twist of B in C at one instant (eq. 5-7). Arrays to readers
     (so3.FloatArray: relative_f's floats)."""
-    P: np.ndarray = FloatArray()            # eq. (7): R_CW (p_WB - p_WC)
-    R_CB: np.ndarray = FloatArray((3, 3))   # R_CW R_WB
-    R_CW: np.ndarray = FloatArray((3, 3))
-    wC: np.ndarray = FloatArray()           # object's angular velocity in C: R_CW wC_W
-    zeta: np.ndarray = FloatArray()         # eq. (6b), 6-vector
-    Cnu: np.ndarray = FloatArray()          # eq. (5): J nu + zeta = [dP/dt; angular velocity of B rel. C, in C]
+    P: FloatArray = FloatArray()            # eq. (7): R_CW (p_WB - p_WC)
+    R_CB: FloatArray = FloatArray((3, 3))   # R_CW R_WB
+    R_CW: FloatArray = FloatArray((3, 3))
+    wC: FloatArray = FloatArray()           # object's angular velocity in C: R_CW wC_W
+    zeta: FloatArray = FloatArray()         # eq. (6b), 6-vector
+    Cnu: FloatArray = FloatArray()          # eq. (5): J nu + zeta = [dP/dt; angular velocity of B rel. C, in C]
 
     @staticmethod
     def of(r: "RelativeF") -> "Relative":
@@ -106,36 +106,36 @@ class Relative:
 
 class RelativeF(NamedTuple):
     """Relative in plain floats (matrices row-major 9)."""
-    P: tuple
-    R_CB: tuple
-    R_CW: tuple
-    wC: tuple
-    zeta: tuple
-    Cnu: tuple
+    P: Floats
+    R_CB: Floats
+    R_CW: Floats
+    wC: Floats
+    zeta: Floats
+    Cnu: Floats
 
 
 @dataclass(frozen=True)
 class TdcTerms:
     """Arrays to readers (so3.FloatArray: tdc_law's floats)."""
-    tau: np.ndarray = FloatArray()          # the requested wrench in B, eq. (26)
-    H_hat: np.ndarray = FloatArray()        # eq. (25)
-    Cmu: np.ndarray = FloatArray()          # eq. (27)
-    Cx_e: np.ndarray = FloatArray()         # [P_d - P; R_e]
-    Cxdot_e: np.ndarray = FloatArray()      # Cnu_d - Cnu
+    tau: FloatArray = FloatArray()          # the requested wrench in B, eq. (26)
+    H_hat: FloatArray = FloatArray()        # eq. (25)
+    Cmu: FloatArray = FloatArray()          # eq. (27)
+    Cx_e: FloatArray = FloatArray()         # [P_d - P; R_e]
+    Cxdot_e: FloatArray = FloatArray()      # Cnu_d - Cnu
 
 
 @dataclass(frozen=True)
 class RefSample:
     """Arrays to readers (so3.FloatArray: a reference may give plain floats)."""
-    P_d: np.ndarray = FloatArray()          # desired position of B in C [m]
-    v_d: np.ndarray = FloatArray()          # dP_d/dt [m/s]
-    a_d: np.ndarray = FloatArray()          # d2P_d/dt2 [m/s^2]
-    R_d: np.ndarray = FloatArray((3, 3))    # desired R_CB
-    w_d: np.ndarray = FloatArray()          # desired angular velocity of B relative to C, in C [rad/s]
-    dw_d: np.ndarray = FloatArray()         # its derivative [rad/s^2]
+    P_d: FloatArray = FloatArray()          # desired position of B in C [m]
+    v_d: FloatArray = FloatArray()          # dP_d/dt [m/s]
+    a_d: FloatArray = FloatArray()          # d2P_d/dt2 [m/s^2]
+    R_d: FloatArray = FloatArray((3, 3))    # desired R_CB
+    w_d: FloatArray = FloatArray()          # desired angular velocity of B relative to C, in C [rad/s]
+    dw_d: FloatArray = FloatArray()         # its derivative [rad/s^2]
 
     @property
-    def floats(self) -> tuple:
+    def floats(self) -> Tuple[Floats, Floats, Floats, Floats]:
         """(P_d, R_d row-major 9, Cnu_d, Cx_dd_d) in plain floats, for the law (tdc.tdc_law)."""
         return (vec(raw(self, "P_d")), r9(raw(self, "R_d")), vec(raw(self, "v_d")) + vec(raw(self, "w_d")),
                 vec(raw(self, "a_d")) + vec(raw(self, "dw_d")))
@@ -153,17 +153,19 @@ class RefSample:
 class Estimate:
     """The vectors are arrays to readers (so3.FloatArray: the filters' floats until first read)."""
     ready: bool                  # vehicle and object both estimated
-    p_WB: np.ndarray | None = FloatArray()
-    R_WB: np.ndarray | None = FloatArray((3, 3))
-    nu: np.ndarray | None = FloatArray()
-    nu_dot: np.ndarray | None = FloatArray()        # acceleration over the last period for eq. (25); None: difference nu
-    obj: ObjectMotion | None
-    pose_age_s: float            # t - stamp of the newest accepted pose (inf before the first)
-    pose_stale: bool
-    pose_lost: bool
-    sigma_p_m: float             # predicted 1-sigma of the object's position (per axis)
-    sigma_theta_rad: float       # and of its attitude
-    H_B: np.ndarray | None = FloatArray()           # the vehicle filter's lumped term (eq. 12)
+    p_WB: FloatArray = FloatArray()
+    R_WB: FloatArray = FloatArray((3, 3))
+    nu: FloatArray = FloatArray()
+    nu_dot: FloatArray = FloatArray()        # acceleration over the last period for eq. (25); None: difference nu
+    # (mypy takes FloatArray fields for fields with a default; they have none: __get__ refuses
+    # class access, so dataclass makes them required. Hence the ignores on the next six.)
+    obj: ObjectMotion | None  # type: ignore[misc]
+    pose_age_s: float            # type: ignore[misc]  # t - stamp of the newest accepted pose (inf before the first)
+    pose_stale: bool  # type: ignore[misc]
+    pose_lost: bool  # type: ignore[misc]
+    sigma_p_m: float             # type: ignore[misc]  # predicted 1-sigma of the object's position (per axis)
+    sigma_theta_rad: float       # type: ignore[misc]  # and of its attitude
+    H_B: FloatArray = FloatArray()           # the vehicle filter's lumped term (eq. 12)
     # the ready estimate in plain floats, as the law computes with it (step.py): (p_WB, R_WB
     # row-major 9, nu, nu_dot or None, relative.ObjectF); None when not ready
     floats: tuple | None = None
