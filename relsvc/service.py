@@ -48,8 +48,9 @@ NEUTRAL_RC = (1500,) * 6 + (65535, 65535)       # RC override ch1..6 neutral, ch
 TF_EVERY = 5            # /tf for Foxglove's 3D view at 20 Hz: smooth to the eye, a fifth of the cost
 GC_SLACK_S = 3e-3       # collect garbage only when at least this long is left before the next tick
 GC_FORCE = 20           # ... unless it has been put off this many times the usual threshold
-KICK_EVERY = 5          # wake the recorder's writer every 5 ticks, right after the tick: its batch
-                        # (~12 records, < 1 ms) then runs while the loop sleeps, not inside a tick
+KICK_EVERY = 20         # wake the recorder's writer every 20 ticks, right after the tick: its batch
+                        # (~45 records, ~1-2 ms) then runs while the loop sleeps, not inside a tick;
+                        # a batch pays the writer's cold-cache start once (5 ticks: 0.3 % more CPU)
 
 
 def _finite(seq) -> bool:
@@ -106,6 +107,8 @@ class LoopFigures:
 class Service:
     """The daemon's loop around a MAVLink link, a zenoh link and a recorder (any may be absent
     in tests: recorder None records nothing). `params` is the StepParams built from the config."""
+
+    SPIN_S = 5e-5           # the last part of the wait spent spinning (run())
 
     def __init__(self, cfg, params: StepParams, link, zlink, recorder=None, *,
                  clock=time.monotonic, references: dict | None = None):
@@ -353,8 +356,9 @@ class Service:
 
     def run(self, duration_s: float | None = None, on_tick=None) -> dict:
         """Tick on absolute deadlines until stop() (or a signal, or duration_s). Sleeps to just
-        before each deadline and spins the last ~0.2 ms: the sleep's wake-up error is what
-        would otherwise show as jitter, and the spin costs about 2 % of a core."""
+        before each deadline and spins the last SPIN_S: the sleep's wake-up error is what would
+        otherwise show as jitter. Measured in 40 s dry runs: 0.2 ms of spin cost 1.5 % of a core
+        more than 0.05 ms, for a period jitter p99 of 0.18 against 0.24 ms."""
         gc_on = gc.isenabled()
         gc.collect()
         gc.freeze()             # what start-up built is never collected: a full pass stays short
@@ -362,7 +366,7 @@ class Service:
         t0 = self.clock()
         cpu0 = time.process_time()
         k = 0
-        spin = 2e-4
+        spin = self.SPIN_S
         try:
             while not self._stop.is_set():
                 deadline = t0 + k * self.period

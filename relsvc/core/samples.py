@@ -4,6 +4,8 @@ MAVLink and zenoh decoders, or the simulator's sensor models).
 Every time is float seconds on the controller's clock (the daemon's monotonic clock; the
 simulated time offline). Decoders convert the sender's stamps (ArduSub's time_boot_ms, a pose
 message's t_ns) to that clock; `t` is when the quantity was measured, `t_rx` when it arrived.
+Vectors are numpy arrays or tuples of floats (the daemon's decoders give tuples: no numpy call
+per message); the estimator takes either.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .so3 import R_to_quat, euler_to_R
+from .so3 import euler9, quat_of9
 
 
 @dataclass(frozen=True)
@@ -47,5 +49,5 @@ def attitude_from_euler(t: float, t_rx: float, roll: float, pitch: float, yaw: f
     """ATTITUDE (msg 30: ZYX Euler angles of B in W, body rates) in the quaternion form the
     estimator consumes. The angles follow Fossen's R = Rz(yaw) Ry(pitch) Rx(roll), which is
     ArduPilot's convention for NED/FRD."""
-    q = R_to_quat(euler_to_R(float(roll), float(pitch), float(yaw)))
-    return AttitudeSample(t, t_rx, q, np.array([float(rollspeed), float(pitchspeed), float(yawspeed)]))
+    q = quat_of9(euler9(float(roll), float(pitch), float(yaw)))
+    return AttitudeSample(t, t_rx, q, (float(rollspeed), float(pitchspeed), float(yawspeed)))

@@ -54,14 +54,7 @@ def R_to_quat(R) -> np.ndarray:
 
 def euler_to_R(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """Fossen's Rzyx: R = Rz(yaw) Ry(pitch) Rx(roll), body (FRD) to world (NED)."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array([
-        [cy * cp, -sy * cr + cy * sp * sr, sy * sr + cy * cr * sp],
-        [sy * cp, cy * cr + sr * sp * sy, -cy * sr + sp * sy * cr],
-        [-sp, cp * sr, cp * cr],
-    ])
+    return np33(euler9(roll, pitch, yaw))
 
 
 def R_to_euler(R) -> np.ndarray:
@@ -250,3 +243,13 @@ def quat_of9(R: Floats) -> Tuple[float, float, float, float]:
     if w < 0.0:
         n = -n
     return (w / n, x / n, y / n, z / n)
+
+
+def euler9(roll: float, pitch: float, yaw: float) -> M9:
+    """euler_to_R as an R9: Fossen's Rzyx, R = Rz(yaw) Ry(pitch) Rx(roll), FRD to NED."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return (cy * cp, -sy * cr + cy * sp * sr, sy * sr + cy * cr * sp,
+            sy * cp, cy * cr + sr * sp * sy, -cy * sr + sp * sy * cr,
+            -sp, cp * sr, cp * cr)

@@ -50,13 +50,12 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil import after this one
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from relsvc.core.samples import AttitudeSample, PositionSample  # noqa: E402
-from relsvc.core.so3 import R_to_quat, euler_to_R  # noqa: E402
+from relsvc.core.so3 import euler9, quat_of9  # noqa: E402
 
 MAV_TYPE_SUBMARINE = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -1028,15 +1027,16 @@ class MavlinkLink:
         t = self._stamp(m.time_boot_ms, t_rx)
         self._att_boot_ms["ATTITUDE"] = m.time_boot_ms
         self._count(self.received, "ATTITUDE")
-        q = R_to_quat(euler_to_R(m.roll, m.pitch, m.yaw))
-        self._store_attitude(AttitudeSample(t, t_rx, q, np.array(vals[3:], float)))
+        q = quat_of9(euler9(m.roll, m.pitch, m.yaw))
+        self._store_attitude(AttitudeSample(t, t_rx, q, (float(vals[3]), float(vals[4]), float(vals[5]))))
 
     def _on_attitude_quaternion(self, m, t_rx):
-        q = np.array((m.q1, m.q2, m.q3, m.q4), float)       # (w, x, y, z)
-        w = np.array((m.rollspeed, m.pitchspeed, m.yawspeed), float)
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(w))):
+        # plain floats: numpy's per-call cost on 3- and 4-vectors was most of this handler's
+        qw, qx, qy, qz = float(m.q1), float(m.q2), float(m.q3), float(m.q4)     # (w, x, y, z)
+        w = (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed))
+        if not all(map(math.isfinite, (qw, qx, qy, qz, *w))):
             return self._reject("non_finite")
-        n = float(np.linalg.norm(q))
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if abs(n - 1.0) > 0.01:
             return self._reject("bad_quaternion")
         key = "ATTITUDE_QUATERNION"
@@ -1045,7 +1045,7 @@ class MavlinkLink:
         t = self._stamp(m.time_boot_ms, t_rx)
         self._att_boot_ms[key] = m.time_boot_ms
         self._count(self.received, key)
-        self._store_attitude(AttitudeSample(t, t_rx, q / n, w))
+        self._store_attitude(AttitudeSample(t, t_rx, (qw / n, qx / n, qy / n, qz / n), w))
 
     def _store_attitude(self, a: AttitudeSample):
         # ATTITUDE and ATTITUDE_QUATERNION carry the same estimate; keep the newer stamp
@@ -1062,7 +1062,8 @@ class MavlinkLink:
         t = self._stamp(m.time_boot_ms, t_rx)
         self._pos_boot_ms = m.time_boot_ms
         self._count(self.received, "LOCAL_POSITION_NED")
-        self.position = PositionSample(t, t_rx, np.array(vals[:3], float), np.array(vals[3:], float))
+        self.position = PositionSample(t, t_rx, (float(vals[0]), float(vals[1]), float(vals[2])),
+                                       (float(vals[3]), float(vals[4]), float(vals[5])))
 
     def _on_servo(self, m, t_rx):
         if m.port != 0:
