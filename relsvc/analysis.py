@@ -2,8 +2,9 @@
 needs (saturation per axis, failsafe episodes with causes and durations, loop jitter and
 missed deadlines, latency, object-pose age, estimator health and innovation).
 
-Errors are measured against the truth when the log has it (`/sim/truth`, recorded in dry runs
-and offline runs), else against the controller's own estimate (then `"error_source":
+Errors are measured against the truth when there is one (`/sim/truth`: in the log itself for
+offline runs, in the sibling <stem>.truth.mcap that a dry run's simulator records, see
+truth_log_path), else against the controller's own estimate (then `"error_source":
 "estimate"`). Only ticks in the engaged state with a controller output count for the tracking
 metrics. The dry run prints exactly what `mission_metrics` computes from its log, so
 `relsvc analyze` on that log reproduces the dry run's numbers.
@@ -171,12 +172,24 @@ class _TopicReader:
         return self.out, complete, error
 
 
+def truth_log_path(path: str | Path) -> Path:
+    """Where a dry run's simulator recorded the true state for the log at `path`: beside it,
+    <stem>.truth.mcap (the daemon's own log never holds the truth: it cannot know it)."""
+    p = Path(path)
+    return p.with_name(p.stem + ".truth.mcap")
+
+
 def load(path: str | Path) -> LogData:
-    """Read a log (raises relsvc.io.recorder.LogError with a clear message if it cannot)."""
+    """Read a log (raises relsvc.io.recorder.LogError with a clear message if it cannot), with
+    the truth from its own /sim/truth topic or else from the sibling truth_log_path(path)."""
     from relsvc.io.recorder import LogReader
     reader = LogReader(path)        # refuses what it cannot read: not MCAP, not relsvc, too new
     want = (TICK_TOPIC, TRUTH_TOPIC, EVENT_TOPIC, RECORDER_TOPIC)
     out, complete, error = _read_topics(Path(path), want)
+    sibling = truth_log_path(path)
+    if not out[TRUTH_TOPIC] and sibling.exists() and sibling != Path(path):
+        LogReader(sibling)
+        out[TRUTH_TOPIC] = _read_topics(sibling, (TRUTH_TOPIC,))[0][TRUTH_TOPIC]
     out = {k: [r for r in v if isinstance(r, dict)] for k, v in out.items()}
     # a record without the fields every tick has is damage, not data
     ticks = [r for r in out[TICK_TOPIC] if "t_ns" in r and "state" in r and "deadline_ns" in r]

@@ -53,7 +53,8 @@ def _cmd_run(a) -> int:
 
 
 def _cmd_sim(a, rest) -> int:
-    """The simulated vehicle, with the object's pose (and, for dry runs, its truth) on zenoh."""
+    """The simulated vehicle, with the object's pose on zenoh and (dry runs) its true state in an
+    MCAP log of its own (the daemon never sees the truth: relsvc.analysis reads both logs)."""
     from relsvc.io.zenoh import PosePublisher, open_session
     from relsvc.config import ZenohConfig
     import sim.ardusub as sim_ardusub
@@ -62,27 +63,18 @@ def _cmd_sim(a, rest) -> int:
                        multicast_scouting=False)
     session = open_session(zcfg)
     pub = PosePublisher(session, key=a.pose_key, fmt=a.pose_format)
-    truth_pub = truth_sink = None
-    if a.truth:
-        from relsvc.dryrun import TRUTH_BATCH, TRUTH_KEY
-        truth_pub = session.declare_publisher(TRUTH_KEY)
-        batch: list = []
-
-        def truth_sink(record):
-            # 100 Hz truth in messages of TRUTH_BATCH records: each message costs the dry
-            # run's daemon process a zenoh callback (measured 2.2 % of a core at one per record)
-            batch.append(record)
-            if len(batch) >= TRUTH_BATCH:
-                truth_pub.put(json.dumps(batch))
-                batch.clear()
+    truth_log = None
+    if a.truth_log:
+        from relsvc.analysis import TRUTH_SCHEMA, TRUTH_TOPIC
+        from relsvc.io.recorder import Recorder
+        truth_log = Recorder(a.truth_log, {TRUTH_TOPIC: TRUTH_SCHEMA}, metadata={"kind": "sim-truth"})
     try:
-        return sim_ardusub.main(rest, pose_sink=pub.put, truth_sink=truth_sink)
+        return sim_ardusub.main(rest, pose_sink=pub.put, truth_sink=None if truth_log is None else
+                                (lambda r: truth_log.record(TRUTH_TOPIC, r, int(r["t_ns"]))))
     finally:
         pub.close()
-        if truth_pub is not None:
-            if batch:
-                truth_pub.put(json.dumps(batch))
-            truth_pub.undeclare()
+        if truth_log is not None:
+            truth_log.close()
         session.close()
 
 
@@ -145,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", action="append", help="zenoh endpoint to connect to")
     p.add_argument("--pose-key", default="relsvc/object/pose")
     p.add_argument("--pose-format", choices=("json", "cdr"), default="json")
-    p.add_argument("--truth", action="store_true", help="publish the true state on relsvc/sim/truth")
+    p.add_argument("--truth-log", metavar="PATH", help="record the true state (100 Hz) in this MCAP file")
     p = sub.add_parser("dry-run", help="simulated vehicle + daemon on loopback, the paper's mission")
     p.add_argument("--duration", type=float, default=120.0, help="engaged seconds (default 120)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -2,13 +2,14 @@
 
 The simulated ArduSub (`relsvc sim`) runs in its own process, as SITL would: it speaks MAVLink
 on a TCP port, publishes the drifting object's pose on zenoh as a recognition module does, and
-(dry runs only) its true state on `relsvc/sim/truth` (JSON arrays of TRUTH_BATCH records), which
-the daemon records so that the errors are measured against the true motion. This process is the
-daemon, exactly as `relsvc run` builds it, plus a helper thread that does what the pilot would:
-wait for the links, arm, select MANUAL and send the engage command over zenoh.
+(dry runs only) records its true state in a log of its own, LOG's sibling `<stem>.truth.mcap`, so
+that the errors are measured against the true motion while the daemon never sees the truth (nor
+pays for it: carried over zenoh and recorded by the daemon, it was ~1 % of a core). This process
+is the daemon, exactly as `relsvc run` builds it, plus a helper thread that does what the pilot
+would: wait for the links, arm, select MANUAL and send the engage command over zenoh.
 
-The printed metrics are computed from the MCAP log the run wrote (relsvc.analysis), so
-`relsvc analyze LOG` gives the same numbers.
+The printed metrics are computed from the logs the run wrote (relsvc.analysis reads the
+sibling truth log), so `relsvc analyze LOG` gives the same numbers.
 """
 from __future__ import annotations
 
@@ -20,12 +21,12 @@ import sys
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 from relsvc import config as config_mod
-from relsvc.analysis import TRUTH_SCHEMA, TRUTH_TOPIC, mission_metrics
+from relsvc.analysis import load as load_log
+from relsvc.analysis import mission_metrics, truth_log_path
 
-TRUTH_KEY = "relsvc/sim/truth"
-TRUTH_BATCH = 10        # truth records per zenoh message (a JSON array): 10 per second at 100 Hz
 
 
 def free_port() -> int:
@@ -45,9 +46,10 @@ def loopback_config(cfg, mav_port: int, zenoh_port: int, daemon_zenoh_port: int)
 
 
 def start_sim(mav_port: int, zenoh_port: int, *, frame: str, noise: bool, seed: int,
-              extra: tuple = ()) -> subprocess.Popen:
+              truth_log: str | None = None, extra: tuple = ()) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "relsvc.cli", "sim", "--listen", f"tcp:127.0.0.1:{mav_port}",
-           "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}", "--truth", "--frame", frame,
+           "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}",
+           *(("--truth-log", truth_log) if truth_log else ()), "--frame", frame,
            "--seed", str(seed), "--freeze-until-thrust", *(("--noise",) if noise else ()), *extra]
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
@@ -152,13 +154,18 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     # CPU (pinned beside the helpers at their priority, a helper holding the GIL queued behind
     # a simulator step: measured, ticks 1-2 ms late dozens of times in 30 s).
     sim_rt = try_realtime(max(1, prio - 2)) if prio > 0 else "off"
-    sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed)
+    log_directory = Path(cfg.log.directory if log_dir is None else log_dir)
+    log_directory.mkdir(parents=True, exist_ok=True)
+    # named after the daemon's log once both are closed (the daemon's is created below)
+    truth_tmp = log_directory / f".truth-{os.getpid()}-{mav_port}.mcap"
+    sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed,
+                    truth_log=str(truth_tmp))
     # before any of our threads starts: they inherit the helpers' scheduling
     rt = tune_process(prio, pin=cfg.controller.pin_loop) + f", simulator {sim_rt}"
     # not by default: on this 2-vCPU VM polling idle CPUs made the hypervisor take them away
     # for tens of ms (see hold_cpu_latency); on real hardware it is the usual real-time setting
     rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
-    link = zlink = recorder = truth_sub = None
+    link = zlink = recorder = None
     try:
         link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
         # the simulator opens its zenoh listener a moment after start: retry the connect
@@ -172,18 +179,9 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
                 time.sleep(0.1)
         else:
             raise RuntimeError("dry run: cannot reach the simulator's zenoh endpoint")
-        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA, TRUTH_TOPIC: TRUTH_SCHEMA},
-                                       prefix="dry-run", directory=log_dir,
+        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, prefix="dry-run",
+                                       directory=log_directory,
                                        metadata={"kind": "dry-run", "seed": seed, "noise": noise})
-
-        def on_truth(sample):           # zenoh's thread: only hand the record to the queue
-            try:
-                batch = json.loads(sample.payload.to_bytes())
-                for d in batch if isinstance(batch, list) else (batch,):
-                    recorder.record(TRUTH_TOPIC, d, int(d["t_ns"]))
-            except Exception:
-                pass
-        truth_sub = zlink.session.declare_subscriber(TRUTH_KEY, on_truth)
         params = step_params(cfg)
         service = Service(cfg, params, link, zlink, recorder)
         pilot = Pilot(service, link, cfg, daemon_port)
@@ -218,8 +216,6 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         loop = service.figures.summary()
     finally:
         release_cpu_latency()
-        if truth_sub is not None:
-            truth_sub.undeclare()
         if zlink is not None:
             zlink.close()
         if link is not None:
@@ -232,12 +228,13 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         except subprocess.TimeoutExpired:
             sim.kill()
             sim.wait()
-    from relsvc.io.recorder import LogReader
-    reader = LogReader(recorder.path)
-    topics = reader.by_topic()
-    m = mission_metrics(topics.get(TICK_TOPIC, []), topics.get(TRUTH_TOPIC, []),
-                        topics.get("/relsvc/event", []))
+        if recorder is not None and truth_tmp.exists():
+            os.replace(truth_tmp, truth_log_path(recorder.path))
+        truth_tmp.unlink(missing_ok=True)
+    d = load_log(recorder.path)
+    m = mission_metrics(d.ticks, d.truth, d.events)
     m["log"] = str(recorder.path)
+    m["truth_log"] = str(truth_log_path(recorder.path)) if d.truth else None
     m["daemon_cpu_percent"] = (100.0 * (cpu["c1"] - cpu["c0"]) / (cpu["t1"] - cpu["t0"])
                                if "c1" in cpu else None)
     m["loop_live"] = loop

@@ -119,3 +119,30 @@ def test_a_bad_config_names_the_bad_key(tmp_path):
     r = subprocess.run([sys.executable, "-m", "relsvc.cli", "config", "check", str(p)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "controler" in (r.stdout + r.stderr)
+
+
+def test_the_simulators_truth_log_is_found_beside_the_daemons(tmp_path):
+    """`relsvc sim --truth-log` (what a dry run starts) records the true state at 100 Hz in its
+    own closed log; relsvc.analysis.load reads it for the daemon's log it sits beside."""
+    from relsvc.analysis import load, truth_log_path
+    from relsvc.dryrun import free_port, start_sim
+    from relsvc.io.recorder import Recorder
+    from relsvc.tickrecord import TICK_TOPIC
+    daemon_log = tmp_path / "dry-run-x.mcap"
+    with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
+        rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
+    sim = start_sim(free_port(), free_port(), frame="vectored", noise=False, seed=1,
+                    truth_log=str(truth_log_path(daemon_log)))
+    try:
+        time.sleep(2.5)
+    finally:
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(10) == 0, sim.stderr.read()
+    reader = LogReader(truth_log_path(daemon_log))
+    assert reader.read("/sim/truth") and reader.complete        # closed on SIGTERM: indexed, whole
+    d = load(daemon_log)
+    assert len(d.ticks) == 1
+    t = sorted(r["t_ns"] for r in d.truth)
+    rate = (len(t) - 1) / ((t[-1] - t[0]) * 1e-9)
+    assert len(t) > 100 and 90 < rate < 110, (len(t), rate)
+    assert set(d.truth[0]) >= {"t_ns", "p_WB", "q_WB", "p_WC", "q_WC"}
