@@ -113,6 +113,9 @@ def format_metrics(m: dict) -> str:
                  f"{lt['sample_age_p50']:.1f} ms p99 {lt['sample_age_p99']:.1f} ms")
     if m.get("daemon_cpu_percent") is not None:
         lines.append(f"daemon CPU: {m['daemon_cpu_percent']:.1f} % of a core")
+    if m.get("host_steal_ms") is not None:
+        lines.append(f"host steal while engaged: {m['host_steal_ms']:.0f} ms (the hypervisor ran others: "
+                     f"deadlines missed then are the machine's, not the loop's)")
     for ep in m.get("failsafe_episodes", []):
         lines.append(f"failsafe at {ep['start_s']:.2f} s for {ep['duration_s']:.2f} s: {ep['cause']}")
     return "\n".join(lines)
