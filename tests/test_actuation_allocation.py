@@ -137,7 +137,7 @@ def test_saturation_never_flips_a_sign(frame):
         if k % 5 == 0:
             tau[rng.integers(0, 6)] *= 1e-3            # tiny axes next to huge ones
         st, cmd, _ = al.allocate(st, tau)
-        tgt = cmd.tau_target
+        tgt = np.asarray(cmd.tau_target)
         fwd = al.forward_static(cmd)
         for a in act:
             assert tgt[a] * tau[a] >= 0.0, (AXES[a], tau, tgt)       # exact: a scaled ray
@@ -274,7 +274,7 @@ def test_uniform_fallback_when_coupling_alone_is_out_of_reach():
     tau = np.array([0.0, 40.0, 5.0, 0.0, 0.0, 0.0])
     st, cmd, _ = al.allocate(st, tau)
     assert cmd.scale[0] == cmd.scale[1] < 1.0
-    tgt, fwd = cmd.tau_target, al.forward_static(cmd)
+    tgt, fwd = np.asarray(cmd.tau_target), al.forward_static(cmd)
     np.testing.assert_allclose(tgt, cmd.scale[0] * tau, atol=1e-9)
     assert fwd[1] > 0 and fwd[2] > 0
     np.testing.assert_allclose(fwd, tgt, atol=0.3)

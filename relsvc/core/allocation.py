@@ -145,12 +145,12 @@ class ActuationCommands:
     rc_pwm: tuple           # RC_CHANNELS_OVERRIDE ch1..ch8 with the same effect (65535: untouched)
     channels: tuple         # ch1..ch6 as ArduSub will compute them [us]
     motor_pwm: tuple        # per motor, as AP_Motors6DOF will output them [us]
-    tau_target: np.ndarray  # the wrench aimed at after saturation (the request where feasible)
+    tau_target: Floats      # the wrench aimed at after saturation (the request where feasible)
     saturated: tuple[Any, ...]  # per wrench axis X..N: True if its request was reduced (bool;
                                 # numpy.bool_ when the request was an array)
     scale: Floats           # per mixing group: the factor its request was scaled by
     notice: Optional[str] = None   # set once (first tick): unactuated axes
-    tau_setpoint: Optional[np.ndarray] = None  # the static wrench aimed at: tau_target + lag lead
+    tau_setpoint: Optional[Floats] = None  # the static wrench aimed at: tau_target + lag lead
     lead_scale: Floats = ()  # per mixing group: the share of the lag lead kept (1: all, 0: none)
 
 
@@ -988,7 +988,7 @@ class Allocation:
 
     # -- the protocol --------------------------------------------------------------------------
     def allocate(self, state: AllocState, tau_req: Any, pilot_gain: Optional[float] = None
-                 ) -> tuple[AllocState, ActuationCommands, np.ndarray]:
+                 ) -> tuple[AllocState, ActuationCommands, Floats]:
         """One control tick: invert tau_req into commands and predict the mean wrench they
         deliver over [t_k, t_k + period_s] (50 Hz read, lag, everything).
 
@@ -1034,7 +1034,8 @@ class Allocation:
         acc = [0.0] * len(F)
         in_force, sp = self._walk(F, state.in_force, state.sp, queue, t0, t1, acc)
         Fm = [a / L for a in acc]
-        tau_applied = np.array([_dot(row, Fm) for row in Tr])
+        # tuples, not arrays: the first numpy call after the loop's sleep costs ~30 us (cold)
+        tau_applied = tuple([_dot(row, Fm) for row in Tr])
         # bool, or numpy.bool_ when tau_req is an array (the comparison is made on tau_req)
         sat: list[Any] = [False] * 6
         groups: tuple[_Group, ...] = c["groups"]
@@ -1046,8 +1047,8 @@ class Allocation:
         if not state.announced and c["unactuated"]:
             notice = (f"FRAME_CONFIG {self.frame}: axis {', '.join(self.unactuated_axes)} is not "
                       "actuated; requests on it are ignored and it takes what the other axes produce")
-        cmds = ActuationCommands(manual, rc, rc[:6], pwms, np.array(target), tuple(sat), scales,
-                                 notice, np.array(setpoint), lead_scales)
+        cmds = ActuationCommands(manual, rc, rc[:6], pwms, tuple(target), tuple(sat), scales,
+                                 notice, tuple(setpoint), lead_scales)
         if lead is not None:
             # the lead's low-pass follows the request as the allocation could take it (after
             # saturation), so that a saturated stretch leaves no lead behind it

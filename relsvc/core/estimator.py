@@ -350,8 +350,10 @@ _F64: Final[Any] = np.dtype(np.float64)
 
 
 def _vec(a: Any, n: int) -> tuple[float, ...]:
+    if type(a) is tuple and len(a) == n:
+        return tuple([float(x) for x in a])     # the daemon's decoders' form: no numpy call
     if type(a) is np.ndarray and a.dtype is _F64 and a.shape == (n,):
-        return tuple(a.tolist())         # the decoders' and sensors' own form: no copy
+        return tuple(a.tolist())         # the sensor models' form: no copy
     v = np.asarray(a, dtype=float).reshape(-1)
     if v.shape != (n,):
         raise ValueError("shape")

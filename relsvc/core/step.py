@@ -101,7 +101,7 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
         t_now = inputs.t_ref if inputs.t is None else inputs.t
         est_state, est = estimator_update(params.estimator, state.estimator, t_now, inputs.attitude,
                                           inputs.position, inputs.poses, state.tdc.tau_prev,
-                                          params.gains.Mbar)
+                                          params.gains.floats[0])     # Mbar's floats: no numpy per tick
         if not est.ready:
             # no vehicle or object estimate yet: command nothing and keep the TDE unprimed
             zero = np.zeros(6)
