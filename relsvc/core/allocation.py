@@ -424,13 +424,7 @@ class Allocation:
         Ft, Yt, S = g.inv_F, g.inv_Y, g.inv_S
         jmax = len(S) - 1
         kk = len(g.motors)
-        # F0 = P tau_g; each row a left fold from 0 as sum() would do it
-        F0: list[float] = []
-        for row in g.P:
-            acc = 0.0
-            for q in range(len(row)):
-                acc += row[q] * tau_g[q]
-            F0.append(acc)
+        F0 = [_dot(row, tau_g) for row in g.P]             # P tau_g
         dirs = g.dirs
         y: list[float]
         F: list[float]
@@ -495,13 +489,7 @@ class Allocation:
                     break
                 lam = new
             F = [F0[i] + lam * n[i] for i in range(kk)]
-        # u = Apinv y, the same left folds
-        u: list[float] = []
-        for row in g.Apinv:
-            acc = 0.0
-            for q in range(len(row)):
-                acc += row[q] * y[q]
-            u.append(acc)
+        u = [_dot(row, y) for row in g.Apinv]              # Apinv y
         return F, y, u, lam
 
     def _excess(self, g: _Group, y: list[float], u: list[float], lo: tuple[int, ...],
