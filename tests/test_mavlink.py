@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav2
+from pymavlink.generator.mavcrc import x25crc
 
 from relsvc.io.mavlink import BootClock, LinkSettings, MavlinkLink, open_transport
 from tests.waits import poll as wait_for
@@ -467,3 +468,89 @@ def test_fast_manual_control_frame_is_pymavlink_s():
     dec = mav2.MAVLink(None)
     m = dec.parse_char(pack_manual_control(7, 255, 191, 1, 12, -34, 560, 78, -9, 10))
     assert (m.x, m.y, m.z, m.r, m.s, m.t, m.target, m.enabled_extensions) == (12, -34, 560, 78, -9, 10, 1, 3)
+
+
+def _stream_of_frames(rng):
+    """Frames as an autopilot and a noisy link produce them: the hot telemetry (with truncated
+    zero payloads), other ids, unknown ids, MAVLink 1, unknown incompat flags, bad CRCs on hot
+    and other frames, garbage between frames."""
+    senders = [mav2.MAVLink(None, srcSystem=1, srcComponent=1), mav2.MAVLink(None, srcSystem=7, srcComponent=190)]
+    v1 = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    v1.WIRE_PROTOCOL_VERSION = "1.0"
+    out = []
+    for k in range(600):
+        enc = senders[int(rng.integers(0, 2))]
+        kind = int(rng.integers(0, 12))
+        if kind == 0:
+            f = mav2.MAVLink_attitude_quaternion_message(k, *rng.normal(size=7), list(rng.normal(size=4))).pack(enc)
+        elif kind == 1:
+            f = mav2.MAVLink_local_position_ned_message(k, *rng.normal(size=6)).pack(enc)
+        elif kind == 2:
+            f = mav2.MAVLink_attitude_message(k, *rng.normal(size=3), 0.0, 0.0, 0.0).pack(enc)   # zeros trimmed
+        elif kind == 3:
+            f = mav2.MAVLink_servo_output_raw_message(k, int(rng.integers(0, 2)), *rng.integers(1100, 1900, 16)).pack(enc)
+        elif kind == 4:
+            f = mav2.MAVLink_heartbeat_message(12, 3, 81, 19, 4, 3).pack(enc)
+        elif kind == 5:
+            f = bytearray(mav2.MAVLink_vfr_hud_message(*rng.normal(size=2), 1, 2, 3.0, 4.0).pack(enc))
+            f[-1] ^= 0xFF                               # bad CRC, other id
+        elif kind == 6:
+            f = bytearray(mav2.MAVLink_local_position_ned_message(k, *rng.normal(size=6)).pack(enc))
+            f[-2] ^= 0x01                               # bad CRC, hot id
+        elif kind == 7:
+            f = rng.integers(0, 256, rng.integers(1, 30)).astype(np.uint8).tobytes()    # garbage
+        elif kind == 8:
+            f = bytearray(mav2.MAVLink_system_time_message(k, k).pack(enc))
+            f[2] = 0x02                                 # an incompat flag nobody knows, CRC valid
+            crc = x25crc(bytes(f[1:-2]) + bytes((mav2.MAVLink_system_time_message.crc_extra,)))
+            f[-2:] = crc.crc.to_bytes(2, "little")
+        elif kind == 9:
+            f = bytearray(mav2.MAVLink_attitude_message(k, *rng.normal(size=6)).pack(enc))
+            f[7:10] = (60000).to_bytes(3, "little")     # an id the dialect lacks
+        elif kind == 10:
+            f = mav2.MAVLink_attitude_message(k, *rng.normal(size=6)).pack(v1)                # MAVLink 1
+        else:
+            f = mav2.MAVLink_system_time_message(k, k).pack(enc)
+        out.append(bytes(f))
+    return out
+
+
+def _msg_view(m):
+    """What the link's handlers can see of a message."""
+    typ = m.get_type()
+    if typ == "BAD_DATA":
+        return (typ, bytes(m.data))
+    names = [n for n in getattr(mav2, f"MAVLink_{typ.lower()}_message", object).__dict__.get("fieldnames", [])]
+    return (typ, m.get_srcSystem(), m.get_srcComponent(), tuple((n, getattr(m, n)) for n in names))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_frame_decoding_matches_pymavlinks_parser(seed):
+    """parse_frames (the I/O thread's decoder) gives what parse_buffer gives, in the same order
+    and with the same fields, over any cutting of a stream with garbage, bad CRCs, MAVLink 1,
+    odd flags and unknown ids, and leaves the parser in the same state."""
+    from relsvc.io.mavlink import Telemetry, parse_frames
+    rng = np.random.default_rng(seed)
+    frames = _stream_of_frames(rng)
+    stream = b"".join(frames)
+    cuts, pos = [], 0           # mostly whole frames per read (a sender writes frame by frame)
+    for f in frames:
+        pos += len(f)
+        if rng.random() < 0.5:
+            cuts.append(pos)
+        if rng.random() < 0.1:
+            cuts.append(pos - int(rng.integers(0, len(f))))
+    cuts = sorted(set(cuts) | {len(stream)})
+    ref_dec, new_dec = mav2.MAVLink(None), mav2.MAVLink(None)
+    ref_dec.robust_parsing = new_dec.robust_parsing = True
+    ref, new, i = [], [], 0
+    for c in cuts:
+        chunk, i = stream[i:c], c
+        ref.extend(ref_dec.parse_buffer(chunk) or [])
+        new.extend(parse_frames(new_dec, chunk))
+        assert new_dec.buf_len() == ref_dec.buf_len()
+    assert [_msg_view(m) for m in new] == [_msg_view(m) for m in ref]
+    fast = [m for m in new if isinstance(m, Telemetry)]
+    assert len(fast) > 0.3 * sum(m.get_type() in ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
+                                                   "SERVO_OUTPUT_RAW") for m in ref)
+    assert {"BAD_DATA", "SYSTEM_TIME", "UNKNOWN_60000"} <= {m.get_type() for m in ref}

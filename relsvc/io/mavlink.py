@@ -536,6 +536,79 @@ def pack_manual_control(seq: int, src_system: int, src_component: int, target: i
     return head + payload + crc.to_bytes(2, "little")
 
 
+class Telemetry:
+    """A telemetry message decoded by `parse_frames`: the fields pymavlink's message object has
+    (arrays as lists), get_type() and the sender's ids; nothing else is needed by the handlers."""
+
+    def __init__(self, name: str, src: int, comp: int, fields: dict):
+        self.__dict__.update(fields)
+        self._name, self._src, self._comp = name, src, comp
+
+    def get_type(self) -> str:
+        return self._name
+
+    def get_srcSystem(self) -> int:
+        return self._src
+
+    def get_srcComponent(self) -> int:
+        return self._comp
+
+
+def _hot_decoder(cls):
+    """(unpack, crc extra, name, [(field, first index, length)]) of a pymavlink message class."""
+    layout, pos = [], 0
+    for name, n in zip(cls.ordered_fieldnames, cls.lengths):
+        layout.append((name, pos, n))
+        pos += n
+    return cls.unpacker, cls.crc_extra, cls.msgname, layout
+
+
+# the telemetry that arrives at 10-50 Hz and feeds the loop
+_HOT = {c.id: _hot_decoder(c) for c in (mavlink2.MAVLink_attitude_message,
+                                        mavlink2.MAVLink_attitude_quaternion_message,
+                                        mavlink2.MAVLink_local_position_ned_message,
+                                        mavlink2.MAVLink_servo_output_raw_message)}
+
+
+def parse_frames(dec, data: bytes) -> list:
+    """The messages in `data` as `dec.parse_buffer(data)` (robust parsing) gives them, with the
+    same effect on `dec`, and the 10-50 Hz telemetry (_HOT) as Telemetry objects with the same
+    fields. Why: pymavlink's byte-wise parser and message objects were most of the MAVLink
+    reader's CPU (a read of two frames: ~130 us after an idle wait). While `data` holds whole,
+    unsigned MAVLink 2 frames and `dec` holds no partial one, each frame is checked (CRC) and
+    unpacked here (other ids by `dec.decode`, pymavlink's own per-frame decoder); from the
+    first thing that is not such a frame on (a partial frame, garbage, MAVLink 1, incompat
+    flags, a bad CRC) parse_buffer reads the rest, exactly as it reads any stream."""
+    if dec.buf_len() or _mcrf4xx is None:
+        return dec.parse_buffer(data) or []
+    out = []
+    i, n = 0, len(data)
+    while n - i >= 12 and data[i] == 0xFD and data[i + 2] == 0:
+        end = i + 12 + data[i + 1]
+        if end > n:
+            break
+        msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+        hot = _HOT.get(msgid)
+        if hot is None:
+            try:
+                m = dec.decode(bytearray(data[i:end]))
+            except mavlink2.MAVError:
+                break               # parse_buffer makes it the BAD_DATA it would have made
+        else:
+            unpack, crc_extra, name, layout = hot
+            if _mcrf4xx(data[i + 1:end - 2] + bytes((crc_extra,)), 0xFFFF) != data[end - 2] | data[end - 1] << 8:
+                break
+            payload = data[i + 10:end - 2]
+            t = unpack.unpack(payload.ljust(unpack.size, b"\0")[:unpack.size])
+            m = Telemetry(name, data[i + 5], data[i + 6],
+                          {f: t[k] if ln == 1 else list(t[k:k + ln]) for f, k, ln in layout})
+        out.append(m)
+        i = end
+    if i < n:
+        out.extend(dec.parse_buffer(data[i:]) or [])
+    return out
+
+
 class _Pending:
     __slots__ = ("command", "event", "result", "t_sent")
 
@@ -914,7 +987,7 @@ class MavlinkLink:
 
     def _feed(self, data: bytes, t_rx: float) -> None:
         try:
-            msgs = self._dec.parse_buffer(data) or []
+            msgs = parse_frames(self._dec, data)
         except Exception as e:          # robust_parsing returns bad_data; anything else is counted too
             self._count(self.rejected, "decode_error")
             self._say("decode_error", f"MAVLink decoder error: {e}")
