@@ -124,7 +124,7 @@ def format_metrics(m: dict) -> str:
 def _cmd_config(a) -> int:
     from relsvc import config as config_mod
     report = config_mod.check(a.file)
-    print(report)
+    print(report.text())
     return 0 if report.ok else 1
 
 

@@ -187,3 +187,16 @@ def test_thrust_lag_lead_switch_reaches_the_allocation():
         _, cmds, _ = alloc.allocate(alloc.initial_state(), tau)
         np.testing.assert_allclose(cmds.tau_target, tau, atol=1e-9)     # not saturated
         assert bool(cmds.tau_setpoint[0] > tau[0] + 1.0) is led, cmds.tau_setpoint
+
+
+def test_config_check_command_prints_the_report_and_exits_by_validity(tmp_path, capsys):
+    from relsvc.cli import main
+    assert main(["config", "check", str(CONFIG_DIR / "default.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "valid" in out and "Theorem 1 (eq. 38)" in out and "holds" in out
+    assert "CheckReport(" not in out                  # words for the user, not a repr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[controller]\nKD = [1, 2]\n")
+    assert main(["config", "check", str(bad)]) == 1
+    out = capsys.readouterr().out
+    assert "INVALID" in out and "controller.KD" in out
