@@ -144,7 +144,6 @@ _DEG: Final = math.pi / 180.0
 _I9: M9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 _Z3: V3 = (0.0, 0.0, 0.0)
 _Z6: V6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-_Estimate: Final[Any] = Estimate   # its vector fields take the floats as they are (views.FloatArray)
 
 @dataclass(frozen=True)
 class EstimatorParams:
@@ -1309,11 +1308,11 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
         new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
         # the vehicle alone may be ready (no pose yet): say what is known
         if v_ready:
-            return new_state, _Estimate(False, (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2]), RW, nu,
+            return new_state, Estimate(False, (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2]), RW, nu,
                                         None if veh is None else veh.nu_dot, None, age, True,
                                         age > prm.max_coast_s, math.inf, math.inf,
                                         None if veh is None else veh.H)
-        return new_state, _Estimate(False, None, None, None, None, None, age, True, age > prm.max_coast_s,
+        return new_state, Estimate(False, None, None, None, None, None, age, True, age > prm.max_coast_s,
                                     math.inf, math.inf, None)
     if prm.object_model == "kf":
         p, v, a, R, w, dw, sp, sr = _kf_predict(cast(ObjectKF, obj), t, prm)
@@ -1337,7 +1336,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
     pC, pB = (p[0] + off[0], p[1] + off[1], p[2] + off[2]), (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])
     of = ObjectF(pC, R, v, a, w, dw)
     ndo = veh.nu_dot if veh is not None else None
-    return new_state, _Estimate(True, pB, RW, nu, ndo, of.motion(), age, age > prm.stale_after_s,
+    return new_state, Estimate(True, pB, RW, nu, ndo, of.motion(), age, age > prm.stale_after_s,
                                 age > prm.max_coast_s, sp, sr, veh.H if veh is not None else None,
                                 (pB, RW, nu, ndo, of))
 
