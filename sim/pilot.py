@@ -206,6 +206,7 @@ class Pilot:
         self._ovr_time = [None] * NUM_RC_CHANNELS
         self._new_overrides = False
         self._n_read = 0
+        self._early_change = False              # a read run by _before_message changed radio_in
         self._buttons = 0
         self.events: list = []                   # (time_s, severity, text): STATUSTEXT
         self.rejected = {"sender": 0}
@@ -218,8 +219,8 @@ class Pilot:
 
     def update(self, now_s: float) -> bool:
         """Run the 50 Hz tasks (channel read, failsafe check) due up to and including now_s.
-        Returns True if a read changed radio_in."""
-        changed = False
+        Returns True if a read changed radio_in, counting the reads a message ran early."""
+        changed, self._early_change = self._early_change, False
         while self._next_read_s() <= now_s + 1e-9:
             t_r = self._next_read_s()
             self._n_read += 1
@@ -228,9 +229,13 @@ class Pilot:
         return changed
 
     def _before_message(self, now_s: float):
-        # a read scheduled exactly at now_s sees this message: run only the earlier ones
+        # a read scheduled exactly at now_s sees this message: run only the earlier ones. What
+        # they changed is reported by the next update(): dropped, the motors kept their old
+        # outputs until a later read changed something (a read falling between the sub-step
+        # boundaries before a message: in the networked simulator, at a phase that varied from
+        # run to run)
         while self._next_read_s() < now_s - 1e-9:
-            self.update(self._next_read_s())
+            self._early_change = self.update(self._next_read_s())
 
     # -- messages ----------------------------------------------------------------------------
     def manual_control(self, now_s: float, sysid: int, target: int, x: int, y: int, z: int,

@@ -258,3 +258,23 @@ def test_r32_is_float32_rounding():
     # one float32 operation emulated: 0.1f * 3 in float32 differs from the float64 product
     a = r32(0.1)
     assert r32(a * 3.0) == float(np.float32(a) * np.float32(3.0)) != a * 3.0
+
+
+@pytest.mark.parametrize("phase_s", [0.0, 0.005, 0.0125, 0.0199])
+def test_a_read_run_early_by_a_message_still_moves_the_motors(phase_s):
+    """A read due between two sub-step boundaries is run when the next message arrives (before
+    it, so it sees the previous input); what it changed must still reach the mixer. It did not:
+    with the read 19.9 ms after the ticks the motors never left neutral, and the networked
+    simulator lost such reads at a phase that varied from run to run."""
+    from sim.thrusters import ChainSpec, build_chain
+    ch = build_chain(ChainSpec(rc_read_phase_s=phase_s), 0.0025)
+    neutral = ch.pwm
+    moved_at = None
+    for k in range(10):
+        t = 0.01 * k
+        ch.send_manual_control(t, 500, 0, 500, 0)        # forward, every tick
+        for j in range(4):
+            ch.advance(t + 0.0025 * j, 0.0025)
+        if moved_at is None and ch.pwm != neutral:
+            moved_at = t
+    assert moved_at is not None and moved_at <= 0.03, (phase_s, moved_at)
