@@ -114,8 +114,8 @@ def format_metrics(m: dict) -> str:
     if m.get("daemon_cpu_percent") is not None:
         lines.append(f"daemon CPU: {m['daemon_cpu_percent']:.1f} % of a core")
     if m.get("host_steal_ms") is not None:
-        lines.append(f"host steal while engaged: {m['host_steal_ms']:.0f} ms (the hypervisor ran others: "
-                     f"deadlines missed then are the machine's, not the loop's)")
+        lines.append(f"host steal while engaged: {m['host_steal_ms']:.0f} ms (time the hypervisor ran "
+                     f"others; deadlines missed then are the machine's, not the loop's)")
     for ep in m.get("failsafe_episodes", []):
         lines.append(f"failsafe at {ep['start_s']:.2f} s for {ep['duration_s']:.2f} s: {ep['cause']}")
     return "\n".join(lines)

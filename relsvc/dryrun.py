@@ -24,8 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from relsvc import config as config_mod
-from relsvc.analysis import load as load_log
-from relsvc.analysis import mission_metrics, truth_log_path
+from relsvc.analysis import analyze, truth_log_path
 
 
 
@@ -245,10 +244,9 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         if recorder is not None and truth_tmp.exists():
             os.replace(truth_tmp, truth_log_path(recorder.path))
         truth_tmp.unlink(missing_ok=True)
-    d = load_log(recorder.path)
-    m = mission_metrics(d.ticks, d.truth, d.events)
-    m["log"] = str(recorder.path)
-    m["truth_log"] = str(truth_log_path(recorder.path)) if d.truth else None
+    m = analyze(recorder.path)          # what `relsvc analyze LOG` prints, by the same code
+    truth = truth_log_path(recorder.path)
+    m["truth_log"] = str(truth) if truth.exists() else None
     m["daemon_cpu_percent"] = (100.0 * (cpu["c1"] - cpu["c0"]) / (cpu["t1"] - cpu["t0"])
                                if "c1" in cpu else None)
     m["host_steal_ms"] = (1e3 * (cpu["s1"] - cpu["s0"]) if "s1" in cpu and cpu["s0"] is not None

@@ -49,8 +49,8 @@ TF_EVERY = 5            # /tf for Foxglove's 3D view at 20 Hz: smooth to the eye
 GC_SLACK_S = 3e-3       # collect garbage only when at least this long is left before the next tick
 GC_FORCE = 20           # ... unless it has been put off this many times the usual threshold
 KICK_EVERY = 20         # wake the recorder's writer every 20 ticks, right after the tick: its batch
-                        # (~45 records, ~1-2 ms) then runs while the loop sleeps, not inside a tick;
-                        # a batch pays the writer's cold-cache start once (5 ticks: 0.3 % more CPU)
+                        # (~45 records, ~1-2 ms) then runs while the loop sleeps, not inside a tick,
+                        # and pays the writer's cold-cache start once for 20 ticks
 
 
 def _finite(seq) -> bool:
@@ -291,8 +291,8 @@ class Service:
             elif est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
                 age = math.inf if est is None else est.pose_age_s
                 self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
-            elif out.rel is not None and math.hypot(*raw(out.rel, "P")) > fs.max_relative_distance_m:
-                self._set_mode(now, FAILSAFE, f"object {math.hypot(*raw(out.rel, 'P')):.1f} m away "
+            elif out.rel is not None and (dist := math.hypot(*raw(out.rel, "P"))) > fs.max_relative_distance_m:
+                self._set_mode(now, FAILSAFE, f"object {dist:.1f} m away "
                                f"(limit {fs.max_relative_distance_m} m)")
 
         sent_at, sent = None, None

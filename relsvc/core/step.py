@@ -66,7 +66,7 @@ class StepInputs:
 
 @dataclass(frozen=True)
 class StepOutputs:
-    """The wrenches are arrays to readers (so3.FloatArray: the law's floats until first read)."""
+    """The wrenches are arrays to readers (views.FloatArray: the law's floats until first read)."""
     tau_req: np.ndarray = FloatArray()      # eq. (26), in B
     tau_applied: np.ndarray = FloatArray()  # what the actuation delivers over the next period (= tau(t-L) next tick)
     terms: TdcTerms | None      # None while the estimator is not ready (no wrench is computed)

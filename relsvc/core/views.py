@@ -51,7 +51,7 @@ def raw(obj: object, name: str) -> Any:
 @dataclass(frozen=True)
 class ObjectMotion:
     """Pose and motion of the object frame {C}, all expressed in {W}. Arrays to readers
-    (so3.FloatArray: the estimator fills them with floats)."""
+    (FloatArray: the estimator fills them with floats)."""
     p_WC: FloatArray = FloatArray()             # position of C in W [m]
     R_WC: FloatArray = FloatArray((3, 3))       # maps C into W
     v_WC: FloatArray = FloatArray()             # vC_W, linear velocity of C's origin [m/s]
@@ -86,7 +86,7 @@ class ObjectF(NamedTuple):
 @dataclass(frozen=True)
 class Relative:
     """The relative pose and twist of B in C at one instant (eq. 5-7). Arrays to readers
-    (so3.FloatArray: relative_f's floats)."""
+    (FloatArray: relative_f's floats)."""
     P: FloatArray = FloatArray()            # eq. (7): R_CW (p_WB - p_WC)
     R_CB: FloatArray = FloatArray((3, 3))   # R_CW R_WB
     R_CW: FloatArray = FloatArray((3, 3))
@@ -116,7 +116,7 @@ class RelativeF(NamedTuple):
 
 @dataclass(frozen=True)
 class TdcTerms:
-    """Arrays to readers (so3.FloatArray: tdc_law's floats)."""
+    """Arrays to readers (FloatArray: tdc_law's floats)."""
     tau: FloatArray = FloatArray()          # the requested wrench in B, eq. (26)
     H_hat: FloatArray = FloatArray()        # eq. (25)
     Cmu: FloatArray = FloatArray()          # eq. (27)
@@ -126,7 +126,7 @@ class TdcTerms:
 
 @dataclass(frozen=True)
 class RefSample:
-    """Arrays to readers (so3.FloatArray: a reference may give plain floats)."""
+    """Arrays to readers (FloatArray: a reference may give plain floats)."""
     P_d: FloatArray = FloatArray()          # desired position of B in C [m]
     v_d: FloatArray = FloatArray()          # dP_d/dt [m/s]
     a_d: FloatArray = FloatArray()          # d2P_d/dt2 [m/s^2]
@@ -151,7 +151,7 @@ class RefSample:
 
 @dataclass(frozen=True)
 class Estimate:
-    """The vectors are arrays to readers (so3.FloatArray: the filters' floats until first read)."""
+    """The vectors are arrays to readers (FloatArray: the filters' floats until first read)."""
     ready: bool                  # vehicle and object both estimated
     p_WB: FloatArray = FloatArray()
     R_WB: FloatArray = FloatArray((3, 3))

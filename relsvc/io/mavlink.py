@@ -555,12 +555,12 @@ class Telemetry:
 
 
 def _hot_decoder(cls):
-    """(unpack, crc extra, name, [(field, first index, length)]) of a pymavlink message class."""
+    """(unpack, crc extra byte, name, [(field, first index, length)]) of a pymavlink message class."""
     layout, pos = [], 0
     for name, n in zip(cls.ordered_fieldnames, cls.lengths):
         layout.append((name, pos, n))
         pos += n
-    return cls.unpacker, cls.crc_extra, cls.msgname, layout
+    return cls.unpacker, bytes((cls.crc_extra,)), cls.msgname, layout
 
 
 # the telemetry that arrives at 10-50 Hz and feeds the loop
@@ -596,7 +596,7 @@ def parse_frames(dec, data: bytes) -> list:
                 break               # parse_buffer makes it the BAD_DATA it would have made
         else:
             unpack, crc_extra, name, layout = hot
-            if _mcrf4xx(data[i + 1:end - 2] + bytes((crc_extra,)), 0xFFFF) != data[end - 2] | data[end - 1] << 8:
+            if _mcrf4xx(data[i + 1:end - 2] + crc_extra, 0xFFFF) != data[end - 2] | data[end - 1] << 8:
                 break
             payload = data[i + 10:end - 2]
             t = unpack.unpack(payload.ljust(unpack.size, b"\0")[:unpack.size])
