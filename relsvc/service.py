@@ -32,9 +32,8 @@ import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field, replace
-
-import numpy as np
+from array import array
+from dataclasses import replace
 
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
 from relsvc.core.views import raw
@@ -57,51 +56,55 @@ def _finite(seq) -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in seq)
 
 
-@dataclass
 class LoopFigures:
-    """Per-tick timing kept as figures (preallocated, no allocation on the 100 Hz path)."""
-    capacity: int = 1 << 17
-    n: int = 0
-    lateness_s: np.ndarray = field(default=None)
-    compute_s: np.ndarray = field(default=None)
-    to_send_s: np.ndarray = field(default=None)
-    sample_age_s: np.ndarray = field(default=None)
-    deadline_misses: int = 0
+    """Per-tick timing kept as figures: preallocated, no allocation on the 100 Hz path, and
+    plain array.array items (numpy's item assignment would be the tick's first numpy call
+    after the sleep, ~30 us cold). Columns: FIELDS, in seconds."""
+    FIELDS = ("lateness_s", "compute_s", "to_send_s", "sample_age_s")
 
-    def __post_init__(self):
-        for name in ("lateness_s", "compute_s", "to_send_s", "sample_age_s"):
-            setattr(self, name, np.full(self.capacity, np.nan))
+    def __init__(self, capacity: int = 1 << 17):
+        self.capacity = capacity
+        self.n = 0
+        self.deadline_misses = 0
+        self._cols = tuple(array("d", [math.nan]) * capacity for _ in self.FIELDS)
 
     def add(self, lateness, compute, to_send, sample_age):
         i = self.n % self.capacity
-        self.lateness_s[i] = lateness
-        self.compute_s[i] = compute
-        self.to_send_s[i] = to_send
-        self.sample_age_s[i] = sample_age
+        a, b, c, d = self._cols
+        a[i] = lateness
+        b[i] = compute
+        c[i] = to_send
+        d[i] = sample_age
         self.n += 1
 
     def summary(self, window: int | None = None) -> dict:
-        """Percentiles over every kept tick, or over the newest `window` ticks (the status does
-        that 10 times a second: cheap, and it shows the present rather than the whole run)."""
+        """Percentiles over every kept tick, or over the newest `window` ticks (the status asks
+        once a second for the newest 500: plain floats, ~0.2 ms where numpy took ~2 ms)."""
         m = min(self.n, self.capacity)
-        if window is not None and window < m:
-            idx = (np.arange(self.n - window, self.n)) % self.capacity
-        else:
-            idx = slice(0, m)
+        w = m if window is None else min(window, m)
+        start = (self.n - w) % self.capacity
 
-        def pct(a, qs, scale):
-            # one selection per array for all its percentiles (the status asks once a second)
-            a = a[idx]
-            a = a[np.isfinite(a)]
-            return [float(v * scale) for v in np.percentile(a, qs)] if a.size else [None] * len(qs)
-        jit99, jitmax = pct(np.abs(self.lateness_s), [99, 100], 1e3)
-        tick50, tick99 = pct(self.compute_s, [50, 99], 1e6)
-        age50, age99 = pct(self.sample_age_s, [50, 99], 1e3)
+        def pct(col, qs, scale, fn=None):
+            a = self._cols[col]
+            vals = a[start:start + w] + (a[:start + w - self.capacity] if start + w > self.capacity else a[:0])
+            vals = sorted(v if fn is None else fn(v) for v in vals if math.isfinite(v))
+            return [percentile_sorted(vals, q) * scale for q in qs] if vals else [None] * len(qs)
+        jit99, jitmax = pct(0, (99, 100), 1e3, abs)
+        tick50, tick99 = pct(1, (50, 99), 1e6)
+        age50, age99 = pct(3, (50, 99), 1e3)
         return {"ticks": self.n, "deadline_misses": self.deadline_misses,
                 "period_jitter_p99_ms": jit99, "period_jitter_max_ms": jitmax,
                 "tick_p50_us": tick50, "tick_p99_us": tick99,
-                "tick_to_send_p99_ms": pct(self.to_send_s, [99], 1e3)[0],
+                "tick_to_send_p99_ms": pct(2, (99,), 1e3)[0],
                 "sample_age_p50_ms": age50, "sample_age_p99_ms": age99}
+
+
+def percentile_sorted(vals: list, q: float) -> float:
+    """The q-th percentile of sorted values, interpolated linearly (numpy's default method)."""
+    pos = (len(vals) - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, len(vals) - 1)
+    return vals[lo] + (vals[hi] - vals[lo]) * (pos - lo)
 
 
 class Service:

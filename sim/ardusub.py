@@ -22,6 +22,8 @@ What it does, and where each behaviour comes from:
   VFR_HUD 10 Hz; GLOBAL_POSITION_INT, LOCAL_POSITION_NED 3 Hz; SYS_STATUS, RC_CHANNELS,
   SERVO_OUTPUT_RAW 2 Hz; NAMED_VALUE_FLOAT (9 names incl. PilotGain) 2 Hz each.
   ATTITUDE_QUATERNION is in no stream: only sent when requested.
+- Messages of equal interval go out together, in one write, as ArduPilot's deferred-message
+  buckets send them (GCS_Common.cpp); a client sees one burst per interval, not one per message.
 - Pilot input (MANUAL_CONTROL, RC_CHANNELS_OVERRIDE): accepted only from the GCS sysid with the
   right target, turned into RC channels read at 50 Hz, mixed into servo PWMs, by sim/pilot.py
   and sim/thrusters.py unchanged (sec. 1-3, 8). The sim only moves bytes.
@@ -99,6 +101,7 @@ DEFAULT_STREAM_HZ = {STREAM_EXT_STAT: 2.0, STREAM_RC_CHAN: 2.0, STREAM_POSITION:
                      STREAM_EXTRA1: 10.0, STREAM_EXTRA2: 10.0, STREAM_EXTRA3: 3.0}
 # messages the vehicle can schedule by interval (NAMED_VALUE_FLOAT is not one of them, sec. 8)
 SCHEDULABLE = (set(STREAM_OF) - {M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT}) | {M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
+SCHEDULED = sorted(SCHEDULABLE | {M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT})     # in a fixed order
 NAMED_VALUES = ("CamTilt", "CamPan", "TetherTrn", "Lights1", "Lights2", "PilotGain", "InputHold",
                 "RollPitch", "RFTarget")
 MIN_INTERVAL_US = 4000      # fastest accepted on the 400 Hz loop (sec. 8)
@@ -177,7 +180,7 @@ class _Client:
         self.out: list = []
         self.stream_hz = dict(DEFAULT_STREAM_HZ)
         self.interval_s: dict = {}      # msg id -> seconds (> 0) or -1 (stopped); absent: stream
-        self.next_due: dict = {}
+        self.bucket_due: dict = {}      # period [s] -> when its bucket is due (see _telemetry)
         self.dropped = 0
         self.closed = False
 
@@ -655,7 +658,6 @@ class SimArduSub:
                 self._text(4, f"Interval {int(interval_us)} us too fast for msg {mid}", only=cl)
                 return M.MAV_RESULT_DENIED
             cl.interval_s[mid] = min(interval_us, MAX_INTERVAL_US) * 1e-6
-        cl.next_due.pop(mid, None)
         return M.MAV_RESULT_ACCEPTED
 
     def _request_stream(self, cl: _Client, stream_id: int, rate_hz: int):
@@ -667,7 +669,6 @@ class SimArduSub:
                 for mid, st in STREAM_OF.items():
                     if st == sid:
                         cl.interval_s.pop(mid, None)
-                        cl.next_due.pop(mid, None)
 
     def _text(self, severity: int, text: str, only: _Client | None = None):
         t = self.clock()
@@ -796,18 +797,26 @@ class SimArduSub:
             for cl in list(self.clients):
                 self._send_msg(cl, M.MAVLINK_MSG_ID_HEARTBEAT, now)
         for cl in list(self.clients):
-            for mid in SCHEDULABLE | {M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT}:
+            # ArduPilot's deferred-message buckets (GCS_Common.cpp set_ap_message_interval,
+            # update_send): the messages of one interval share a bucket and go out together
+            # each time it is due, in one write; a new interval gets a bucket first due one
+            # interval after it was set, and an emptied bucket is freed
+            buckets: dict = {}
+            for mid in SCHEDULED:
                 per = cl.period_of(mid)
-                if per is None:
-                    continue
-                due = cl.next_due.get(mid)
+                if per is not None:
+                    buckets.setdefault(per, []).append(mid)
+            for per in [p for p in cl.bucket_due if p not in buckets]:
+                del cl.bucket_due[per]
+            for per, mids in buckets.items():
+                due = cl.bucket_due.get(per)
                 if due is None:
-                    cl.next_due[mid] = now + per
-                    continue
-                if now + 1e-4 >= due:
-                    self._send_msg(cl, mid, now)
+                    cl.bucket_due[per] = now + per
+                elif now + 1e-4 >= due:
+                    for mid in mids:
+                        self._send_msg(cl, mid, now)
                     due += per
-                    cl.next_due[mid] = due if due > now - per else now + per
+                    cl.bucket_due[per] = due if due > now - per else now + per
 
     def system_status(self) -> int:
         if self.failsafe():

@@ -9,7 +9,7 @@ import pytest
 
 from relsvc.io.recorder import LogReader
 from relsvc.io.zenoh import encode_pose_stamped
-from relsvc.service import NEUTRAL_MANUAL
+from relsvc.service import NEUTRAL_MANUAL, LoopFigures
 from tests.rig import Rig, wait_for
 
 
@@ -167,3 +167,31 @@ def test_foreign_sysid_is_ignored_by_the_vehicle_and_the_daemon_says_which_param
         wait_for(lambda: any("refused" in m and "200" in m for _, _, m in r.svc.events), 2.0, "a refusal")
     finally:
         r.close()
+
+
+def test_loop_figures_percentiles_match_numpy_over_the_ring():
+    """The loop's figures (array.array ring, pure-Python percentiles) against numpy's
+    percentiles of the same ticks: whole run, a window, and after the ring has wrapped."""
+    rng = np.random.default_rng(3)
+    f = LoopFigures(capacity=1000)
+    rows = rng.normal(size=(2500, 4)) * 1e-3
+    rows[rng.random(2500) < 0.05, 2] = math.nan          # ticks that sent nothing
+    for r in rows:
+        f.add(*r)
+
+    def ref(col, window, qs, scale, fn=lambda a: a):
+        a = fn(rows[-window:, col])
+        a = a[np.isfinite(a)]
+        return [float(v) * scale for v in np.percentile(a, qs)]
+    for window, span in ((None, 1000), (500, 500), (10, 10)):
+        s = f.summary(window=window)
+        assert s["ticks"] == 2500
+        exp = {"period_jitter_p99_ms": ref(0, span, [99], 1e3, np.abs)[0],
+               "period_jitter_max_ms": ref(0, span, [100], 1e3, np.abs)[0],
+               "tick_p50_us": ref(1, span, [50], 1e6)[0], "tick_p99_us": ref(1, span, [99], 1e6)[0],
+               "tick_to_send_p99_ms": ref(2, span, [99], 1e3)[0],
+               "sample_age_p50_ms": ref(3, span, [50], 1e3)[0], "sample_age_p99_ms": ref(3, span, [99], 1e3)[0]}
+        for k, v in exp.items():
+            assert s[k] == pytest.approx(v, rel=1e-12, abs=1e-12), (window, k)
+    empty = LoopFigures(capacity=8).summary()
+    assert empty["ticks"] == 0 and empty["tick_p99_us"] is None

@@ -153,6 +153,8 @@ def test_message_intervals_as_ardusub(make_sim, peers):
     n2 = count(gcs, "NAMED_VALUE_FLOAT", 1.0, is_gain)
     gcs.mav.request_data_stream_send(1, 1, 2, 10, 1)
     time.sleep(0.2)
+    while gcs.recv_match(blocking=False) is not None:     # what came before: not in the count
+        pass
     n10 = count(gcs, "NAMED_VALUE_FLOAT", 1.0, is_gain)
     print(f"PilotGain per second: {n2} by default, {n10} after the stream request")
     assert 1 <= n2 <= 3 and 6 <= n10 <= 11
@@ -163,6 +165,41 @@ def test_message_intervals_as_ardusub(make_sim, peers):
     time.sleep(0.05)
     gcs.recv_match(type="ATTITUDE_QUATERNION", blocking=False)
     assert count(gcs, "ATTITUDE_QUATERNION", 0.3) <= 1
+
+
+def test_messages_of_one_interval_go_out_together(make_sim, peers):
+    """ArduPilot's deferred-message buckets: messages given the same interval share one bucket
+    and are sent in the same pass, whenever each interval was set; so they carry one timestamp
+    (and reach the daemon in one write, one wake-up of its reader)."""
+    sim = make_sim()
+    gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+    assert recv(gcs, "HEARTBEAT") is not None
+    ids = (mav2.MAVLINK_MSG_ID_ATTITUDE, mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+           mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW)
+    for mid in ids:             # set 7 ms apart: per-message schedules would keep 4 phases
+        assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 20000).result == 0
+        time.sleep(0.007)
+    assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAVLINK_MSG_ID_RC_CHANNELS, 30000).result == 0
+    time.sleep(0.1)
+    while gcs.recv_match(blocking=False) is not None:     # from before the last interval was set
+        pass
+    stamps: dict = {}
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        m = gcs.recv_match(type=["ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
+                                 "SERVO_OUTPUT_RAW", "RC_CHANNELS"], blocking=True, timeout=0.05)
+        if m is not None:
+            t_ms = m.time_usec // 1000 if m.get_type() == "SERVO_OUTPUT_RAW" else m.time_boot_ms
+            stamps.setdefault(m.get_type(), []).append(t_ms)
+    att = stamps["ATTITUDE"]
+    assert 40 <= len(att) <= 55, len(att)
+    for typ in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW"):
+        near = sum(min(abs(t - a) for t in stamps[typ]) <= 1 for a in att)
+        assert near >= len(att) - 2, (typ, near, len(att))     # first/last may fall outside
+    # another interval is another bucket: RC_CHANNELS at 30 ms shares at most every third one
+    rc = stamps["RC_CHANNELS"]
+    assert 25 <= len(rc) <= 37
+    assert sum(min(abs(t - a) for a in att) <= 1 for t in rc) <= len(rc) // 2 + 2
 
 
 def test_pilot_input_to_rc_channels_and_servos(make_sim, peers):
