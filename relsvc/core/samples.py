@@ -14,8 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .so3 import euler9, quat_of9
+from .views import fast_init
 
 
+@fast_init
 @dataclass(frozen=True)
 class AttitudeSample:
     """ATTITUDE_QUATERNION (or ATTITUDE converted): attitude of B in W and body rates."""
@@ -25,6 +27,7 @@ class AttitudeSample:
     w_B: np.ndarray         # body rates p, q, r [rad/s]
 
 
+@fast_init
 @dataclass(frozen=True)
 class PositionSample:
     """LOCAL_POSITION_NED: position and velocity of B in W."""
@@ -34,6 +37,7 @@ class PositionSample:
     v_W: np.ndarray         # [m/s]
 
 
+@fast_init
 @dataclass(frozen=True)
 class PoseSample:
     """The object's pose from the recognition module: C in B (frame 'body') or C in W ('world')."""

@@ -16,7 +16,7 @@ from .estimator import initial_state as estimator_initial_state
 from .estimator import update as estimator_update
 from .relative import ObjectMotion, Relative, coupling_f, relative_f
 from .so3 import r9, vec
-from .views import FloatArray
+from .views import FloatArray, fast_init
 from .tdc import TdcGains, TdcState, TdcTerms, tdc_law
 from .trajectory import Petal, RefSample
 
@@ -24,6 +24,7 @@ from .trajectory import Petal, RefSample
 _Z6 = (0.0,) * 6
 
 
+@fast_init
 @dataclass(frozen=True)
 class VehicleState:
     """The vehicle's pose and body twist as the controller sees them."""
@@ -41,6 +42,7 @@ class StepParams:
     estimator: Any = None           # None: inputs carry the truth; else estimator.EstimatorParams
 
 
+@fast_init
 @dataclass(frozen=True)
 class StepState:
     tdc: TdcState = field(default_factory=TdcState)
@@ -48,6 +50,7 @@ class StepState:
     estimator: Any = None           # estimator.EstimatorState when params.estimator is set
 
 
+@fast_init
 @dataclass(frozen=True)
 class StepInputs:
     t_ref: float                # seconds since the reference started
@@ -64,6 +67,7 @@ class StepInputs:
     pilot_gain: float | None = None
 
 
+@fast_init
 @dataclass(frozen=True)
 class StepOutputs:
     """The wrenches are arrays to readers (views.FloatArray: the law's floats until first read)."""

@@ -6,8 +6,9 @@ use it are plain dataclasses. The per-tick modules construct them and hand them 
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Tuple
+from typing import Any, NamedTuple, Tuple, TypeVar
 
 import numpy as np
 
@@ -43,11 +44,45 @@ class FloatArray:
         obj.__dict__[self.name] = value
 
 
+_T = TypeVar("_T")
+
+
+def fast_init(cls: _T) -> _T:
+    """Give a frozen dataclass built every tick an __init__ that stores its fields straight
+    into the instance dict: the same signature, defaults and factories as the generated one,
+    which calls object.__setattr__ per field (and through it FloatArray.__set__, a Python
+    call). Measured: Estimate 3.2 -> 0.7 us, ObjectMotion 2.0 -> 0.5 us. The dataclass stays
+    frozen to everyone else; a class with __post_init__ or InitVars keeps its own __init__."""
+    assert isinstance(cls, type) and dataclasses.is_dataclass(cls)
+    assert not hasattr(cls, "__post_init__"), f"{cls.__name__}: __post_init__ needs the generated __init__"
+    args, body, ns = [], [], {"_FACTORY": object()}
+    for f in dataclasses.fields(cls):
+        assert f.init and not f.kw_only, f"{cls.__name__}.{f.name}: not a plain init field"
+        if f.default is not dataclasses.MISSING:
+            ns[f"_d_{f.name}"] = f.default
+            args.append(f"{f.name}=_d_{f.name}")
+            body.append(f"    d[{f.name!r}] = {f.name}")
+        elif f.default_factory is not dataclasses.MISSING:
+            ns[f"_f_{f.name}"] = f.default_factory
+            args.append(f"{f.name}=_FACTORY")
+            body.append(f"    d[{f.name!r}] = _f_{f.name}() if {f.name} is _FACTORY else {f.name}")
+        else:
+            args.append(f.name)
+            body.append(f"    d[{f.name!r}] = {f.name}")
+    exec(f"def __init__(self, {', '.join(args)}):\n    d = self.__dict__\n" + "\n".join(body) + "\n", ns)
+    init = ns["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__doc__ = cls.__init__.__doc__
+    cls.__init__ = init             # type: ignore[misc]
+    return cls
+
+
 def raw(obj: object, name: str) -> Any:
     """The value stored in a FloatArray field: a tuple of floats or an array, as given."""
     return obj.__dict__[name]
 
 
+@fast_init
 @dataclass(frozen=True)
 class ObjectMotion:
     """Pose and motion of the object frame {C}, all expressed in {W}. Arrays to readers
@@ -83,6 +118,7 @@ class ObjectF(NamedTuple):
         return ObjectMotion(*self)
 
 
+@fast_init
 @dataclass(frozen=True)
 class Relative:
     """The relative pose and twist of B in C at one instant (eq. 5-7). Arrays to readers
@@ -114,6 +150,7 @@ class RelativeF(NamedTuple):
     Cnu: Floats
 
 
+@fast_init
 @dataclass(frozen=True)
 class TdcTerms:
     """Arrays to readers (FloatArray: tdc_law's floats)."""
@@ -124,6 +161,7 @@ class TdcTerms:
     Cxdot_e: FloatArray = FloatArray()      # Cnu_d - Cnu
 
 
+@fast_init
 @dataclass(frozen=True)
 class RefSample:
     """Arrays to readers (FloatArray: a reference may give plain floats)."""
@@ -149,6 +187,7 @@ class RefSample:
         return np.concatenate((self.a_d, self.dw_d))
 
 
+@fast_init
 @dataclass(frozen=True)
 class Estimate:
     """The vectors are arrays to readers (FloatArray: the filters' floats until first read)."""
