@@ -39,6 +39,7 @@ TRUTH_SCHEMA = {
         "t_ns": {"type": "integer"},
         "p_WB": {"type": "array"}, "q_WB": {"type": "array"}, "nu": {"type": "array"},
         "p_WC": {"type": "array"}, "q_WC": {"type": "array"},
+        "lag_us": {"type": "number", "description": "how late the simulator computed this step (wall - sim time)"},
     },
     "required": ["t_ns", "p_WB", "q_WB", "p_WC", "q_WC"],
 }
@@ -248,7 +249,9 @@ def _truth_arrays(truth: list) -> dict | None:
     if not truth:
         return None
     truth = sorted(truth, key=lambda r: r["t_ns"])
+    lag = [r.get("lag_us") for r in truth]
     return {"t": np.array([r["t_ns"] for r in truth], float) * 1e-9,
+            "lag_us": np.array([np.nan if v is None else v for v in lag], float),
             "p_WB": np.array([r["p_WB"] for r in truth], float),
             "R_WB": quats_to_R(np.array([r["q_WB"] for r in truth], float)),
             "p_WC": np.array([r["p_WC"] for r in truth], float),
@@ -533,6 +536,13 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
                        "sample_age_p50": _ms(_pct(age, 50)), "sample_age_p99": _ms(_pct(age, 99))}
     ages = _fcol([r["estimate"] for r in eng if r.get("estimate")], "pose_age_s")
     m["object_pose_age_ms"] = {"p50": _ms(_pct(ages, 50), 1e3), "p99": _ms(_pct(ages, 99), 1e3)}
+    if tr is not None and np.isfinite(tr["lag_us"]).any():
+        # the simulated vehicle's own stalls (dry runs): a late step reads the daemon's commands
+        # late, which lengthens the actuation latency the allocation models
+        t0, t1 = eng[0]["t_ns"] * 1e-9, eng[-1]["t_ns"] * 1e-9
+        lag = tr["lag_us"][(tr["t"] >= t0) & (tr["t"] <= t1)]
+        m["sim_lag_ms"] = {"p50": _ms(_pct(lag, 50), 1e-3), "p99": _ms(_pct(lag, 99), 1e-3),
+                           "max": _ms(_pct(lag, 100), 1e-3)}
     m["failsafe_episodes"] = failsafe_episodes(ticks)
     if events is not None:
         m["events"] = len(events)
@@ -591,6 +601,10 @@ def format_report(m: dict) -> str:
     lines.append(f"  latency: tick-to-send p99 {_f(lt['tick_to_send_p99'], '.3f')} ms, telemetry age p50 "
                  f"{_f(lt['sample_age_p50'], '.1f')} ms p99 {_f(lt['sample_age_p99'], '.1f')} ms; object pose age "
                  f"p50 {_f(m['object_pose_age_ms']['p50'], '.0f')} ms p99 {_f(m['object_pose_age_ms']['p99'], '.0f')} ms")
+    sl = m.get("sim_lag_ms")
+    if sl:
+        lines.append(f"  simulated vehicle: its steps ran late by p50 {_f(sl['p50'], '.2f')} p99 {_f(sl['p99'], '.2f')} "
+                     f"max {_f(sl['max'], '.1f')} ms (its own stalls: commands read late)")
     e = m.get("estimator")
     if e:
         s = (f"  estimator: {e['not_ready_ticks']} ticks not ready, pose stale {100 * e['pose_stale_fraction']:.1f} % "

@@ -294,6 +294,7 @@ class SimArduSub:
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
         self._next_truth = 0.0
+        self._step_wall: float | None = None    # wall time of the steps being computed (run())
         self._t_release = None          # sim time of the release (hold_until_thrust, freeze_until_thrust)
         om0 = c.obj.motion(0.0)
         self._rel0 = (om0.R_WC.T @ (self.plant.p_WB - om0.p_WC), om0.R_WC.T @ self.plant.R_WB)
@@ -400,6 +401,7 @@ class SimArduSub:
                 k = k_now - 1
                 n = 1
             ts = time.perf_counter()
+            self._step_wall = now       # when these steps are computed (the truth's lag_us)
             for _ in range(max(n, 1)):
                 k += 1
                 self._step(k * period, period, t0 + k * period)
@@ -709,6 +711,8 @@ class SimArduSub:
         rec = {"t_ns": int(round((self.t_boot + t) * 1e9)), "p_WB": [float(v) for v in pl.x[0:3]],
                "q_WB": [float(v) for v in pl.x[3:7]], "nu": [float(v) for v in pl.x[7:13]],
                "p_WC": [float(v) for v in om.p_WC], "q_WC": [float(v) for v in R_to_quat(om.R_WC)]}
+        if self._step_wall is not None:
+            rec["lag_us"] = (self._step_wall - (self.t_boot + t)) * 1e6
         try:
             self.truth_sink(rec)
         except Exception as e:

@@ -87,8 +87,14 @@ def test_truth_is_used_when_present(tmp_path):
         p_WB = p_WC + R_WC @ (P_d + e)
         truth.append({"t_ns": int(round(t * 1e9)), "p_WB": p_WB.tolist(), "q_WB": R_to_quat(R_WC @ R_CB).tolist(),
                       "p_WC": p_WC.tolist(), "q_WC": R_to_quat(R_WC).tolist()})
+    for k, r in enumerate(truth):       # the simulator's step lag: 0..99 us, 50 ms once
+        r["lag_us"] = 50000.0 if k == 150 else float(k % 100)
     m = A.analyze(write_log(tmp_path / "t.mcap", ticks, truth))
     assert m["error_source"] == "truth"
+    lag = [r["lag_us"] for r in truth if ticks[0]["t_ns"] <= r["t_ns"] <= ticks[-1]["t_ns"]]
+    assert m["sim_lag_ms"] == pytest.approx({"p50": np.percentile(lag, 50) / 1e3,
+                                             "p99": np.percentile(lag, 99) / 1e3, "max": 50.0})
+    assert "steps ran late by" in A.format_report(m)
     assert m["rmse"]["x_mm"] == pytest.approx(10.0, rel=1e-6)
     assert m["rmse"]["y_mm"] == pytest.approx(0.0, abs=1e-6)
     assert m["rmse"]["roll_deg"] == pytest.approx(1.0, rel=1e-6)

@@ -467,12 +467,35 @@ def test_truth_sink_at_100_hz_on_the_monotonic_clock():
         sim.close()
     assert 40 <= len(got) <= 52
     r = got[-1]
-    assert set(r) == {"t_ns", "p_WB", "q_WB", "nu", "p_WC", "q_WC"}
+    assert set(r) == {"t_ns", "p_WB", "q_WB", "nu", "p_WC", "q_WC", "lag_us"}
     assert 0 <= time.monotonic_ns() - r["t_ns"] < 0.5e9
     d = np.diff([g["t_ns"] for g in got]) * 1e-9
     np.testing.assert_allclose(np.median(d), 0.01, atol=1e-6)
     np.testing.assert_allclose(got[0]["p_WB"], [5.0, 0.0, 1.0], atol=1e-3)
     np.testing.assert_allclose(got[0]["p_WC"], [0.0, 0.0, 2.0], atol=1e-3)
+
+
+def test_truth_says_how_late_the_simulator_ran_its_steps():
+    """lag_us: wall time at which a step was computed minus its sim time. A 40 ms stall (here
+    the sink itself) shows in the steps computed after it, and the lag is never more than the
+    time at which the sink saw the record."""
+    got, seen = [], []
+
+    def sink(r):
+        got.append(r)
+        seen.append(time.monotonic_ns())
+        if len(got) == 20:
+            time.sleep(0.04)
+    sim = SimArduSub(SimConfig(listen=("tcp:127.0.0.1:0",)), truth_sink=sink).start()
+    try:
+        time.sleep(0.5)
+    finally:
+        sim.close()
+    lag = np.array([r["lag_us"] for r in got]) * 1e-6
+    upper = (np.array(seen) - np.array([r["t_ns"] for r in got])) * 1e-9
+    assert np.all(lag >= 0) and np.all(lag <= upper + 1e-6)
+    assert np.median(lag[:19]) < 0.005                  # keeping up: within a couple of steps
+    assert lag[20] >= 0.03                              # the steps caught up after the stall
 
 
 def test_hold_until_thrust_carries_the_vehicle_with_the_object(make_sim, peers):
