@@ -44,7 +44,7 @@ class FloatArray:
         obj.__dict__[self.name] = value
 
 
-_T = TypeVar("_T")
+_T = TypeVar("_T", bound=type)
 
 
 def fast_init(cls: _T) -> _T:
@@ -55,7 +55,9 @@ def fast_init(cls: _T) -> _T:
     frozen to everyone else; a class with __post_init__ or InitVars keeps its own __init__."""
     assert isinstance(cls, type) and dataclasses.is_dataclass(cls)
     assert not hasattr(cls, "__post_init__"), f"{cls.__name__}: __post_init__ needs the generated __init__"
-    args, body, ns = [], [], {"_FACTORY": object()}
+    args: list[str] = []
+    body: list[str] = []
+    ns: dict[str, Any] = {"_FACTORY": object()}
     for f in dataclasses.fields(cls):
         assert f.init and not f.kw_only, f"{cls.__name__}.{f.name}: not a plain init field"
         if f.default is not dataclasses.MISSING:
@@ -73,7 +75,7 @@ def fast_init(cls: _T) -> _T:
     init = ns["__init__"]
     init.__qualname__ = f"{cls.__qualname__}.__init__"
     init.__doc__ = cls.__init__.__doc__
-    cls.__init__ = init             # type: ignore[misc]
+    setattr(cls, "__init__", init)
     return cls
 
 
