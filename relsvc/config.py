@@ -230,6 +230,13 @@ class ControllerConfig:
     # PM QoS while the daemon runs (/dev/cpu_dma_latency, root): 0 keeps idle CPUs polling
     # instead of halting, so the loop wakes on a warm CPU; -1 leaves the system's setting
     cpu_dma_latency_us: int = integer(-1, min=-1, max=1_000_000)
+    # phase-lock the ticks to the telemetry (relsvc/align.py): each tick that follows a
+    # telemetry burst starts telemetry_lead_ms after it arrived, so it uses a fresh sample. Off
+    # by default: measured in dry runs it halved the samples' mean age without a tracking gain
+    # the run-to-run spread could show, and the MAVLink reader's work then falls just before a
+    # tick (tick-to-send p99 up ~0.1 ms on this VM)
+    align_telemetry: bool = boolean(False)
+    telemetry_lead_ms: float = num(1.0, min=0.0, max=5.0)
 
 
 def _reference_section(cls) -> Callable:

@@ -35,6 +35,7 @@ import time
 from array import array
 from dataclasses import replace
 
+from relsvc.align import TelemetryAligner
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
 from relsvc.core.views import raw
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
@@ -145,6 +146,9 @@ class Service:
         self._announced: set = set()
         self.cpu_s = 0.0
         self.wall_s = 0.0
+        c = cfg.controller
+        self.aligner = TelemetryAligner(self.period, c.telemetry_lead_ms * 1e-3) if c.align_telemetry else None
+        self.phase_s = 0.0                          # run()'s deadlines: t0 + k period + phase_s
 
     # -- events and status -------------------------------------------------------------------
     def _event(self, now: float, kind: str, message: str, **detail) -> None:
@@ -179,6 +183,8 @@ class Service:
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
             "loop": self._loop_summary(),
+            "telemetry_align": None if self.aligner is None else
+            {"locked": self.aligner.locked, "shift_ms": self.aligner.shift_s * 1e3},
             "mavlink": self.link.report(),
             "zenoh": self.zlink.counters() if self.zlink is not None else None,
             "recorder": None if self.recorder is None else self.recorder.stats(),
@@ -276,16 +282,16 @@ class Service:
         self._engaged_now = False
         if reset:
             self.state = disengaged_state(self.params, self.state)
-        att = self.link.attitude
+        att, pos = self.link.attitude, self.link.position
         inputs = StepInputs(t_ref=0.0 if self.t_engage is None else now - self.t_engage, t=now,
                             attitude=self._new("attitude", att),
-                            position=self._new("position", self.link.position),
+                            position=self._new("position", pos),
                             poses=self._new("pose", None if self.zlink is None else self.zlink.latest_pose()),
                             pilot_gain=gain)
         self._inputs = (reset, inputs)
         self.state, out = step(self.params, self.state, inputs)
-        self._last_out = out
         t_computed = self.clock()
+        self._last_out = out
 
         if self.mode == ENGAGED:
             est = out.estimate
@@ -319,6 +325,11 @@ class Service:
         age = math.nan if att is None else now - att.t
         self.figures.add(now - deadline, t_computed - now,
                          math.nan if sent_at is None else sent_at - now, age)
+        if inputs.position and self.aligner is not None:
+            # moves the next deadlines (run()). LOCAL_POSITION_NED: one message at the attitude's
+            # rate (the same ArduSub bucket by default), where the attitude has two streams at
+            # two phases. From its arrival, not its stamp: the tick must follow the reader.
+            self.phase_s += self.aligner.update(deadline - pos.t_rx)
         if self.recorder is not None:
             self._record(now, deadline, reset, inputs, out, sent, sent_at, t_computed)
         self.seq += 1
@@ -372,7 +383,7 @@ class Service:
         spin = self.SPIN_S
         try:
             while not self._stop.is_set():
-                deadline = t0 + k * self.period
+                deadline = t0 + k * self.period + self.phase_s
                 if duration_s is not None and deadline - t0 >= duration_s:
                     break
                 now = self.clock()
@@ -388,8 +399,8 @@ class Service:
                 if on_tick is not None:
                     on_tick(self, now)
                 k += 1
-                self._collect_garbage(t0 + k * self.period)
-                late = self.clock() - (t0 + k * self.period)
+                self._collect_garbage(t0 + k * self.period + self.phase_s)
+                late = self.clock() - (t0 + k * self.period + self.phase_s)
                 if late > 0:
                     # this tick ran past the next deadline: count the misses and skip them,
                     # never burst to catch up

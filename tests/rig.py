@@ -80,6 +80,7 @@ class Rig:
         cfg, (self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port) = rig_config(cfg_changes)
         self.cfg = cfg
         self.ticks: list = []               # (now, mode, oldest telemetry rx time) per tick
+        self.position_rx: list = []         # (now, arrival of the newest LOCAL_POSITION_NED) per tick
         self._closed = False
         self.side = SimSide(cfg, self.mav_port, self.sim_zenoh_port, sim_cfg)
         self.sim, self.zs = self.side.sim, self.side.zs
@@ -111,6 +112,7 @@ class Rig:
         # the older of the two telemetry streams: the one whose age the failsafe watches
         att, pos = svc.link.attitude, svc.link.position
         self.ticks.append((now, svc.mode, None if att is None or pos is None else min(att.t_rx, pos.t_rx)))
+        self.position_rx.append((now, None if pos is None else pos.t_rx))
 
     def command(self, cmd: dict) -> dict:
         return send_command(self.cfg, self.daemon_zenoh_port, cmd)

@@ -1,6 +1,7 @@
 """The daemon's loop and state machine against the simulated ArduSub and real zenoh peers on
 loopback (no mocks: the real links, the real loop, the real simulator)."""
 import json
+from dataclasses import replace
 import math
 import time
 
@@ -195,3 +196,31 @@ def test_loop_figures_percentiles_match_numpy_over_the_ring():
             assert s[k] == pytest.approx(v, rel=1e-12, abs=1e-12), (window, k)
     empty = LoopFigures(capacity=8).summary()
     assert empty["ticks"] == 0 and empty["tick_p99_us"] is None
+
+
+@pytest.mark.parametrize("align", [True, False])
+def test_ticks_lock_to_the_telemetry_bursts(tmp_path, align):
+    """With align_telemetry the loop moves its deadlines until the simulated ArduSub's 50 Hz
+    bucket arrives telemetry_lead_ms (1 ms) before a tick; without it the phase is whatever
+    the start gave. The loop's period stays 10 ms either way."""
+    def changes(cfg):
+        return replace(cfg, controller=replace(cfg.controller, align_telemetry=align))
+    r = Rig(tmp_path, record=False, cfg_changes=changes)
+    try:
+        wait_for(lambda: r.svc.mode == "ready", 10.0, "ready")
+        time.sleep(4.0)                          # 50 us a tick at most: a 5 ms move takes ~2 s
+        rows = list(r.position_rx)
+    finally:
+        r.close()
+    rows = rows[-150:]
+    leads = [now - rx for (now, rx), (_, prev) in zip(rows[1:], rows) if rx is not None and rx != prev]
+    periods = np.diff([now for now, _ in rows])
+    print(f"\nalign {align}: lead of the newest position sample at the tick after it, median "
+          f"{np.median(leads) * 1e3:.2f} ms (n {len(leads)}); period median {np.median(periods) * 1e3:.3f} ms")
+    assert np.median(periods) == pytest.approx(0.01, abs=2e-4)
+    if align:
+        assert r.svc.aligner.locked
+        assert np.median(leads) == pytest.approx(1.0e-3, abs=0.5e-3)
+        assert r.svc.status(time.monotonic())["telemetry_align"]["locked"] is True
+    else:
+        assert r.svc.aligner is None
