@@ -57,6 +57,8 @@ PROFILE = ""                    # not a ROS profile: JSON channels
 # Foxglove frame names for the paper's frames
 FRAME_W, FRAME_B, FRAME_C, FRAME_ENU = "world", "body", "object", "enu"
 
+YIELD_EVERY_S = 1e-4             # the writer releases the GIL at least this often while writing
+
 TOPIC_TF = "/tf"
 TOPIC_EVENT = "/relsvc/event"
 TOPIC_RECORDER = "/relsvc/recorder"
@@ -183,6 +185,7 @@ def frame_transform(t_ns: int, parent: str, child: str, p, q_wxyz) -> dict:
 _DC_FIELDS: dict = {}            # dataclass -> its field names, looked up once
 
 _PLAIN = (float, int, str, bool, type(None), np.ndarray, tuple, list)
+_PLAIN_TYPES = frozenset(_PLAIN)    # the exact types: one set lookup per field on the usual path
 
 
 def _dataclass_shallow(o) -> dict:
@@ -197,7 +200,7 @@ def _dataclass_shallow(o) -> dict:
     d = {"_type": cls.__name__}
     for n in names:
         v = getattr(o, n)
-        if not isinstance(v, _PLAIN) or isinstance(v, dict):
+        if type(v) not in _PLAIN_TYPES and (not isinstance(v, _PLAIN) or isinstance(v, dict)):
             from relsvc.records import encode as encode_record
             return encode_record(o)
         d[n] = v
@@ -205,6 +208,8 @@ def _dataclass_shallow(o) -> dict:
 
 
 def _default(o):
+    if type(o) in _DC_FIELDS:          # the usual case: a dataclass of the tick's inputs seen before
+        return _dataclass_shallow(o)
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, np.generic):
@@ -480,12 +485,16 @@ class Recorder:
                 n = len(q)
                 if n > self._high_water:
                     self._high_water = n
+                yielded = time.monotonic()
                 while q and not self._stop.is_set():
                     self._write(*q.popleft())
-                    # hand the GIL back between records: a control loop waking up now waits
-                    # for one record's encoding, not for a batch (nor the 5 ms switch interval)
-                    time.sleep(0)
-                    if time.monotonic() >= next_flush:
+                    now = time.monotonic()
+                    if now - yielded > YIELD_EVERY_S:
+                        # hand the GIL back: a control loop waking up now waits for a few
+                        # records' encoding, not for a batch (nor the 5 ms switch interval)
+                        time.sleep(0)
+                        yielded = now
+                    if now >= next_flush:
                         break
                 now = time.monotonic()
                 if now >= next_flush:
