@@ -198,29 +198,42 @@ def test_loop_figures_percentiles_match_numpy_over_the_ring():
     assert empty["ticks"] == 0 and empty["tick_p99_us"] is None
 
 
-@pytest.mark.parametrize("align", [True, False])
-def test_ticks_lock_to_the_telemetry_bursts(tmp_path, align):
+@pytest.mark.parametrize("lead_ms", [1.0, 4.5, None])
+def test_ticks_lock_to_the_telemetry_bursts(tmp_path, lead_ms):
     """With align_telemetry the loop moves its deadlines until the simulated ArduSub's 50 Hz
-    bucket arrives telemetry_lead_ms (1 ms) before a tick; without it the phase is whatever
-    the start gave. The loop's period stays 10 ms either way."""
+    bucket arrives telemetry_lead_ms before a tick (two leads 3.5 ms apart: whatever the phase
+    the start gave, at least one of them had to move); without it (None) nothing moves. The
+    loop's period stays 10 ms either way."""
     def changes(cfg):
-        return replace(cfg, controller=replace(cfg.controller, align_telemetry=align))
+        c = replace(cfg.controller, align_telemetry=lead_ms is not None,
+                    telemetry_lead_ms=1.0 if lead_ms is None else lead_ms)
+        return replace(cfg, controller=c)
     r = Rig(tmp_path, record=False, cfg_changes=changes)
     try:
         wait_for(lambda: r.svc.mode == "ready", 10.0, "ready")
-        time.sleep(4.0)                          # 50 us a tick at most: a 5 ms move takes ~2 s
-        rows = list(r.position_rx)
+        r.link.wait_intervals(10.0)              # the 50 Hz bucket exists (its phase is set now)
+        if lead_ms is not None:
+            wait_for(lambda: r.svc.aligner.locked, 15.0, "a lock")
+            status = r.svc.status(time.monotonic())
+            time.sleep(3.0)                      # 50 us a tick at most: a 5 ms move takes ~2 s
+        else:
+            time.sleep(3.0)
+        n0 = len(r.position_rx)
+        time.sleep(1.5)
+        rows = list(r.position_rx)[n0:]
+        shift = None if r.svc.aligner is None else r.svc.aligner.shift_s
     finally:
         r.close()
-    rows = rows[-150:]
     leads = [now - rx for (now, rx), (_, prev) in zip(rows[1:], rows) if rx is not None and rx != prev]
     periods = np.diff([now for now, _ in rows])
-    print(f"\nalign {align}: lead of the newest position sample at the tick after it, median "
-          f"{np.median(leads) * 1e3:.2f} ms (n {len(leads)}); period median {np.median(periods) * 1e3:.3f} ms")
+    print(f"\nlead {lead_ms} ms: newest position sample at the tick after it, median "
+          f"{np.median(leads) * 1e3:.2f} ms (n {len(leads)}); deadlines moved "
+          f"{None if shift is None else round(shift * 1e3, 2)} ms; period median {np.median(periods) * 1e3:.3f} ms")
     assert np.median(periods) == pytest.approx(0.01, abs=2e-4)
-    if align:
-        assert r.svc.aligner.locked
-        assert np.median(leads) == pytest.approx(1.0e-3, abs=0.5e-3)
-        assert r.svc.status(time.monotonic())["telemetry_align"]["locked"] is True
+    if lead_ms is not None:
+        # the lock is on the deadline; a tick starts late by the loop's wake-up, here (normal
+        # scheduling, the simulator in this process and holding the GIL) up to ~1 ms
+        assert lead_ms * 1e-3 - 0.3e-3 <= np.median(leads) <= lead_ms * 1e-3 + 1.5e-3
+        assert status["telemetry_align"]["locked"] is True
     else:
-        assert r.svc.aligner is None
+        assert r.svc.aligner is None and r.svc.phase_s == 0.0
