@@ -180,7 +180,7 @@ class _Client:
         self.out: list = []
         self.stream_hz = dict(DEFAULT_STREAM_HZ)
         self.interval_s: dict = {}      # msg id -> seconds (> 0) or -1 (stopped); absent: stream
-        self.bucket_due: dict = {}      # period [s] -> when its bucket is due (see _telemetry)
+        self.bucket_due: dict = {}      # interval [ms] -> when its bucket is due (see _telemetry)
         self.dropped = 0
         self.closed = False
 
@@ -802,25 +802,26 @@ class SimArduSub:
                 self._send_msg(cl, M.MAVLINK_MSG_ID_HEARTBEAT, now)
         for cl in list(self.clients):
             # ArduPilot's deferred-message buckets (GCS_Common.cpp set_ap_message_interval,
-            # update_send): the messages of one interval share a bucket and go out together
-            # each time it is due, in one write; a new interval gets a bucket first due one
-            # interval after it was set, and an emptied bucket is freed
+            # update_send): the messages of one interval (whole ms, as its interval_ms) share a
+            # bucket and go out together each time it is due, in one write; a new interval gets
+            # a bucket first due one interval after it was set, and an emptied bucket is freed
             buckets: dict = {}
             for mid in SCHEDULED:
                 per = cl.period_of(mid)
                 if per is not None:
-                    buckets.setdefault(per, []).append(mid)
-            for per in [p for p in cl.bucket_due if p not in buckets]:
-                del cl.bucket_due[per]
-            for per, mids in buckets.items():
-                due = cl.bucket_due.get(per)
+                    buckets.setdefault(max(1, int(per * 1000 + 1e-6)), []).append(mid)
+            for ms in [m for m in cl.bucket_due if m not in buckets]:
+                del cl.bucket_due[ms]
+            for ms, mids in buckets.items():
+                per = ms * 1e-3
+                due = cl.bucket_due.get(ms)
                 if due is None:
-                    cl.bucket_due[per] = now + per
+                    cl.bucket_due[ms] = now + per
                 elif now + 1e-4 >= due:
                     for mid in mids:
                         self._send_msg(cl, mid, now)
                     due += per
-                    cl.bucket_due[per] = due if due > now - per else now + per
+                    cl.bucket_due[ms] = due if due > now - per else now + per
 
     def system_status(self) -> int:
         if self.failsafe():

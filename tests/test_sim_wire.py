@@ -202,6 +202,26 @@ def test_messages_of_one_interval_go_out_together(make_sim, peers):
     assert sum(min(abs(t - a) for a in att) <= 1 for t in rc) <= len(rc) // 2 + 2
 
 
+def test_an_interval_joins_the_stream_bucket_of_the_same_whole_ms(make_sim, peers):
+    """ArduPilot keeps intervals in whole ms: LOCAL_POSITION_NED set to 333333 us lands in the
+    bucket of the position stream's default 3 Hz (1000 / 3 = 333 ms), with GLOBAL_POSITION_INT."""
+    sim = make_sim()
+    gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
+    assert recv(gcs, "HEARTBEAT") is not None
+    time.sleep(0.05)
+    assert command(gcs, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                   333333).result == 0
+    stamps: dict = {}
+    end = time.monotonic() + 2.2
+    while time.monotonic() < end:
+        m = gcs.recv_match(type=["LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"], blocking=True, timeout=0.05)
+        if m is not None:
+            stamps.setdefault(m.get_type(), []).append(m.time_boot_ms)
+    lpn, gpi = stamps["LOCAL_POSITION_NED"], stamps["GLOBAL_POSITION_INT"]
+    assert 5 <= len(lpn) <= 8
+    assert sum(t in gpi for t in lpn) >= len(lpn) - 1      # the first may predate the move
+
+
 def test_pilot_input_to_rc_channels_and_servos(make_sim, peers):
     sim = make_sim()
     gcs = peers(f"tcp:127.0.0.1:{sim.ports[0]}")
