@@ -34,7 +34,6 @@ class TelemetryAligner:
         self.smoothing = smoothing
         self.coherence = coherence
         self._mean = 0j             # averaged phasor of the phase error
-        self.shift_s = 0.0          # total move so far (for the status and the log)
         self.locked = False
 
     def _wrap(self, x: float) -> float:
@@ -56,5 +55,4 @@ class TelemetryAligner:
         step = max(-self.max_step_s, min(self.max_step_s, self.gain * cmath.phase(self._mean) / w))
         # the error the next samples will show is smaller by the move: so is its average
         self._mean *= cmath.exp(-1j * w * step)
-        self.shift_s += step
         return step

@@ -184,7 +184,7 @@ class Service:
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
             "loop": self._loop_summary(),
             "telemetry_align": None if self.aligner is None else
-            {"locked": self.aligner.locked, "shift_ms": self.aligner.shift_s * 1e3},
+            {"locked": self.aligner.locked, "shift_ms": self.phase_s * 1e3},
             "mavlink": self.link.report(),
             "zenoh": self.zlink.counters() if self.zlink is not None else None,
             "recorder": None if self.recorder is None else self.recorder.stats(),

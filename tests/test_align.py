@@ -11,7 +11,8 @@ P = 0.01
 
 def fly(arrivals, n_ticks=3000, lead=1e-3, t0=0.0):
     """Ticks at t0 + k P + shift, moved as the aligner says on ticks that got a new sample.
-    Returns per tick (deadline, lead of the newest sample if new, step) and the aligner."""
+    Returns per tick (deadline, lead of the newest sample if new, step), the aligner and the
+    total shift."""
     al = TelemetryAligner(P, lead)
     arrivals = np.asarray(arrivals)
     shift, seen, out = 0.0, -1, []
@@ -26,13 +27,13 @@ def fly(arrivals, n_ticks=3000, lead=1e-3, t0=0.0):
             out.append((d, got, step))
         else:
             out.append((d, math.nan, 0.0))
-    return np.array(out), al
+    return np.array(out), al, shift
 
 
 @pytest.mark.parametrize("phase_ms", [0.1, 3.0, 5.5, 9.2, 9.95])
 def test_locks_50_hz_telemetry_to_arrive_the_lead_before_a_tick(phase_ms):
     arrivals = phase_ms * 1e-3 + 0.02 * np.arange(2000) + np.random.default_rng(1).normal(0, 5e-5, 2000)
-    out, al = fly(arrivals)
+    out, al, _ = fly(arrivals)
     leads = out[-200:, 1]
     leads = leads[np.isfinite(leads)]
     assert al.locked
@@ -44,7 +45,7 @@ def test_locks_50_hz_telemetry_to_arrive_the_lead_before_a_tick(phase_ms):
 
 def test_follows_a_clock_drift_of_100_ppm():
     arrivals = 0.004 + 0.02 * (1 + 1e-4) * np.arange(2000)
-    out, al = fly(arrivals)
+    out, al, _ = fly(arrivals)
     leads = out[-400:, 1]
     assert al.locked and np.nanmax(np.abs(leads[np.isfinite(leads)] - 1e-3)) < 2e-4
 
@@ -54,9 +55,9 @@ def test_follows_a_clock_drift_of_100_ppm():
     np.sort(np.random.default_rng(2).uniform(0, 30, 1500)),                     # no phase at all
 ], ids=["30Hz", "random"])
 def test_leaves_the_ticks_alone_without_a_steady_phase(arrivals):
-    out, al = fly(arrivals)
+    out, al, shift = fly(arrivals)
     assert not al.locked
-    assert abs(al.shift_s) < 2e-3                # wanders a little at most, never runs away
+    assert abs(shift) < 2e-3                # wanders a little at most, never runs away
     assert np.all(np.abs(out[:, 2]) <= 5e-5 + 1e-12)
 
 

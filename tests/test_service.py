@@ -221,7 +221,7 @@ def test_ticks_lock_to_the_telemetry_bursts(tmp_path, lead_ms):
         n0 = len(r.position_rx)
         time.sleep(1.5)
         rows = list(r.position_rx)[n0:]
-        shift = None if r.svc.aligner is None else r.svc.aligner.shift_s
+        shift = None if r.svc.aligner is None else r.svc.phase_s
     finally:
         r.close()
     leads = [now - rx for (now, rx), (_, prev) in zip(rows[1:], rows) if rx is not None and rx != prev]
