@@ -541,8 +541,8 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
         # late, which lengthens the actuation latency the allocation models
         t0, t1 = eng[0]["t_ns"] * 1e-9, eng[-1]["t_ns"] * 1e-9
         lag = tr["lag_us"][(tr["t"] >= t0) & (tr["t"] <= t1)]
-        m["sim_lag_ms"] = {"p50": _ms(_pct(lag, 50), 1e-3), "p99": _ms(_pct(lag, 99), 1e-3),
-                           "max": _ms(_pct(lag, 100), 1e-3)}
+        m["sim_lag_ms"] = {"p50": _ms(_pct(lag, 50)), "p99": _ms(_pct(lag, 99)),
+                           "max": _ms(_pct(lag, 100))}
     m["failsafe_episodes"] = failsafe_episodes(ticks)
     if events is not None:
         m["events"] = len(events)

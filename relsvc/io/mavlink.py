@@ -54,8 +54,7 @@ from dataclasses import dataclass
 os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil import after this one
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-from relsvc.core.samples import AttitudeSample, PositionSample  # noqa: E402
-from relsvc.core.so3 import euler9, quat_of9  # noqa: E402
+from relsvc.core.samples import AttitudeSample, PositionSample, attitude_from_euler  # noqa: E402
 
 MAV_TYPE_SUBMARINE = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -1100,8 +1099,7 @@ class MavlinkLink:
         t = self._stamp(m.time_boot_ms, t_rx)
         self._att_boot_ms["ATTITUDE"] = m.time_boot_ms
         self._count(self.received, "ATTITUDE")
-        q = quat_of9(euler9(m.roll, m.pitch, m.yaw))
-        self._store_attitude(AttitudeSample(t, t_rx, q, (float(vals[3]), float(vals[4]), float(vals[5]))))
+        self._store_attitude(attitude_from_euler(t, t_rx, *vals))
 
     def _on_attitude_quaternion(self, m, t_rx):
         # plain floats: numpy's per-call cost on 3- and 4-vectors was most of this handler's
