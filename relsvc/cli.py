@@ -158,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("analyze", help="metrics and plots from MCAP logs (relsvc analyze --help)", add_help=False)
     sub.add_parser("replay", help="replay a log through core.step, or what other gains would have "
                    "commanded (relsvc replay --help)", add_help=False)
+    sub.add_parser("latetrace", help="a dry run under the kernel's scheduler trace: who made each late tick "
+                   "late, this machine or the hypervisor (root; relsvc latetrace --help)", add_help=False)
     return ap
 
 
@@ -167,6 +169,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "analyze":
         from relsvc.analysis import main as analyze_main
         return analyze_main(argv[1:], prog="relsvc analyze")
+    if argv and argv[0] == "latetrace":
+        from relsvc.schedtrace import main as latetrace_main
+        return latetrace_main(argv[1:], prog="relsvc latetrace")
     if argv and argv[0] == "replay":
         from relsvc.replay import main as replay_main
         return replay_main(argv[1:], prog="relsvc replay")
