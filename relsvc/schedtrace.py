@@ -390,8 +390,8 @@ def main(argv=None, prog: str = "latetrace") -> int:
     d = load(log)
     out = attribute(parse(trace_path.read_text()), d.ticks, tid, _period_s(d.ticks), a.threshold_ms * 1e-3)
     out.update(trace=str(trace_path), log=str(log), tid=tid)
-    if result.get("host_steal_ms") is not None:
-        out["host_steal_ms"] = result["host_steal_ms"]
+    if result:
+        out["run"] = result         # the command's own record (a dry run's metrics)
     print(json.dumps(out) if a.json else report(out) + f"\ntrace {trace_path}, log {log}, loop thread {tid}")
     return 0
 
