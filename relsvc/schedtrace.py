@@ -14,7 +14,8 @@ delay into
   the vCPU taken away while it ran: for the start lateness, which holds nothing but the last
   microseconds of the wait, that is the hypervisor);
 - guest: `tasks` (other tasks that ran on its CPU while it was runnable) and `blocked_on`
-  (threads whose release woke it after it blocked past its deadline: the lock holders).
+  (threads whose release woke it after it blocked past the end of its wait: the lock holders;
+  "timed wait" for a lock wait that an interrupt ended).
 
 Needs Linux's tracefs and root (both in the dry run's VM; on a companion computer, root).
 The trace is read from the text form of /sys/kernel/tracing/trace."""
@@ -31,9 +32,10 @@ from pathlib import Path
 
 TRACEFS = "/sys/kernel/tracing"
 EVENTS = ("sched/sched_switch", "sched/sched_wakeup")
-# a sleep that began this long before the deadline is the loop's wait between ticks (about
-# a period); a block that began later is a lock taken after the wait ended
-WAIT_MIN_S = 1e-3
+# a sleep that began this long before the deadline is the loop's wait between ticks (it ends
+# Service.SPIN_S = 50 us before the deadline); a block that began later is a lock taken after
+# the wait ended
+WAIT_MIN_S = 2e-4
 
 _LINE = re.compile(r"^\s*(.+?)-(\d+)\s+\[(\d+)\]\s+(\S+)\s+(\d+\.\d+): (sched_switch|sched_wakeup): (.*)$")
 _SWITCH = re.compile(r"prev_comm=(.*) prev_pid=(\d+) prev_prio=\d+ prev_state=(\S+) ==> "
@@ -217,10 +219,12 @@ class ThreadTimeline:
                     w = self.wakers[i + 1] if i + 1 < len(self.wakers) else None
                     if since is not None and since <= deadline - WAIT_MIN_S:
                         d.timer += e - s            # the wait between ticks ended late
-                    elif w is not None and not w.in_irq:
-                        d.blocked_on[w.waker] = d.blocked_on.get(w.waker, 0.0) + (e - s)
                     else:
-                        d.timer += e - s            # a timed block woken by an interrupt
+                        # blocked after its wait: a lock, named by the thread that released
+                        # it; a timed wait ended by an interrupt (CPython's GIL wait times out
+                        # every switch interval to ask the holder to let go) is still a lock
+                        who = w.waker if w is not None and not w.in_irq else "timed wait"
+                        d.blocked_on[who] = d.blocked_on.get(who, 0.0) + (e - s)
             i += 1
         return d
 

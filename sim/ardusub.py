@@ -104,6 +104,7 @@ SCHEDULABLE = (set(STREAM_OF) - {M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT}) | {M.MAVLI
 SCHEDULED = sorted(SCHEDULABLE | {M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT})     # in a fixed order
 NAMED_VALUES = ("CamTilt", "CamPan", "TetherTrn", "Lights1", "Lights2", "PilotGain", "InputHold",
                 "RollPitch", "RFTarget")
+PRE_RELEASE_SEED = 1 << 32  # the sensors' seed offset before a freeze_until_thrust release
 MIN_INTERVAL_US = 4000      # fastest accepted on the 400 Hz loop (sec. 8)
 MAX_INTERVAL_US = 60_000_000
 HOME = (-27.563, -48.459, 0.0)   # BlueOS SITL's --home (sec. 4)
@@ -283,12 +284,10 @@ class SimArduSub:
         self.chain = thr.ActuatorChain(self.pilot, self.motors, self.bank, 0.0, sysid=c.gcs_sysid)
         self._t_last = 0.0              # end of the last loop = when the vehicle takes new input
         self.telemetry = self.pose_sensor = None
-        if c.noise:
-            from . import sensors
-            # every call yields a sample: the wire decides the rates, the model only adds noise
-            self.telemetry = sensors.VehicleTelemetry(sensors.TelemetryConfig(rate_hz=1e6, latency_s=0.0), seed=c.seed)
-            self.pose_sensor = sensors.PoseSensor(sensors.PoseSensorConfig(frame=c.pose_frame, rate_hz=c.pose_hz),
-                                                  seed=c.seed)   # as the offline Sensors seeds it
+        self._sensing_t0 = 0.0          # sim time the sensor models' own clock starts at
+        # with freeze_until_thrust the mission's sensing starts at the release (_restart_sensing);
+        # until then a stream of its own, so that what start-up took does not shift the mission's
+        self._make_sensors(self.cfg.seed + PRE_RELEASE_SEED if c.freeze_until_thrust else c.seed)
         self._meas = None               # (q, w_B, p, v_W, rpy): the newest measurement
         self._meas_step = -1            # the loop it was drawn in
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
@@ -300,6 +299,27 @@ class SimArduSub:
         self._rel0 = (om0.R_WC.T @ (self.plant.p_WB - om0.p_WC), om0.R_WC.T @ self.plant.R_WB)
         if c.hold_until_thrust:
             self._carry(0.0)
+
+    def _make_sensors(self, seed: int) -> None:
+        c = self.cfg
+        if not c.noise:
+            return
+        from . import sensors
+        # every call yields a sample: the wire decides the rates, the model only adds noise
+        self.telemetry = sensors.VehicleTelemetry(sensors.TelemetryConfig(rate_hz=1e6, latency_s=0.0), seed=seed)
+        self.pose_sensor = sensors.PoseSensor(sensors.PoseSensorConfig(frame=c.pose_frame, rate_hz=c.pose_hz),
+                                              seed=seed)   # as the offline Sensors seeds it
+
+    def _restart_sensing(self, t0: float) -> None:
+        """The sensor models afresh from the seed, their clock at 0 at sim time t0 (the release):
+        the noise, the drops and the loss bursts then fall at the same mission times in every
+        dry run, as in the offline runner, whose sensing starts with its mission. Measured
+        before: each dry run drew its own realization (start-up took a different number of
+        draws), roll RMSE 0.45-0.84 deg over five runs of seed 1, against 0.39-0.53 offline
+        over seeds 1-8."""
+        self._make_sensors(self.cfg.seed)
+        self._sensing_t0 = t0
+        self._next_pose = t0            # pose samples at t0 + k / pose_hz
 
     def _open(self):
         for spec in self.cfg.listen:
@@ -691,6 +711,8 @@ class SimArduSub:
         if self._holding():
             if self.pilot.armed and any(p != 1500 for p in self.servo_pwm):
                 self._t_release = t - h         # this loop's thrust is the first that acts
+                if self.cfg.freeze_until_thrust:
+                    self._restart_sensing(self._t_release)
             else:
                 self.stats["held_steps"] = self.stats.get("held_steps", 0) + 1
         if not self._holding():
@@ -736,7 +758,7 @@ class SimArduSub:
         nu = pl.nu
         p, v_W, w_B = pl.p_WB, R @ nu[:3], nu[3:]
         if self.telemetry is not None:
-            att, pos = self.telemetry.observe(now - self.t_boot, p, R, v_W, w_B)
+            att, pos = self.telemetry.observe(now - self.t_boot - self._sensing_t0, p, R, v_W, w_B)
             q, w_B, p, v_W = att.q_WB, att.w_B, pos.p_W, pos.v_W
             R = quat_to_R(q)
         else:
@@ -767,13 +789,14 @@ class SimArduSub:
     def _object(self, t: float, now: float):
         if self.pose_sink is None:
             return
-        if t >= self._next_pose:
+        if t >= self._next_pose - 1e-9:        # float sums of 1/pose_hz: a due step keeps its sample
             self._next_pose = max(self._next_pose + 1.0 / self.cfg.pose_hz, t)
             om = self.cfg.obj.motion(self._obj_time(t))
             pl = self.plant
             if self.pose_sensor is not None:
-                for s in self.pose_sensor.observe(t, pl.p_WB, pl.R_WB, om.p_WC, om.R_WC):
-                    self._pose_queue.append((s.t_rx, s.t, s.frame, s.p, s.q))
+                t0 = self._sensing_t0
+                for s in self.pose_sensor.observe(t - t0, pl.p_WB, pl.R_WB, om.p_WC, om.R_WC):
+                    self._pose_queue.append((s.t_rx + t0, s.t + t0, s.frame, s.p, s.q))
             else:
                 R = pl.R_WB
                 if self.cfg.pose_frame == "body":

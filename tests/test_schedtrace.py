@@ -66,6 +66,17 @@ def test_parse_real_lines():
         ("swapper/1-0", "R", "python-30586", 1), ("python-30596", "S", "net-0-30594", 0)]
 
 
+def woken_on_time_then_blocked(block_at, release_at, run_at, waker="python-300"):
+    """The loop's wait ends on time (0.00995, deadline 0.010); it blocks at block_at until
+    `waker` releases it (None: an interrupt, a timed wait ending) at release_at."""
+    return trace(sw(0.001, 1, "python", LOOP, "S", "swapper/1", 0),
+                 wake(0.00995, 1, LOOP, 1),
+                 sw(0.00995, 1, "swapper/1", 0, "R", "python", LOOP, task="<idle>-0"),
+                 sw(block_at, 1, "python", LOOP, "S", "swapper/1", 0),
+                 wake(release_at, 0 if waker else 1, LOOP, 1, **({"waker": waker, "irq": False} if waker else {})),
+                 sw(run_at, 1, "swapper/1", 0, "R", "python", LOOP, task="<idle>-0"))
+
+
 def test_late_timer_then_idle_cpu_is_the_host():
     # the loop sleeps from 0.001; its 0.010 deadline's timer fires at 0.013, the idle CPU
     # only runs it at 0.015; the tick starts at 0.0151
@@ -94,12 +105,7 @@ def test_another_task_on_the_loops_cpu_is_the_guest():
 
 def test_a_lock_taken_after_the_wait_is_the_guest_and_names_its_holder():
     # awake at 0.00995, blocks at 0.0100 (the GIL), released by python-300 at 0.0125
-    tr = trace(sw(0.001, 1, "python", LOOP, "S", "swapper/1", 0),
-               wake(0.00995, 1, LOOP, 1),
-               sw(0.00995, 1, "swapper/1", 0, "R", "python", LOOP, task="<idle>-0"),
-               sw(0.0100, 1, "python", LOOP, "S", "swapper/1", 0),
-               wake(0.0125, 0, LOOP, 1, waker="python-300", irq=False),
-               sw(0.0126, 1, "swapper/1", 0, "R", "python", LOOP, task="<idle>-0"))
+    tr = woken_on_time_then_blocked(0.0100, 0.0125, 0.0126)
     a = S.attribute(tr, [tick(1, 0.010, 0.0127)], LOOP, 0.01)
     (row,) = a["ticks"]
     assert row["lateness"]["blocked_on"] == {"python-300": pytest.approx(2.5, abs=1e-3)}
@@ -109,12 +115,7 @@ def test_a_lock_taken_after_the_wait_is_the_guest_and_names_its_holder():
 
 def test_blocking_inside_the_compute_counts_and_own_cpu_time_does_not():
     # on time; 0.3 ms into the tick it waits 2 ms for python-300's lock
-    tr = trace(sw(0.001, 1, "python", LOOP, "S", "swapper/1", 0),
-               wake(0.00995, 1, LOOP, 1),
-               sw(0.00995, 1, "swapper/1", 0, "R", "python", LOOP, task="<idle>-0"),
-               sw(0.0103, 1, "python", LOOP, "S", "swapper/1", 0),
-               wake(0.0123, 0, LOOP, 1, waker="python-300", irq=False),
-               sw(0.0123, 1, "swapper/1", 0, "R", "python", LOOP, task="<idle>-0"))
+    tr = woken_on_time_then_blocked(0.0103, 0.0123, 0.0123)
     ticks = [tick(1, 0.010, 0.01001, compute_us=10_500.0), tick(2, 0.030, 0.0300)]
     a = S.attribute(tr, ticks, LOOP, 0.01)
     (row,) = a["ticks"]
@@ -184,16 +185,16 @@ def test_a_real_trace_of_a_sleeping_child():
         tracing.__exit__(None, None, None)
     tr = S.parse(tracing.captured)
     tl = S.ThreadTimeline(tr, child.pid)
-    states = [s[1] for s in tl.spans]
-    assert states.count("blocked") >= 20
-    irq_wakes = [w for w in tl.wakers if w is not None and w.in_irq]
-    assert len(irq_wakes) >= 20
-    # the ninth sleep, taken as if its deadline had been at its start: all of it is timer time
-    blocked = [(tl.spans[i][0], tl.spans[i + 1][0]) for i in range(len(tl.spans) - 1) if tl.spans[i][1] == "blocked"]
-    a, b = blocked[-10]
+    # its sleeps: blocked spans of about 5 ms, each ended by an interrupt-context wakeup
+    sleeps = [i for i in range(len(tl.spans) - 1)
+              if tl.spans[i][1] == "blocked" and 0.004 < tl.times[i + 1] - tl.times[i] < 0.05]
+    assert len(sleeps) >= 15, tl.spans
+    assert sum(1 for i in sleeps if tl.wakers[i + 1] is not None and tl.wakers[i + 1].in_irq) >= 15
+    # one of them, taken as if its deadline had been at its end: all of it is timer time
+    i = sleeps[len(sleeps) // 2]
+    a, b = tl.times[i], tl.times[i + 1]
     d = tl.delay(a, b, deadline=b + 1.0)
     assert d.timer == pytest.approx(b - a, rel=1e-6) and d.guest == 0
-    assert 0.004 < b - a < 0.05
 
 
 def test_command_line_on_a_recorded_log_and_trace(tmp_path, capsys):
@@ -234,3 +235,12 @@ def test_a_delay_outside_the_trace_is_untraced():
     a = S.attribute(tr, [tick(1, 0.010, 0.0136)], LOOP, 0.01)
     assert a["ticks"][0]["cause"] == "untraced" and a["late_untraced"] == 1
     assert a["ticks"][0]["lateness"]["unknown_ms"] == pytest.approx(3.5, abs=1e-3)
+
+
+def test_a_lock_wait_that_times_out_is_still_the_guest():
+    # awake on time, then waits for the GIL in timed waits (interrupt-ended) until 0.013
+    tr = woken_on_time_then_blocked(0.00996, 0.013, 0.013, waker=None)
+    a = S.attribute(tr, [tick(1, 0.010, 0.0131)], LOOP, 0.01)
+    (row,) = a["ticks"]
+    assert row["lateness"]["blocked_on"] == {"timed wait": pytest.approx(3.0, abs=1e-3)}
+    assert row["lateness"]["timer_ms"] == 0 and row["cause"] == "guest"

@@ -568,3 +568,51 @@ def test_freeze_until_thrust_releases_at_the_first_thrust(make_sim, peers):
         assert truth[-1]["p_WC"] != held[0]["p_WC"] and truth[-1]["p_WB"] != [5.0, 0.0, 1.0]
     finally:
         sim.close()
+
+
+def _mission_sensing(t_release: float, pre_steps: int):
+    """A frozen, noisy simulated vehicle released at sim time t_release after `pre_steps`
+    measurements during start-up: its telemetry and pose samples over the first 2 s after the
+    release, on the mission's clock (the plant is never advanced, so only noise differs)."""
+    poses = []
+    sim = SimArduSub(SimConfig(listen=(), noise=True, seed=3, freeze_until_thrust=True),
+                     pose_sink=lambda t_ns, frame, p, q: poses.append((t_ns, p, q)))
+    try:
+        sim.t_boot, sim._wall_minus_mono = 100.0, 0.0
+        h = 1.0 / sim.cfg.loop_hz
+        for k in range(pre_steps):              # start-up: telemetry drawn, poses published
+            sim.stats["steps"] += 1
+            sim._measure(sim.t_boot + k * h, True)
+            sim._object(k * h, 0.0)
+        sim._restart_sensing(t_release)         # what the first thrust does (_step)
+        meas = []
+        for k in range(round(2.0 / h)):
+            t = t_release + k * h
+            sim.stats["steps"] += 1
+            if k % 8 == 0:                      # a 50 Hz telemetry bucket
+                meas.append(sim._measure(sim.t_boot + t, True))
+            sim._object(t, 0.0)
+    finally:
+        sim.close()
+    t_ns0 = round((sim.t_boot + t_release) * 1e9)
+    mission = [(t_ns - t_ns0, p, q) for t_ns, p, q in poses if t_ns >= t_ns0]
+    return meas, mission, pose_draws(poses, t_ns0)
+
+
+def pose_draws(poses, t_ns0):
+    return len([1 for t_ns, _, _ in poses if t_ns < t_ns0])
+
+
+def test_mission_sensing_is_the_seeds_whatever_start_up_took():
+    """The dry run's noise, drops and loss bursts start with the mission (the release), so two
+    dry runs of one seed see the same sensing however long their start-ups took. Fails when the
+    sensor models run on from boot: the start-up's draws shift the mission's realization."""
+    m1, p1, pre1 = _mission_sensing(1.2375, 200)
+    m2, p2, pre2 = _mission_sensing(3.0125, 900)
+    assert pre1 != pre2 and len(m1) == len(m2) == 100
+    assert m1 == m2
+    assert len(p1) == len(p2) >= 20
+    for (t1, a1, b1), (t2, a2, b2) in zip(p1, p2):
+        assert abs(t1 - t2) <= 1_000 and a1 == a2 and b1 == b2     # stamps within 1 us
+    # and it is noise: the samples differ from each other and from the truth
+    assert len({m[2] for m in m1}) == len(m1)
