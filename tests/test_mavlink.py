@@ -202,6 +202,27 @@ def test_bad_samples_are_counted_and_rejected(udp_pair):
     assert link.pilot_gain.value == 0.5
 
 
+def test_the_quaternion_stream_is_the_attitude_and_attitude_stands_in_when_it_stops(udp_pair):
+    """ATTITUDE_QUATERNION feeds the estimator; ATTITUDE (the same estimate on its own schedule,
+    here with a later stamp) only after the quaternions stopped for the fallback time."""
+    link, peer = udp_pair
+    peer.heartbeat()
+    assert wait_for(lambda: found(link))
+    s45 = math.sqrt(0.5)
+    peer.conn.mav.attitude_quaternion_send(1000, s45, 0, 0, s45, 0, 0, 0.3)     # yaw 90 deg
+    assert wait_for(lambda: link.attitude is not None)
+    peer.conn.mav.attitude_send(1005, 0.0, 0.0, 0.0, 0, 0, 0.7)
+    assert wait_for(lambda: link.received.get("ATTITUDE", 0) >= 1)
+    assert link.attitude.w_B[2] == pytest.approx(0.3) and link.attitude.t_rx <= link.clock()
+    time.sleep(link._att_fallback_s + 0.05)
+    peer.conn.mav.attitude_send(1200, 0.0, 0.0, 0.0, 0, 0, 0.7)
+    assert wait_for(lambda: abs(link.attitude.w_B[2] - 0.7) < 1e-6)
+    np.testing.assert_allclose(link.attitude.q_WB, (1.0, 0.0, 0.0, 0.0), atol=1e-7)
+    # the quaternions are back: they take over at once
+    peer.conn.mav.attitude_quaternion_send(1300, s45, 0, 0, s45, 0, 0, 0.3)
+    assert wait_for(lambda: abs(link.attitude.w_B[2] - 0.3) < 1e-6)
+
+
 def test_garbage_bytes_are_counted_and_the_link_keeps_running(udp_pair):
     link, peer = udp_pair
     peer.heartbeat()

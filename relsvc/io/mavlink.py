@@ -73,6 +73,15 @@ MAV_DATA_STREAM_EXTENDED_STATUS = 2
 
 DRIFT_PPM = 200.0           # allowed upward creep of the clock offset (see the module docstring)
 REBOOT_BACKSTEP_MS = 1000   # time_boot_ms going back by more than this is a reboot
+# ATTITUDE and ATTITUDE_QUATERNION carry the same AHRS estimate, each on its own schedule (its
+# own deferred-message bucket: ATTITUDE at 10 Hz, the quaternion at 50). Fed both, the
+# estimator (tuned for one stream at telemetry_rate_hz) got an extra sample a few ms after a
+# quaternion whenever the buckets' phases put the two in different ticks: 53-60 samples/s in
+# six of ten noisy 60 s dry runs, roll RMSE 0.45-0.92 deg there against 0.45-0.62 at 50/s. With
+# the quaternion alone, four runs: 50.0/s, roll 0.46-0.49 deg (offline 0.39). So the quaternion
+# stream is the control input; ATTITUDE stands in only when no quaternion has come for this
+# long (or three of its periods).
+ATTITUDE_FALLBACK_S = 0.1
 UINT32 = 1 << 32
 
 # channels that ArduSub's MANUAL mode turns into motor output on both frames; ch1 (pitch) is
@@ -670,6 +679,10 @@ class MavlinkLink:
         self._next_ignored_check = 0.0
         self._confirmation = 0
         self._att_boot_ms = {"ATTITUDE": -1, "ATTITUDE_QUATERNION": -1}
+        # ATTITUDE stands in for the quaternion stream only after this long without it
+        self._quat_rx: float | None = None
+        hz = settings.attitude_quaternion_hz
+        self._att_fallback_s = max(ATTITUDE_FALLBACK_S, 3.0 / hz) if hz > 0 else ATTITUDE_FALLBACK_S
         self._pos_boot_ms = -1
         self._servo_boot_us = -1
         # pilot-input drop check state (sec. 8): when deflected commands started, last neutral servo
@@ -1099,7 +1112,8 @@ class MavlinkLink:
         t = self._stamp(m.time_boot_ms, t_rx)
         self._att_boot_ms["ATTITUDE"] = m.time_boot_ms
         self._count(self.received, "ATTITUDE")
-        self._store_attitude(attitude_from_euler(t, t_rx, *vals))
+        if self._quat_rx is None or t_rx - self._quat_rx > self._att_fallback_s:
+            self._store_attitude(attitude_from_euler(t, t_rx, *vals))
 
     def _on_attitude_quaternion(self, m, t_rx):
         # plain floats: numpy's per-call cost on 3- and 4-vectors was most of this handler's
@@ -1116,10 +1130,11 @@ class MavlinkLink:
         t = self._stamp(m.time_boot_ms, t_rx)
         self._att_boot_ms[key] = m.time_boot_ms
         self._count(self.received, key)
+        self._quat_rx = t_rx
         self._store_attitude(AttitudeSample(t, t_rx, (qw / n, qx / n, qy / n, qz / n), w))
 
     def _store_attitude(self, a: AttitudeSample):
-        # ATTITUDE and ATTITUDE_QUATERNION carry the same estimate; keep the newer stamp
+        # one stream feeds the estimator (see ATTITUDE_FALLBACK_S); keep the newer stamp
         cur = self.attitude
         if cur is None or a.t >= cur.t:
             self.attitude = a
