@@ -1,4 +1,4 @@
-"""`relsvc run | sim | dry-run | config check | analyze | replay`."""
+"""`relsvc run | sim | dry-run | config check | analyze | replay | latetrace`."""
 from __future__ import annotations
 
 import argparse
@@ -12,9 +12,12 @@ os.environ.setdefault("MAVLINK20", "1")     # before pymavlink is first imported
 # thread only competes with the loop (and would not inherit its scheduling: it starts at import)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+from relsvc.osthread import set_os_thread_name  # noqa: E402
+
 
 def _cmd_run(a) -> int:
     """The daemon against a real vehicle (or SITL, or `relsvc sim`)."""
+    set_os_thread_name("relsvc-loop")       # this thread runs the loop (ps, top -H, latetrace)
     from relsvc import config as config_mod
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
@@ -55,6 +58,7 @@ def _cmd_run(a) -> int:
 def _cmd_sim(a, rest) -> int:
     """The simulated vehicle, with the object's pose on zenoh and (dry runs) its true state in an
     MCAP log of its own (the daemon never sees the truth: relsvc.analysis reads both logs)."""
+    set_os_thread_name("relsvc-sim")
     from relsvc.io.zenoh import PosePublisher, open_session
     from relsvc.config import ZenohConfig
     import sim.ardusub as sim_ardusub
@@ -80,6 +84,7 @@ def _cmd_sim(a, rest) -> int:
 
 def _cmd_dry_run(a) -> int:
     from relsvc.dryrun import dry_run
+    set_os_thread_name("relsvc-loop")
 
     def progress(t, svc):
         if not a.json:

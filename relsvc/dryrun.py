@@ -25,6 +25,7 @@ from pathlib import Path
 
 from relsvc import config as config_mod
 from relsvc.analysis import analyze, truth_log_path
+from relsvc.osthread import NamedThread
 
 
 
@@ -61,7 +62,7 @@ def _engage_over_zenoh(session, key: str, timeout: float = 2.0) -> dict:
     return {"accepted": False, "error": "no reply from the daemon's queryable"}
 
 
-class Pilot(threading.Thread):
+class Pilot(NamedThread):
     """Does what the pilot would before a mission: wait for telemetry and an object estimate,
     arm, select MANUAL, engage. Never touches the loop's thread."""
 

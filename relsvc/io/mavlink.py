@@ -55,6 +55,7 @@ os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil im
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from relsvc.core.samples import AttitudeSample, PositionSample, attitude_from_euler  # noqa: E402
+from relsvc.osthread import NamedThread  # noqa: E402
 
 MAV_TYPE_SUBMARINE = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -705,7 +706,7 @@ class MavlinkLink:
         if self._thread is not None:
             raise LinkError("link already started")
         self._transport = open_transport(self.settings.connection, tcp_retry_s=self.settings.tcp_retry_s)
-        self._thread = threading.Thread(target=self._run, name="mavlink-io", daemon=True)
+        self._thread = NamedThread(target=self._run, name="mavlink-io", daemon=True)
         self._thread.start()
         return self
 

@@ -47,6 +47,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from relsvc.osthread import NamedThread
+
 log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1              # of the records and metadata below; bump on incompatible change
@@ -356,7 +358,7 @@ class Recorder:
             self._file.close()
             raise
         self._channels: dict[str, int] = {}
-        self._thread = threading.Thread(target=self._run, name="relsvc-recorder", daemon=True)
+        self._thread = NamedThread(target=self._run, name="relsvc-recorder", daemon=True)
         self._thread.start()
 
     @classmethod

@@ -44,6 +44,7 @@ import numpy as np
 
 from relsvc.config import ConfigError, ZenohConfig
 from relsvc.core.samples import PoseSample
+from relsvc.osthread import NamedThread
 
 import zenoh
 
@@ -403,7 +404,7 @@ class ZenohLink:
             s.close()
             self._session = None
             raise ZenohError(f"zenoh: cannot declare the daemon's keys: {e}") from None
-        self._thread = threading.Thread(target=self._status_loop, name="relsvc-zenoh-status", daemon=True)
+        self._thread = NamedThread(target=self._status_loop, name="relsvc-status", daemon=True)
         self._thread.start()
         return self
 
