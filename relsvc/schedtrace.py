@@ -289,13 +289,16 @@ class Tracing:
         return (self.root / name).read_text()
 
     def __enter__(self) -> "Tracing":
+        self._mounted = False
         if not (self.root / "trace").exists():
             r = subprocess.run(["mount", "-t", "tracefs", "nodev", str(self.root)], capture_output=True, text=True)
             if r.returncode != 0:
                 raise RuntimeError(f"no tracefs at {self.root} and cannot mount it ({r.stderr.strip()}): "
                                    "tracing needs root on Linux")
+            self._mounted = True        # unmounted again on exit: the system as we found it
         if self._read("tracing_on").strip() == "1" and any(
                 self._read(f"events/{e}/enable").strip() == "1" for e in EVENTS):
+            self._unmount()
             # clearing the buffer would destroy another recording's trace
             raise RuntimeError("the kernel's scheduler tracer is already recording (another latetrace?)")
         clock = re.search(r"\[(\w+)\]", self._read("trace_clock"))
@@ -323,6 +326,12 @@ class Tracing:
                 self._write(name, value)
             except OSError:
                 pass
+        self._unmount()
+
+    def _unmount(self) -> None:
+        if getattr(self, "_mounted", False):
+            subprocess.run(["umount", str(self.root)], capture_output=True)
+            self._mounted = False
 
 
 DEFAULT_COMMAND = [sys.executable, "-m", "relsvc.cli", "dry-run", "--duration", "60", "--json"]
