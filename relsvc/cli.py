@@ -12,12 +12,13 @@ os.environ.setdefault("MAVLINK20", "1")     # before pymavlink is first imported
 # thread only competes with the loop (and would not inherit its scheduling: it starts at import)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from relsvc.osthread import set_os_thread_name  # noqa: E402
+from relsvc.osthread import os_thread_name, set_os_thread_name  # noqa: E402
 
 
 def _cmd_run(a) -> int:
     """The daemon against a real vehicle (or SITL, or `relsvc sim`)."""
-    set_os_thread_name("relsvc-loop")       # this thread runs the loop (ps, top -H, latetrace)
+    # threads that libraries start unnamed inherit this name; the loop's own is set at its start
+    set_os_thread_name("relsvc")
     from relsvc import config as config_mod
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
@@ -45,7 +46,8 @@ def _cmd_run(a) -> int:
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
     try:
-        figures = service.run(duration_s=a.duration)
+        with os_thread_name("relsvc-loop"):     # this thread runs the loop (ps, top -H, latetrace)
+            figures = service.run(duration_s=a.duration)
     finally:
         zlink.close()
         link.close()
@@ -84,7 +86,7 @@ def _cmd_sim(a, rest) -> int:
 
 def _cmd_dry_run(a) -> int:
     from relsvc.dryrun import dry_run
-    set_os_thread_name("relsvc-loop")
+    set_os_thread_name("relsvc")            # the loop thread takes relsvc-loop when it starts
 
     def progress(t, svc):
         if not a.json:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from relsvc import config as config_mod
 from relsvc.analysis import analyze, truth_log_path
-from relsvc.osthread import NamedThread
+from relsvc.osthread import NamedThread, os_thread_name
 
 
 
@@ -216,7 +216,8 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
             if svc.mode == "ready" and pilot.engaged_at is not None and now - pilot.engaged_at > 0.5:
                 svc.stop()              # the pilot or a failsafe disengaged: the mission is over
         try:
-            service.run(on_tick=on_tick)
+            with os_thread_name("relsvc-loop"):     # ps, top -H, latetrace
+                service.run(on_tick=on_tick)
         finally:
             normal_scheduling(cpus)     # the analysis below is no real-time work
             release_cpu_latency()

@@ -6,11 +6,14 @@ the kernel's name of its thread (Linux prctl PR_SET_NAME, 15 bytes) when it star
 "who held the GIL" or "what ran on the loop's CPU" names the daemon's part."""
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import sys
 import threading
+from typing import Iterator
 
 PR_SET_NAME = 15
+PR_GET_NAME = 16
 OS_NAME_MAX = 15        # bytes, without the terminating NUL
 
 _prctl = None
@@ -28,6 +31,27 @@ def set_os_thread_name(name: str) -> bool:
         return False
     raw = name.encode("utf-8", "replace")[:OS_NAME_MAX]
     return _prctl(PR_SET_NAME, ctypes.c_char_p(raw), 0, 0, 0) == 0
+
+
+def os_thread_name_of_this_thread() -> str | None:
+    if _prctl is None:
+        return None
+    buf = ctypes.create_string_buffer(OS_NAME_MAX + 1)
+    if _prctl(PR_GET_NAME, buf, 0, 0, 0) != 0:
+        return None
+    return buf.value.decode("utf-8", "replace")
+
+
+@contextlib.contextmanager
+def os_thread_name(name: str) -> Iterator[None]:
+    """The calling thread carries `name` for the OS inside the block, its old name after."""
+    old = os_thread_name_of_this_thread()
+    set_os_thread_name(name)
+    try:
+        yield
+    finally:
+        if old is not None:
+            set_os_thread_name(old)
 
 
 class NamedThread(threading.Thread):

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from relsvc.osthread import NamedThread, set_os_thread_name
+from relsvc.osthread import NamedThread, os_thread_name, set_os_thread_name
 from tests.waits import poll
 
 linux = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl PR_SET_NAME is Linux's")
@@ -48,3 +48,18 @@ def test_set_os_thread_name_in_a_plain_thread():
     t.start()
     t.join(5)
     assert out == {"ok": True, "name": "x" * 15}
+
+
+@linux
+def test_os_thread_name_holds_for_the_block_and_restores():
+    out = {}
+
+    def body():
+        set_os_thread_name("before")
+        with os_thread_name("relsvc-loop"):
+            out["inside"] = os_name(threading.get_native_id())
+        out["after"] = os_name(threading.get_native_id())
+    t = threading.Thread(target=body)
+    t.start()
+    t.join(5)
+    assert out == {"inside": "relsvc-loop", "after": "before"}
