@@ -231,9 +231,15 @@ def test_ticks_lock_to_the_telemetry_bursts(tmp_path, lead_ms):
           f"{None if shift is None else round(shift * 1e3, 2)} ms; period median {np.median(periods) * 1e3:.3f} ms")
     assert np.median(periods) == pytest.approx(0.01, abs=2e-4)
     if lead_ms is not None:
-        # the lock is on the deadline; a tick starts late by the loop's wake-up, here (normal
-        # scheduling, the simulator in this process and holding the GIL) up to ~1 ms
-        assert lead_ms * 1e-3 - 0.3e-3 <= np.median(leads) <= lead_ms * 1e-3 + 1.5e-3
+        # the lock is on the deadline; a tick starts late by the loop's wake-up, and a burst is
+        # stamped late by the reader, here (normal scheduling, the simulator in this process
+        # and holding the GIL) by up to ~1.5 ms: with a 1 ms lead some bursts then come just
+        # after their tick. So the phase is measured as the aligner measures it, on the circle
+        # (a burst 0.5 ms after a tick is a lead of -0.5 ms, not 9.5), by the mean phasor
+        ph = np.exp(2j * np.pi * np.asarray(leads) / 0.01)
+        lead_circ = (np.angle(ph.mean()) / (2 * np.pi) * 0.01) % 0.01
+        print(f"lead on the circle {lead_circ * 1e3:.2f} ms, coherence {abs(ph.mean()):.2f}")
+        assert lead_ms * 1e-3 - 1.0e-3 <= lead_circ <= lead_ms * 1e-3 + 1.5e-3
         assert status["telemetry_align"]["locked"] is True
     else:
         assert r.svc.aligner is None and r.svc.phase_s == 0.0
