@@ -57,6 +57,16 @@ def _cmd_run(a) -> int:
     return 0
 
 
+def _cpu_list(text: str) -> set:
+    try:
+        cpus = {int(c) for c in text.split(",") if c.strip()}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected CPU numbers separated by commas, got {text!r}")
+    if not cpus or min(cpus) < 0:
+        raise argparse.ArgumentTypeError(f"expected CPU numbers separated by commas, got {text!r}")
+    return cpus
+
+
 def _cmd_sim(a, rest) -> int:
     """The simulated vehicle, with the object's pose on zenoh and (dry runs) its true state in an
     MCAP log of its own (the daemon never sees the truth: relsvc.analysis reads both logs)."""
@@ -74,6 +84,8 @@ def _cmd_sim(a, rest) -> int:
         from relsvc.analysis import TRUTH_SCHEMA, TRUTH_TOPIC
         from relsvc.io.recorder import Recorder
         truth_log = Recorder(a.truth_log, {TRUTH_TOPIC: TRUTH_SCHEMA}, metadata={"kind": "sim-truth"})
+        if a.truth_log_cpus:
+            os.sched_setaffinity(truth_log._thread.native_id, a.truth_log_cpus)
     try:
         return sim_ardusub.main(rest, pose_sink=pub.put, truth_sink=None if truth_log is None else
                                 (lambda r: truth_log.record(TRUTH_TOPIC, r, int(r["t_ns"]))))
@@ -148,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-key", default="relsvc/object/pose")
     p.add_argument("--pose-format", choices=("json", "cdr"), default="json")
     p.add_argument("--truth-log", metavar="PATH", help="record the true state (100 Hz) in this MCAP file")
+    p.add_argument("--truth-log-cpus", metavar="LIST", type=_cpu_list, default=None,
+                   help="CPUs for the truth log's writer thread, e.g. 0,1 (a dry run keeps it off the loop's)")
     p = sub.add_parser("dry-run", help="simulated vehicle + daemon on loopback, the paper's mission")
     p.add_argument("--duration", type=float, default=120.0, help="engaged seconds (default 120)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -155,8 +155,8 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import (TICK_TOPIC, Service, hold_cpu_latency, normal_scheduling, realtime_loop,
-                                release_cpu_latency, try_realtime, tune_process)
+    from relsvc.service import (TICK_TOPIC, Service, hold_cpu_latency, loop_cpu_plan, normal_scheduling,
+                                realtime_loop, release_cpu_latency, try_realtime, tune_process)
 
     base = config_mod.load(config_path)
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
@@ -168,12 +168,16 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     # CPU (pinned beside the helpers at their priority, a helper holding the GIL queued behind
     # a simulator step: measured, ticks 1-2 ms late dozens of times in 30 s).
     sim_rt = try_realtime(max(1, prio - 2)) if prio > 0 else "off"
+    plan = loop_cpu_plan(cfg.controller.pin_loop, sim_rt)
+    # its truth-log writer is disk I/O: off the loop's CPU (latetrace caught it holding that
+    # CPU for 15.7 ms inside a kernel call while the loop was due, PREEMPT_NONE)
+    sim_extra = ("--truth-log-cpus", ",".join(map(str, plan[0]))) if plan is not None else ()
     log_directory = Path(cfg.log.directory if log_dir is None else log_dir)
     log_directory.mkdir(parents=True, exist_ok=True)
     # named after the daemon's log once both are closed (the daemon's is created below)
     truth_tmp = log_directory / f".truth-{os.getpid()}-{mav_port}.mcap"
     sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed,
-                    truth_log=str(truth_tmp))
+                    truth_log=str(truth_tmp), extra=sim_extra)
     # before any of our threads starts: they inherit the helpers' scheduling
     rt = tune_process(prio, pin=cfg.controller.pin_loop) + f", simulator {sim_rt}"
     # not by default: on this 2-vCPU VM polling idle CPUs made the hypervisor take them away

@@ -500,16 +500,26 @@ def tune_process(priority: int, pin: bool = False) -> str:
     helpers = try_realtime(max(1, priority - 1)) if priority > 0 else "off"
     _LOOP_CPU = None
     pinned = ""
-    if pin and priority > 0 and helpers.startswith("SCHED_FIFO") and hasattr(os, "sched_setaffinity"):
-        cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) >= 2:
-            try:
-                os.sched_setaffinity(0, cpus[:-1])
-                _LOOP_CPU = cpus[-1]
-                pinned = f", on CPUs {','.join(map(str, cpus[:-1]))} (CPU {cpus[-1]} kept for the loop)"
-            except OSError as e:
-                pinned = f", not pinned ({e})"
+    plan = loop_cpu_plan(pin, helpers)
+    if plan is not None:
+        helper_cpus, loop_cpu = plan
+        try:
+            os.sched_setaffinity(0, helper_cpus)
+            _LOOP_CPU = loop_cpu
+            pinned = f", on CPUs {','.join(map(str, helper_cpus))} (CPU {loop_cpu} kept for the loop)"
+        except OSError as e:
+            pinned = f", not pinned ({e})"
     return f"GIL switch interval 0.5 ms, helper threads' scheduling {helpers}{pinned}"
+
+
+def loop_cpu_plan(pin: bool, scheduling: str) -> tuple[list, int] | None:
+    """(helper CPUs, the loop's CPU) when the loop gets a CPU of its own: with `pin`, under
+    SCHED_FIFO (`scheduling` as try_realtime reported it), on two or more CPUs; the loop takes
+    the last CPU this process may use. None otherwise."""
+    if not (pin and scheduling.startswith("SCHED_FIFO") and hasattr(os, "sched_getaffinity")):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    return (cpus[:-1], cpus[-1]) if len(cpus) >= 2 else None
 
 
 def realtime_loop(priority: int) -> str:

@@ -616,3 +616,43 @@ def test_mission_sensing_is_the_seeds_whatever_start_up_took():
         assert abs(t1 - t2) <= 1_000 and a1 == a2 and b1 == b2     # stamps within 1 us
     # and it is noise: the samples differ from each other and from the truth
     assert len({m[2] for m in m1}) == len(m1)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs two CPUs and CPU affinity")
+def test_relsvc_sim_keeps_its_truth_log_writer_on_the_given_cpus(tmp_path):
+    """`relsvc sim --truth-log-cpus` (what a dry run passes: every CPU but the loop's) pins the
+    truth log's writer thread there, and only it; and a bad list is refused by name."""
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    cpus = sorted(os.sched_getaffinity(0))
+    proc = subprocess.Popen([sys.executable, "-m", "relsvc.cli", "sim", "--listen", f"tcp:127.0.0.1:{port}",
+                             "--zenoh-listen", "tcp/127.0.0.1:0", "--truth-log", str(tmp_path / "t.mcap"),
+                             "--truth-log-cpus", str(cpus[0])], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def threads():
+        out = {}
+        for tid in os.listdir(f"/proc/{proc.pid}/task"):
+            try:
+                out[int(tid)] = Path(f"/proc/{proc.pid}/task/{tid}/comm").read_text().strip()
+            except OSError:
+                pass
+        return out
+    try:
+        assert wait_for(lambda: "relsvc-recorder" in threads().values(), 15.0)
+        named = threads()
+        (writer,) = [t for t, n in named.items() if n == "relsvc-recorder"]
+        assert os.sched_getaffinity(writer) == {cpus[0]}
+        assert named[proc.pid] == "relsvc-sim"
+        assert os.sched_getaffinity(proc.pid) == set(cpus)        # the simulator itself: all CPUs
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        proc.stderr.close()
+    bad = subprocess.run([sys.executable, "-m", "relsvc.cli", "sim", "--truth-log-cpus", "x,1"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--truth-log-cpus" in bad.stderr
