@@ -244,35 +244,44 @@ def late_ticks(ticks: list, period_s: float, threshold_s: float) -> list:
     return out
 
 
+CAUSES = ("host", "guest", "on-cpu", "untraced")
+
+
 def attribute(trace: Trace, ticks: list, tid: int, period_s: float, threshold_s: float = 1e-3) -> dict:
-    """Every late tick's start lateness and compute split into host and guest causes."""
+    """Every late tick's start lateness and compute split into causes: "host", "guest", or
+    "on-cpu" when most of it was a compute far longer than the loop's usual (median) one on
+    its CPU, uninterrupted: its own code took long, or the vCPU was taken away while it ran (the
+    scheduler's trace cannot tell which); "untraced" when the trace does not cover it."""
     tl = ThreadTimeline(trace, tid)
     rows = []
     t_first = ticks[0]["t_ns"] * 1e-9 if ticks else 0.0
+    computes = sorted((r.get("timing") or {}).get("compute_us") or 0.0 for r in ticks)
+    usual = computes[len(computes) // 2] * 1e-6 if computes else 0.0
     for r, missed in late_ticks(ticks, period_s, threshold_s):
         tim = r.get("timing") or {}
         deadline, start = r["deadline_ns"] * 1e-9, r["t_ns"] * 1e-9
         compute = (tim.get("compute_us") or 0.0) * 1e-6
         late = tl.delay(deadline, start, deadline)
         work = tl.delay(start, start + compute, deadline)
-        # what was spent off the CPU while computing is delay too; its own time on CPU is not
+        # what was spent off the CPU while computing is delay too; on it, what exceeds the
+        # usual compute
         work_wait = Delay(work.timer, work.idle, 0.0, work.tasks, work.blocked_on, work.unknown)
-        guest, host = late.guest + work_wait.guest, late.host + work_wait.host
+        score = {"host": late.host + work_wait.host, "guest": late.guest + work_wait.guest,
+                 "on-cpu": max(0.0, work.oncpu - usual)}
         # a delay the trace does not cover (it began later, or lost events) is nobody's
-        traced = guest + host >= 0.5 * max(start - deadline, 0.0)
+        traced = score["host"] + score["guest"] >= 0.5 * max(start - deadline, 0.0)
         rows.append({"seq": r["seq"], "t_s": round(start - t_first, 3), "state": r["state"],
                      "lateness_ms": round((start - deadline) * 1e3, 3), "compute_ms": round(compute * 1e3, 3),
-                     "missed": missed,
-                     "cause": "untraced" if not traced else "guest" if guest > host else "host",
+                     "missed": missed, "cause": max(score, key=score.__getitem__) if traced else "untraced",
                      "lateness": late.as_dict(), "compute": work.as_dict()})
-    misses = sum(x["missed"] for x in rows)
-    return {"late_ticks": len(rows), "deadline_misses": misses,
-            "misses_host": sum(x["missed"] for x in rows if x["cause"] == "host"),
-            "misses_guest": sum(x["missed"] for x in rows if x["cause"] == "guest"),
-            "late_host": sum(1 for x in rows if x["cause"] == "host"),
-            "late_guest": sum(1 for x in rows if x["cause"] == "guest"),
-            "late_untraced": sum(1 for x in rows if x["cause"] == "untraced"),
-            "lost_events": trace.lost_events, "threshold_ms": threshold_s * 1e3, "ticks": rows}
+    out = {"late_ticks": len(rows), "deadline_misses": sum(x["missed"] for x in rows),
+           "usual_compute_ms": round(usual * 1e3, 3)}
+    for c in CAUSES:
+        key = c.replace("-", "")
+        out[f"misses_{key}"] = sum(x["missed"] for x in rows if x["cause"] == c)
+        out[f"late_{key}"] = sum(1 for x in rows if x["cause"] == c)
+    out.update(lost_events=trace.lost_events, threshold_ms=threshold_s * 1e3, ticks=rows)
+    return out
 
 
 class Tracing:
@@ -358,7 +367,9 @@ def record(command: list, out_dir: Path, buffer_kb: int = 32768) -> tuple[Path, 
 def report(a: dict) -> str:
     lines = [f"{a['late_ticks']} ticks late by more than {a['threshold_ms']:g} ms or followed by a missed "
              f"deadline: {a['late_host']} held up below this machine (host), {a['late_guest']} inside it "
-             f"(guest), {a['late_untraced']} not in the trace; missed deadlines {a['deadline_misses']}: host {a['misses_host']}, guest {a['misses_guest']}"]
+             f"(guest), {a['late_oncpu']} by a long compute on the CPU (own code or a stolen vCPU: on-cpu), "
+             f"{a['late_untraced']} not in the trace; missed deadlines {a['deadline_misses']}: host "
+             f"{a['misses_host']}, guest {a['misses_guest']}, on-cpu {a['misses_oncpu']}"]
     if a["lost_events"]:
         lines.append(f"warning: the trace buffer overflowed, {a['lost_events']} events lost: "
                      "use a larger --buffer-kb")
@@ -369,9 +380,10 @@ def report(a: dict) -> str:
                  **{f"compute: lock {k}": v for k, v in co["blocked_on"].items()}}
         who = ", ".join(f"{k} {v:.2f}" for k, v in list(guest.items())[:4]) or "-"
         lines.append(f"  tick {x['seq']:6d} t={x['t_s']:8.3f} s {x['state']:9s} late {x['lateness_ms']:7.2f} ms "
-                     f"compute {x['compute_ms']:6.2f} ms missed {x['missed']}: {x['cause']:5s} "
+                     f"compute {x['compute_ms']:6.2f} ms missed {x['missed']}: {x['cause']:6s} "
                      f"(late timer {la['timer_ms']:.2f}, idle cpu {la['idle_ms']:.2f}, on cpu {la['oncpu_ms']:.2f}; "
-                     f"compute off cpu {co['timer_ms'] + co['idle_ms']:.2f}; guest ms: {who})")
+                     f"compute on cpu {co['oncpu_ms']:.2f}, off cpu {co['timer_ms'] + co['idle_ms']:.2f}; "
+                     f"guest ms: {who})")
     return "\n".join(lines)
 
 

@@ -113,16 +113,32 @@ def test_a_lock_taken_after_the_wait_is_the_guest_and_names_its_holder():
     assert row["cause"] == "guest"
 
 
+def usual_ticks(n=5, t0=0.04):
+    """n on-time ticks of the usual 200 us compute, after the ones under test."""
+    return [tick(10 + k, t0 + 0.01 * k, t0 + 0.01 * k) for k in range(n)]
+
+
 def test_blocking_inside_the_compute_counts_and_own_cpu_time_does_not():
-    # on time; 0.3 ms into the tick it waits 2 ms for python-300's lock
-    tr = woken_on_time_then_blocked(0.0103, 0.0123, 0.0123)
-    ticks = [tick(1, 0.010, 0.01001, compute_us=10_500.0), tick(2, 0.030, 0.0300)]
+    # on time; 0.3 ms into the tick it waits 8 ms for python-300's lock, then 2.2 ms of its own
+    tr = woken_on_time_then_blocked(0.0103, 0.0183, 0.0183)
+    ticks = [tick(1, 0.010, 0.01001, compute_us=10_500.0), tick(2, 0.030, 0.0300)] + usual_ticks()
     a = S.attribute(tr, ticks, LOOP, 0.01)
     (row,) = a["ticks"]
     assert row["missed"] == 1 and a["deadline_misses"] == 1
-    assert row["compute"]["blocked_on"] == {"python-300": pytest.approx(2.0, abs=1e-3)}
-    assert row["compute"]["oncpu_ms"] == pytest.approx(8.5, abs=1e-2)
-    assert row["cause"] == "guest" and a["misses_guest"] == 1
+    assert row["compute"]["blocked_on"] == {"python-300": pytest.approx(8.0, abs=1e-3)}
+    assert row["compute"]["oncpu_ms"] == pytest.approx(2.5, abs=1e-2)
+    assert row["cause"] == "guest" and a["misses_guest"] == 1 and a["usual_compute_ms"] == 0.2
+
+
+def test_a_compute_long_on_the_cpu_is_on_cpu_not_the_small_wait_inside_it():
+    # as seen in a dry run: 12.4 ms on the CPU, 0.3 ms of it a timed lock wait; the usual
+    # compute is 0.2 ms. Neither the lock (guest) nor the host explains it: on-cpu
+    tr = woken_on_time_then_blocked(0.0103, 0.0106, 0.0106, waker=None)
+    ticks = [tick(1, 0.010, 0.01001, compute_us=12_700.0), tick(2, 0.030, 0.0300)] + usual_ticks()
+    a = S.attribute(tr, ticks, LOOP, 0.01)
+    (row,) = a["ticks"]
+    assert row["compute"]["blocked_on"] == {"timed wait": pytest.approx(0.3, abs=1e-3)}
+    assert row["cause"] == "on-cpu" and a["misses_oncpu"] == 1 and a["misses_guest"] == 0
 
 
 def test_late_ticks_finds_gaps_and_lateness():
