@@ -58,13 +58,10 @@ def _cmd_run(a) -> int:
 
 
 def _cpu_list(text: str) -> set:
-    try:
-        cpus = {int(c) for c in text.split(",") if c.strip()}
-    except ValueError:
+    parts = [c.strip() for c in text.split(",") if c.strip()]
+    if not parts or not all(c.isdigit() for c in parts):
         raise argparse.ArgumentTypeError(f"expected CPU numbers separated by commas, got {text!r}")
-    if not cpus or min(cpus) < 0:
-        raise argparse.ArgumentTypeError(f"expected CPU numbers separated by commas, got {text!r}")
-    return cpus
+    return {int(c) for c in parts}
 
 
 def _cmd_sim(a, rest) -> int:

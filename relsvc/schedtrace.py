@@ -165,31 +165,26 @@ class ThreadTimeline:
         ev = [(s.t, 1, s) for s in trace.switches if s.prev_pid == tid or s.next_pid == tid]
         ev += [(w.t, 0, w) for w in trace.wakeups if w.pid == tid]
         ev.sort(key=lambda e: (e[0], e[1]))
-        self.tid = tid
         self.cpus = trace.per_cpu()
-        # spans: (start, state, cpu, since) with state "run" | "ready" | "blocked"; since: the
-        # time a blocked span began (for a wakeup that closes it)
+        # span k: from times[k] to times[k + 1], spans[k] = (state, cpu) with state "run" |
+        # "ready" | "blocked", wakers[k] the Wakeup that began it, if one did
         self.times: list = []
         self.spans: list = []
-        self.wakers: list = []          # per span: the Wakeup that began it, if any
-        blocked_since = None
+        self.wakers: list = []
         for t, _, e in ev:
             if isinstance(e, Switch):
                 if e.next_pid == tid:
-                    self._add(t, "run", e.cpu, None, None)
-                elif e.prev_state.startswith("R"):
-                    self._add(t, "ready", e.cpu, None, None)
+                    self._add(t, "run", e.cpu, None)
                 else:
-                    blocked_since = t
-                    self._add(t, "blocked", e.cpu, t, None)
+                    self._add(t, "ready" if e.prev_state.startswith("R") else "blocked", e.cpu, None)
             else:
-                if self.spans and self.spans[-1][1] == "run":
+                if self.spans and self.spans[-1][0] == "run":
                     continue        # already running (a wakeup racing its own switch-in)
-                self._add(t, "ready", e.target_cpu, blocked_since, e)
+                self._add(t, "ready", e.target_cpu, e)
 
-    def _add(self, t, state, cpu, since, waker):
+    def _add(self, t, state, cpu, waker):
         self.times.append(t)
-        self.spans.append((t, state, cpu, since))
+        self.spans.append((state, cpu))
         self.wakers.append(waker)
 
     def delay(self, a: float, b: float, deadline: float) -> Delay:
@@ -203,7 +198,8 @@ class ThreadTimeline:
             i = 0
         # the wakeup that will end each blocked span decides what the blocked time was
         while i < len(self.spans) and self.times[i] < b:
-            t, state, cpu, since = self.spans[i]
+            t = self.times[i]
+            state, cpu = self.spans[i]
             s = max(t, a)
             e = min(self.times[i + 1], b) if i + 1 < len(self.spans) else b
             if e > s:
@@ -217,7 +213,7 @@ class ThreadTimeline:
                             d.tasks[name] = d.tasks.get(name, 0.0) + v
                 else:
                     w = self.wakers[i + 1] if i + 1 < len(self.wakers) else None
-                    if since is not None and since <= deadline - WAIT_MIN_S:
+                    if t <= deadline - WAIT_MIN_S:
                         d.timer += e - s            # the wait between ticks ended late
                     else:
                         # blocked after its wait: a lock, named by the thread that released
@@ -265,8 +261,7 @@ def attribute(trace: Trace, ticks: list, tid: int, period_s: float, threshold_s:
         work = tl.delay(start, start + compute, deadline)
         # what was spent off the CPU while computing is delay too; on it, what exceeds the
         # usual compute
-        work_wait = Delay(work.timer, work.idle, 0.0, work.tasks, work.blocked_on, work.unknown)
-        score = {"host": late.host + work_wait.host, "guest": late.guest + work_wait.guest,
+        score = {"host": late.host + work.host - work.oncpu, "guest": late.guest + work.guest,
                  "on-cpu": max(0.0, work.oncpu - usual)}
         # a delay the trace does not cover (it began later, or lost events) is nobody's
         traced = score["host"] + score["guest"] >= 0.5 * max(start - deadline, 0.0)

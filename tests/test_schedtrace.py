@@ -203,7 +203,7 @@ def test_a_real_trace_of_a_sleeping_child():
     tl = S.ThreadTimeline(tr, child.pid)
     # its sleeps: blocked spans of about 5 ms, each ended by an interrupt-context wakeup
     sleeps = [i for i in range(len(tl.spans) - 1)
-              if tl.spans[i][1] == "blocked" and 0.004 < tl.times[i + 1] - tl.times[i] < 0.05]
+              if tl.spans[i][0] == "blocked" and 0.004 < tl.times[i + 1] - tl.times[i] < 0.05]
     assert len(sleeps) >= 15, tl.spans
     assert sum(1 for i in sleeps if tl.wakers[i + 1] is not None and tl.wakers[i + 1].in_irq) >= 15
     # one of them, taken as if its deadline had been at its end: all of it is timer time

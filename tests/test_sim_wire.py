@@ -596,11 +596,8 @@ def _mission_sensing(t_release: float, pre_steps: int):
         sim.close()
     t_ns0 = round((sim.t_boot + t_release) * 1e9)
     mission = [(t_ns - t_ns0, p, q) for t_ns, p, q in poses if t_ns >= t_ns0]
-    return meas, mission, pose_draws(poses, t_ns0)
-
-
-def pose_draws(poses, t_ns0):
-    return len([1 for t_ns, _, _ in poses if t_ns < t_ns0])
+    pre_release = sum(1 for t_ns, _, _ in poses if t_ns < t_ns0)
+    return meas, mission, pre_release
 
 
 def test_mission_sensing_is_the_seeds_whatever_start_up_took():
