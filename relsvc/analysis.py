@@ -18,7 +18,7 @@ matrices.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +44,22 @@ TRUTH_SCHEMA = {
     "required": ["t_ns", "p_WB", "q_WB", "p_WC", "q_WC"],
 }
 
+SIM_STALL_TOPIC = "/sim/stall"
+SIM_STALL_SCHEMA = {
+    "title": "relsvc.SimStall",
+    "description": "A wake-up of the simulator's loop later than its truth log's stall_report_s (dry "
+                   "runs only); daemon monotonic clock",
+    "type": "object",
+    "properties": {
+        "t_ns": {"type": "integer", "description": "when the simulator's loop was due"},
+        "late_us": {"type": "number", "description": "how late it woke"},
+    },
+    "required": ["t_ns", "late_us"],
+}
+# the truth log's metadata key saying that its simulator reported its stalls, and above what
+STALL_REPORT_KEY = "stall_report_s"
+PAUSE_SLACK_S = 3e-3        # of a missed deadline's lost time the simulator may not have seen (_misses_in_pauses)
+
 
 # -- reading ------------------------------------------------------------------------------------
 
@@ -61,6 +77,8 @@ class LogData:
     complete: bool | None
     error: str | None           # where a torn log stopped
     label: str = ""
+    # the simulator's late wake-ups (dry runs), None where no simulator reported them
+    sim_stalls: list | None = field(default=None)
 
     @property
     def controller(self) -> str:
@@ -188,15 +206,20 @@ def load(path: str | Path) -> LogData:
     want = (TICK_TOPIC, TRUTH_TOPIC, EVENT_TOPIC, RECORDER_TOPIC)
     out, complete, error = _read_topics(Path(path), want)
     sibling = truth_log_path(path)
+    stalls = None
     if not out[TRUTH_TOPIC] and sibling.exists() and sibling != Path(path):
-        LogReader(sibling)
-        out[TRUTH_TOPIC] = _read_topics(sibling, (TRUTH_TOPIC,))[0][TRUTH_TOPIC]
+        sim_meta = LogReader(sibling).metadata
+        got = _read_topics(sibling, (TRUTH_TOPIC, SIM_STALL_TOPIC))[0]
+        out[TRUTH_TOPIC] = got[TRUTH_TOPIC]
+        if STALL_REPORT_KEY in sim_meta:
+            stalls = [r for r in got[SIM_STALL_TOPIC] if isinstance(r, dict) and
+                      isinstance(r.get("t_ns"), int) and isinstance(r.get("late_us"), (int, float))]
     out = {k: [r for r in v if isinstance(r, dict)] for k, v in out.items()}
     # a record without the fields every tick has is damage, not data
     ticks = [r for r in out[TICK_TOPIC] if "t_ns" in r and "state" in r and "deadline_ns" in r]
     return LogData(Path(path), ticks, out[TRUTH_TOPIC], out[EVENT_TOPIC], out[RECORDER_TOPIC],
                    reader.config, reader.metadata, reader.schema_version, complete, error,
-                   label=Path(path).stem)
+                   label=Path(path).stem, sim_stalls=stalls)
 
 
 # -- vectorised rotations (relsvc.core.so3's formulas on stacks) ----------------------------------
@@ -383,12 +406,20 @@ def failsafe_episodes(ticks: list) -> list:
     return out
 
 
-def _loop_figures(ticks: list, dt: float) -> dict:
+def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dict:
     tim = [r.get("timing") or {} for r in ticks]
     lat, comp = _fcol(tim, "lateness_us"), _fcol(tim, "compute_us")
     dl = np.array([r["deadline_ns"] for r in ticks], np.int64)
-    misses = int(np.sum(np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0))) if len(dl) > 1 else 0
+    missed = np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0) if len(dl) > 1 else np.zeros(0)
+    misses = int(np.sum(missed))
     seq = np.array([r.get("seq", -1) for r in ticks], np.int64)
+    # each tick's cpu_us is the daemon's CPU since the tick before it started: over the
+    # intervals whose both ends are in the log (a record the recorder dropped takes its own)
+    cpu = _fcol(tim, "cpu_us")
+    ts = np.array([r["t_ns"] for r in ticks], np.int64)
+    both = (np.diff(seq) == 1) & np.isfinite(cpu[1:]) if len(ts) > 1 else np.zeros(0, bool)
+    cpu_pct = (float(100.0 * np.sum(cpu[1:][both]) * 1e-6 / (np.sum(np.diff(ts)[both]) * 1e-9))
+               if both.sum() >= 0.5 * max(len(ts) - 1, 1) and both.any() else None)
     gaps = int(np.sum(np.maximum(np.diff(seq) - 1, 0))) if len(seq) > 1 else 0
     alat = np.abs(lat)
     fin = np.isfinite(alat)
@@ -401,7 +432,46 @@ def _loop_figures(ticks: list, dt: float) -> dict:
             "period_jitter_p50_ms": _ms(_npct(alat[fin], 50)),
             "period_jitter_max_ms": _ms(float(alat[fin].max()) if fin.any() else None),
             "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
-            "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3}
+            "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3,
+            "deadline_misses_paused": (None if sim_stalls is None else
+                                       _misses_in_pauses(ticks, missed, lat, comp, cpu, sim_stalls, dt)),
+            "cpu_percent": cpu_pct}
+
+
+def _misses_in_pauses(ticks, missed, lat, comp, cpu, stalls, dt) -> int:
+    """How many of the missed deadlines fell in a pause of the whole machine. The late tick
+    (due at d0, missed: the deadlines it skipped after it) certainly held the loop from d0 to
+    e = the later of its compute's end and d0 + missed periods. It was the machine's if the
+    simulator's loop, on another CPU, stalled too over all of [d0, e] but PAUSE_SLACK_S (its
+    /sim/stall reports: its 2.5 ms loop and the 2 ms report threshold), and the daemon used at
+    most a quarter of a CPU from the tick before to the tick after: no thread of ours was busy
+    (one holding the GIL would stop the loop too, and a collection after the tick would make
+    it late, but both burn CPU). Why it matters: on a 2-vCPU VM two bare 100 Hz SCHED_FIFO
+    loops, one per CPU, stopped together for 50-77 ms about once a minute; no code in the
+    guest meets a deadline through that. Counted apart, never hidden: deadline_misses keeps
+    every miss."""
+    if not stalls or not missed.any():
+        return 0
+    st = sorted((r["t_ns"] * 1e-9, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6) for r in stalls)
+    starts = np.array([a for a, _ in st])
+    t = np.array([r["t_ns"] for r in ticks], np.int64) * 1e-9
+    n = 0
+    for i in np.nonzero(missed > 0)[0]:
+        d0 = ticks[i]["deadline_ns"] * 1e-9
+        started = t[i] + (comp[i] * 1e-6 if np.isfinite(comp[i]) else 0.0)
+        e = max(started, d0 + missed[i] * dt)
+        covered, reach = 0.0, d0         # overlap of [d0, e] with the union of the stalls
+        for a, b in st[:int(np.searchsorted(starts, e))]:
+            lo, hi = max(a, reach), min(b, e)
+            if hi > lo:
+                covered += hi - lo
+                reach = hi
+        quiet = True
+        if 0 < i < len(ticks) - 1 and np.isfinite(cpu[i]) and np.isfinite(cpu[i + 1]):
+            quiet = (cpu[i] + cpu[i + 1]) * 1e-6 <= 0.25 * (t[i + 1] - t[i - 1])
+        if covered >= (e - d0) - PAUSE_SLACK_S and quiet:
+            n += int(missed[i])
+    return n
 
 
 def _num(v):
@@ -511,8 +581,9 @@ def _without_gc(f):
 
 @_without_gc
 def mission_metrics(ticks: list, truth: list | None = None, events: list | None = None,
-                    recorder: list | None = None) -> dict:
-    """Table 1's record M over the engaged ticks plus the operator's figures."""
+                    recorder: list | None = None, sim_stalls: list | None = None) -> dict:
+    """Table 1's record M over the engaged ticks plus the operator's figures (sim_stalls: a dry
+    run's simulator's late wake-ups, to tell the machine's pauses from the daemon's misses)."""
     eng = engaged_ticks(ticks)
     if not eng:
         raise ValueError("the log has no engaged tick with a controller output: nothing to measure")
@@ -529,7 +600,7 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
         m["saturated_fraction"] = float(np.mean(s.any(axis=1)))
         m["saturated_by_axis"] = {a: float(v) for a, v in zip(AXES, s.mean(axis=0))}
     # loop figures over every tick the daemon ran
-    m["loop"] = _loop_figures(ticks, dt)
+    m["loop"] = _loop_figures(ticks, dt, sim_stalls)
     tim = [r.get("timing") or {} for r in eng]
     age = _fcol(tim, "sample_age_us")
     m["latency_ms"] = {"tick_to_send_p99": _ms(_pct(_fcol(tim, "to_send_us"), 99)),
@@ -563,7 +634,7 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
 def analyze(path: str | Path) -> dict:
     """Load one log and compute its metrics, with where it came from and whether it was torn."""
     d = load(path)
-    m = mission_metrics(d.ticks, d.truth, d.events, d.recorder)
+    m = mission_metrics(d.ticks, d.truth, d.events, d.recorder, d.sim_stalls)
     m["log"] = str(d.path)
     m["controller"] = d.controller
     m["complete"] = d.complete
@@ -576,6 +647,13 @@ def analyze(path: str | Path) -> dict:
 
 def _f(v, fmt):
     return "n/a" if v is None else format(v, fmt)
+
+
+def misses_text(lp: dict) -> str:
+    """"N missed deadlines", and how many of them fell in pauses of the whole machine where a
+    simulator witnessed them (_misses_in_pauses)."""
+    n, p = lp["deadline_misses"], lp.get("deadline_misses_paused")
+    return f"{n} missed deadlines" + ("" if p is None or not n else f" ({p} in pauses of the whole machine)")
 
 
 def format_report(m: dict) -> str:
@@ -596,8 +674,10 @@ def format_report(m: dict) -> str:
     lp, lt = m["loop"], m["latency_ms"]
     lines.append(f"  loop: {lp['ticks']} ticks at {lp['period_ms']:.1f} ms; jitter p50 {_f(lp['period_jitter_p50_ms'], '.3f')} "
                  f"p99 {_f(lp['period_jitter_p99_ms'], '.3f')} max {_f(lp['period_jitter_max_ms'], '.3f')} ms; "
-                 f"{lp['deadline_misses']} missed deadlines, {lp['overruns']} overruns, {lp['seq_gaps']} records missing; "
-                 f"tick p50 {_f(lp['tick_p50_us'], '.0f')} us p99 {_f(lp['tick_p99_us'], '.0f')} us")
+                 f"{misses_text(lp)}, {lp['overruns']} overruns, "
+                 f"{lp['seq_gaps']} records missing; "
+                 f"tick p50 {_f(lp['tick_p50_us'], '.0f')} us p99 {_f(lp['tick_p99_us'], '.0f')} us; "
+                 f"daemon CPU {_f(lp.get('cpu_percent'), '.1f')} %")
     lines.append(f"  latency: tick-to-send p99 {_f(lt['tick_to_send_p99'], '.3f')} ms, telemetry age p50 "
                  f"{_f(lt['sample_age_p50'], '.1f')} ms p99 {_f(lt['sample_age_p99'], '.1f')} ms; object pose age "
                  f"p50 {_f(m['object_pose_age_ms']['p50'], '.0f')} ms p99 {_f(m['object_pose_age_ms']['p99'], '.0f')} ms")
@@ -651,7 +731,7 @@ def main(argv=None, prog: str = "analyze") -> int:
     for path in a.logs:
         try:
             d = load(path)
-            m = mission_metrics(d.ticks, d.truth, d.events, d.recorder)
+            m = mission_metrics(d.ticks, d.truth, d.events, d.recorder, d.sim_stalls)
         except LogError as e:
             print(f"{prog}: {e}", file=sys.stderr)
             status = 2

@@ -78,14 +78,18 @@ def _cmd_sim(a, rest) -> int:
     pub = PosePublisher(session, key=a.pose_key, fmt=a.pose_format)
     truth_log = None
     if a.truth_log:
-        from relsvc.analysis import TRUTH_SCHEMA, TRUTH_TOPIC
+        from relsvc.analysis import (SIM_STALL_SCHEMA, SIM_STALL_TOPIC, STALL_REPORT_KEY, TRUTH_SCHEMA,
+                                     TRUTH_TOPIC)
         from relsvc.io.recorder import Recorder
-        truth_log = Recorder(a.truth_log, {TRUTH_TOPIC: TRUTH_SCHEMA}, metadata={"kind": "sim-truth"})
+        truth_log = Recorder(a.truth_log, {TRUTH_TOPIC: TRUTH_SCHEMA, SIM_STALL_TOPIC: SIM_STALL_SCHEMA},
+                             metadata={"kind": "sim-truth", STALL_REPORT_KEY: repr(sim_ardusub.STALL_REPORT_S)})
         if a.truth_log_cpus:
             os.sched_setaffinity(truth_log._thread.native_id, a.truth_log_cpus)
     try:
-        return sim_ardusub.main(rest, pose_sink=pub.put, truth_sink=None if truth_log is None else
-                                (lambda r: truth_log.record(TRUTH_TOPIC, r, int(r["t_ns"]))))
+        sinks = {} if truth_log is None else {
+            "truth_sink": lambda r: truth_log.record(TRUTH_TOPIC, r, int(r["t_ns"])),
+            "stall_sink": lambda r: truth_log.record(SIM_STALL_TOPIC, r, int(r["t_ns"]))}
+        return sim_ardusub.main(rest, pose_sink=pub.put, **sinks)
     finally:
         pub.close()
         if truth_log is not None:
@@ -114,6 +118,7 @@ def _cmd_dry_run(a) -> int:
 
 
 def format_metrics(m: dict) -> str:
+    from relsvc.analysis import misses_text
     r = m["rmse"]
     lines = [f"dry run: {m['engaged_s']:.1f} s engaged, errors against the {m['error_source']}; log {m.get('log')}",
              "RMSE in {C}:  x %.1f mm  y %.1f mm  z %.1f mm   roll %.3f  pitch %.3f  yaw %.3f deg" % (
@@ -123,15 +128,12 @@ def format_metrics(m: dict) -> str:
     if "saturated_fraction" in m:
         lines.append(f"saturated ticks: {100 * m['saturated_fraction']:.1f} %")
     lp, lt = m["loop"], m["latency_ms"]
-    lines.append(f"loop: jitter p99 {lp['period_jitter_p99_ms']:.3f} ms, {lp['deadline_misses']} missed deadlines, "
+    lines.append(f"loop: jitter p99 {lp['period_jitter_p99_ms']:.3f} ms, {misses_text(lp)}, "
                  f"tick p50 {lp['tick_p50_us']:.0f} us p99 {lp['tick_p99_us']:.0f} us")
     lines.append(f"latency: tick-to-send p99 {lt['tick_to_send_p99']:.3f} ms, telemetry age p50 "
                  f"{lt['sample_age_p50']:.1f} ms p99 {lt['sample_age_p99']:.1f} ms")
     if m.get("daemon_cpu_percent") is not None:
         lines.append(f"daemon CPU: {m['daemon_cpu_percent']:.1f} % of a core")
-    if m.get("host_steal_ms") is not None:
-        lines.append(f"host steal while engaged: {m['host_steal_ms']:.0f} ms (time the hypervisor ran "
-                     f"others; deadlines missed then are the machine's, not the loop's)")
     for ep in m.get("failsafe_episodes", []):
         lines.append(f"failsafe at {ep['start_s']:.2f} s for {ep['duration_s']:.2f} s: {ep['cause']}")
     return "\n".join(lines)

@@ -134,20 +134,6 @@ def dry_run_priority(configured: int) -> int:
     return DRY_RUN_PRIORITY if geteuid is not None and geteuid() == 0 else 0
 
 
-def host_steal_s() -> float | None:
-    """CPU time the hypervisor gave to others while this machine's CPUs wanted to run
-    (/proc/stat's steal column, all CPUs), in seconds; None where there is no such figure. On
-    the 2-vCPU VM this was built on, a bare SCHED_FIFO sleep-and-spin loop missed 0-6 of 6000
-    10 ms deadlines a minute by more than 10 ms, each with steal counted: the dry run reports
-    it next to the daemon's misses so that the two can be told apart."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
-
-
 def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None = None,
             noise: bool = True, seed: int = 1, realtime: bool = True, progress=None) -> dict:
     """Fly the mission; returns the metrics record (and where the log is)."""
@@ -211,9 +197,9 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         def on_tick(svc, now):
             if pilot.engaged_at is not None:
                 if "t0" not in cpu:
-                    cpu.update(t0=time.monotonic(), c0=time.process_time(), s0=host_steal_s())
+                    cpu.update(t0=time.monotonic(), c0=time.process_time())
                 if now - pilot.engaged_at >= duration_s:
-                    cpu.update(t1=time.monotonic(), c1=time.process_time(), s1=host_steal_s())
+                    cpu.update(t1=time.monotonic(), c1=time.process_time())
                     svc.stop()
                 elif progress is not None and svc.seq % 1000 == 0:
                     progress(now - pilot.engaged_at, svc)
@@ -255,7 +241,5 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     m["truth_log"] = str(truth) if truth.exists() else None
     m["daemon_cpu_percent"] = (100.0 * (cpu["c1"] - cpu["c0"]) / (cpu["t1"] - cpu["t0"])
                                if "c1" in cpu else None)
-    m["host_steal_ms"] = (1e3 * (cpu["s1"] - cpu["s0"]) if "s1" in cpu and cpu["s0"] is not None
-                          and cpu["s1"] is not None else None)
     m["loop_live"] = loop
     return m

@@ -149,6 +149,7 @@ class Service:
         c = cfg.controller
         self.aligner = TelemetryAligner(self.period, c.telemetry_lead_ms * 1e-3) if c.align_telemetry else None
         self.phase_s = 0.0                          # run()'s deadlines: t0 + k period + phase_s
+        self._tick_cpu_s: float | None = None       # run(): process CPU since the last tick began
 
     # -- events and status -------------------------------------------------------------------
     def _event(self, now: float, kind: str, message: str, **detail) -> None:
@@ -358,7 +359,7 @@ class Service:
                                state=self.mode, reason=self.reason, reset=reset, inputs=inputs, out=out,
                                sent=sent, sent_ok=sent_at is not None,
                                timing=timing_record(now, deadline, t_computed, sent_at,
-                                                    None if att is None else att.t))
+                                                    None if att is None else att.t, self._tick_cpu_s))
         if self.seq % TF_EVERY == 0:
             for tf in tfs:
                 self.recorder.record_tf(*tf)
@@ -381,6 +382,7 @@ class Service:
         cpu0 = time.process_time()
         k = 0
         spin = self.SPIN_S
+        cpu_prev = None
         try:
             while not self._stop.is_set():
                 deadline = t0 + k * self.period + self.phase_s
@@ -391,6 +393,11 @@ class Service:
                     time.sleep(deadline - spin - now)
                 while (now := self.clock()) < deadline:
                     pass
+                # every thread's CPU, per tick in the log: what the daemon costs, and whether a
+                # late tick was the daemon's own doing (analysis._misses_in_pauses)
+                cpu = time.process_time()
+                self._tick_cpu_s = None if cpu_prev is None else cpu - cpu_prev
+                cpu_prev = cpu
                 try:
                     self._inputs = None
                     self.tick(now, deadline)
@@ -450,7 +457,7 @@ class Service:
             self.recorder.record(TICK_TOPIC, {
                 "seq": self.seq, "t_ns": int(now * 1e9), "deadline_ns": int(deadline * 1e9),
                 "state": self.mode, "reason": self.reason, "reset": reset, "inputs": inputs,
-                "timing": timing_record(now, deadline, self.clock(), None, None),
+                "timing": timing_record(now, deadline, self.clock(), None, None, self._tick_cpu_s),
                 "error": f"{type(e).__name__}: {e}"}, int(now * 1e9))
         self._inputs = None
         self.seq += 1

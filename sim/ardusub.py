@@ -44,12 +44,15 @@ What it does, and where each behaviour comes from:
   the vehicle with the moving object at its starting relative pose until the motors first turn;
   `freeze_until_thrust` holds vehicle and object still (the object's clock at 0) until the
   motors first turn: at engage, the offline runner's initial conditions exactly.
-- The true state goes to `truth_sink(record)` at 100 Hz (dry runs; relsvc.analysis TRUTH_SCHEMA).
+- The true state goes to `truth_sink(record)` at 100 Hz (dry runs; relsvc.analysis TRUTH_SCHEMA),
+  and each wake-up of its loop later than STALL_REPORT_S to `stall_sink(record)` (SIM_STALL_SCHEMA):
+  a witness on another CPU, so that the analysis can tell a daemon's missed deadline from a
+  pause of the whole machine.
 - The drifting object (sim/ocean.py) is measured at 15 Hz (sim/sensors.py PoseSensor with
   noise, the truth otherwise) and handed to `pose_sink(t_ns, frame, p, q)` at its delivery
   time; sim never imports relsvc.io, so the caller (relsvc.cli) passes a zenoh publisher in.
 
-Entry point: main(argv, pose_sink=None, truth_sink=None) -> exit code; SIGINT/SIGTERM stop it
+Entry point: main(argv, pose_sink=None, truth_sink=None, stall_sink=None) -> exit code; SIGINT/SIGTERM stop it
 cleanly. CPU: about 4 % of a core idle and 10-12 % serving one client at 100 Hz telemetry.
 """
 from __future__ import annotations
@@ -111,6 +114,7 @@ HOME = (-27.563, -48.459, 0.0)   # BlueOS SITL's --home (sec. 4)
 EARTH_R = 6378137.0
 _FRESH = {M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
 TRUTH_HZ = 100.0                # the true state for dry runs, at the daemon's rate
+STALL_REPORT_S = 2e-3           # a loop wake-up this late is reported to stall_sink (its normal: < 0.5 ms)
 
 
 @dataclass(frozen=True)
@@ -242,11 +246,13 @@ class SimArduSub:
     """The simulated vehicle. `start()` runs it on a thread (tests), `run()` in the caller's
     thread (main). `ports` are the bound ports (listen on port 0 to get a free one)."""
 
-    def __init__(self, cfg: SimConfig = SimConfig(), pose_sink=None, truth_sink=None, clock=time.monotonic):
+    def __init__(self, cfg: SimConfig = SimConfig(), pose_sink=None, truth_sink=None, clock=time.monotonic,
+                 stall_sink=None):
         self.cfg = cfg
         self.clock = clock
         self.pose_sink = pose_sink
         self.truth_sink = truth_sink
+        self.stall_sink = stall_sink
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = os.pipe()
@@ -412,6 +418,8 @@ class SimArduSub:
             now = self.clock()
             if end is not None and now >= end:
                 break
+            if now - deadline > STALL_REPORT_S and self.stall_sink is not None:
+                self._report_stall(deadline, now)
             # catch up on missed deadlines with extra plant steps, but never more than 50 ms'
             # worth: beyond that the sim declares an overrun and resynchronises
             k_now = int((now - t0) / period)
@@ -735,12 +743,21 @@ class SimArduSub:
                "p_WC": [float(v) for v in om.p_WC], "q_WC": [float(v) for v in R_to_quat(om.R_WC)]}
         if self._step_wall is not None:
             rec["lag_us"] = (self._step_wall - (self.t_boot + t)) * 1e6
+        self._emit(self.truth_sink, "truth", rec)
+
+    def _report_stall(self, deadline: float, now: float) -> None:
+        """The loop woke at `now`, due at `deadline` (monotonic clock, shared with the daemon)."""
+        self._emit(self.stall_sink, "stall", {"t_ns": int(deadline * 1e9), "late_us": (now - deadline) * 1e6})
+
+    def _emit(self, sink, what: str, rec: dict) -> None:
+        """A record to a caller's sink: a failing sink is counted and said once, never fatal."""
         try:
-            self.truth_sink(rec)
+            sink(rec)
         except Exception as e:
-            self.stats["truth_sink_errors"] = self.stats.get("truth_sink_errors", 0) + 1
-            if self.stats["truth_sink_errors"] == 1:
-                print(f"sim: truth publisher failed: {e!r}", file=sys.stderr)
+            key = f"{what}_sink_errors"
+            self.stats[key] = self.stats.get(key, 0) + 1
+            if self.stats[key] == 1:
+                print(f"sim: {what} publisher failed: {e!r}", file=sys.stderr)
 
     def failsafe(self) -> bool:
         return bool(self.pilot.failsafe_pilot_input) and self.cfg.fs_pilot_input != 0
@@ -949,14 +966,14 @@ def config_from_args(args) -> SimConfig:
                      loop_hz=args.loop_hz)
 
 
-def main(argv=None, pose_sink=None, truth_sink=None) -> int:
+def main(argv=None, pose_sink=None, truth_sink=None, stall_sink=None) -> int:
     """`relsvc sim`. pose_sink(t_ns, frame, p, q) publishes the object's pose (the caller builds
     it from relsvc.io.zenoh); without one the object is not published. truth_sink(dict) gets
-    the true state at 100 Hz (dry runs)."""
+    the true state at 100 Hz, stall_sink(dict) the loop's late wake-ups (dry runs)."""
     args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(args)
-        sim = SimArduSub(cfg, pose_sink=pose_sink, truth_sink=truth_sink)
+        sim = SimArduSub(cfg, pose_sink=pose_sink, truth_sink=truth_sink, stall_sink=stall_sink)
     except (ValueError, OSError) as e:
         print(f"relsvc sim: {e}", file=sys.stderr)
         return 2

@@ -377,3 +377,54 @@ def test_fast_reader_reads_what_the_log_reader_reads(tmp_path, compression):
     d, r = A.load(cut), LogReader(cut)
     assert d.ticks == r.read(A.TICK_TOPIC) and 0 < len(d.ticks) < 300
     assert d.complete is False and r.complete is False
+
+
+def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float):
+    """100 Hz ticks from t = 1 s, each costing 1 ms of CPU, with one tick (due at 1.5 s)
+    starting late_ms late and computing compute_ms: the deadlines it ran past are skipped."""
+    ticks, k, seq = [], 0, 0
+    while k < 100:
+        d = 1.0 + 0.01 * k
+        late, comp, cpu = 1e-5, 3e-4, 1000.0
+        if k == 50:
+            late, comp, cpu = late_ms * 1e-3, compute_ms * 1e-3, cpu_us_at_miss
+        ticks.append({"seq": seq, "t_ns": int((d + late) * 1e9), "deadline_ns": int(d * 1e9), "state": "ready",
+                      "timing": {"lateness_us": late * 1e6, "compute_us": comp * 1e6, "cpu_us": cpu}})
+        seq += 1
+        k += 1 if k != 50 else int((late + comp) / 0.01) + 1
+    return ticks
+
+
+def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
+    # the loop woke 42 ms late: 4 deadlines skipped
+    ticks = _ticks_with_a_miss(42.0, 0.3, 900.0)
+    stall = [{"t_ns": int(1.5011e9), "late_us": 40.9e3}]        # the simulator stopped over the same time
+    lp = A._loop_figures(ticks, 0.01, stall)
+    assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 4
+    # no simulator's report, one of another time, or one far shorter: the daemon's own
+    assert A._loop_figures(ticks, 0.01, [])["deadline_misses_paused"] == 0
+    assert A._loop_figures(ticks, 0.01, [{"t_ns": int(1.3e9), "late_us": 40e3}])["deadline_misses_paused"] == 0
+    assert A._loop_figures(ticks, 0.01, [{"t_ns": int(1.5011e9), "late_us": 20e3}])["deadline_misses_paused"] == 0
+    # a simulator that never reported stalls (old truth log, a real vehicle): not known
+    assert A._loop_figures(ticks, 0.01, None)["deadline_misses_paused"] is None
+    # the same stall, but the daemon burned 40 ms of CPU meanwhile (a thread of ours held the GIL)
+    busy = _ticks_with_a_miss(42.0, 0.3, 40e3)
+    assert A._loop_figures(busy, 0.01, stall)["deadline_misses_paused"] == 0
+    # on time, then 42 ms of compute: a stall of the simulator then does not make it the machine's
+    slow = _ticks_with_a_miss(0.01, 42.0, 1000.0)
+    lp = A._loop_figures(slow, 0.01, [{"t_ns": int(1.5011e9), "late_us": 20e3}])
+    assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 0
+
+
+def test_daemon_cpu_from_the_per_tick_figure():
+    ticks = _ticks_with_a_miss(42.0, 0.3, 1000.0)
+    # 1 ms of CPU per 10 ms, and 1 ms over the 50 ms of the late tick's interval
+    span = (ticks[-1]["t_ns"] - ticks[0]["t_ns"]) * 1e-9
+    want = 100 * 1e-3 * (len(ticks) - 1) / span
+    assert A._loop_figures(ticks, 0.01)["cpu_percent"] == pytest.approx(want, rel=1e-9)
+    # a record the recorder dropped takes its interval with it, not the others'
+    holed = ticks[:30] + ticks[31:]
+    assert A._loop_figures(holed, 0.01)["cpu_percent"] == pytest.approx(want, rel=1e-2)
+    for r in ticks:
+        del r["timing"]["cpu_us"]          # the offline runner measures none
+    assert A._loop_figures(ticks, 0.01)["cpu_percent"] is None

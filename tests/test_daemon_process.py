@@ -146,3 +146,59 @@ def test_the_simulators_truth_log_is_found_beside_the_daemons(tmp_path):
     rate = (len(t) - 1) / ((t[-1] - t[0]) * 1e-9)
     assert len(t) > 100 and 90 < rate < 110, (len(t), rate)
     assert set(d.truth[0]) >= {"t_ns", "p_WB", "q_WB", "p_WC", "q_WC"}
+
+
+def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_path):
+    """The daemon (`relsvc run`) and the simulated vehicle (`relsvc sim --truth-log`), two
+    processes: SIGSTOP both for 150 ms (what a host's pause of the VM does to every process),
+    later the daemon alone. Both make ~15 missed deadlines; the analysis puts the first ones in
+    a pause of the whole machine (the simulator's loop reported the same stall) and leaves the
+    second the daemon's (the simulator went on)."""
+    import os
+    from relsvc import analysis as A
+    from relsvc.dryrun import start_sim
+    cfg, (mav, simz, dz) = rig_config()
+    truth = tmp_path / "sim.truth.mcap"
+    sim = start_sim(mav, simz, frame="vectored_6dof", noise=False, seed=1, truth_log=str(truth))
+    log_dir = tmp_path / "logs"
+    write_config(tmp_path / "relsvc.toml", cfg, log_dir)
+    proc = subprocess.Popen([sys.executable, "-m", "relsvc.cli", "run", "--config", str(tmp_path / "relsvc.toml")],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    status = {}
+    session = open_session(replace(cfg.zenoh, listen=(), connect=(f"tcp/127.0.0.1:{dz}",)))
+    sub = session.declare_subscriber(cfg.zenoh.status_key,
+                                     lambda s: status.update(json.loads(s.payload.to_bytes())))
+
+    def pause(pids, s=0.15):
+        for p in pids:
+            os.kill(p, signal.SIGSTOP)
+        time.sleep(s)
+        for p in reversed(pids):
+            os.kill(p, signal.SIGCONT)
+        time.sleep(0.6)
+
+    try:
+        wait_for(lambda: status.get("state") == "ready", 20.0, "the daemon ready")
+        time.sleep(0.5)
+        pause([proc.pid, sim.pid])
+        pause([proc.pid])
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10.0) == 0, proc.stderr.read()
+    finally:
+        sub.undeclare()
+        session.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(10.0) == 0, sim.stderr.read()
+    log, = sorted(log_dir.glob("*.mcap"))
+    os.replace(truth, A.truth_log_path(log))
+    d = A.load(log)
+    assert d.sim_stalls is not None and max(r["late_us"] for r in d.sim_stalls) > 120e3, d.sim_stalls
+    lp = A._loop_figures(d.ticks, 0.01, d.sim_stalls)
+    paused = lp["deadline_misses_paused"]
+    assert paused >= 12, lp                                     # the pause of both
+    assert lp["deadline_misses"] - paused >= 12, lp             # the daemon's own
+    # and the daemon's CPU, from the per-tick figure, is a plausible share of a core
+    assert 0.5 < lp["cpu_percent"] < 60, lp

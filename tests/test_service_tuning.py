@@ -2,9 +2,6 @@
 import gc
 import os
 import threading
-import time
-
-import pytest
 
 from relsvc import dryrun, service
 from relsvc.config import Config
@@ -121,11 +118,3 @@ def test_cpu_latency_request_is_held_and_released(tmp_path):
     service.release_cpu_latency()
     assert service._LATENCY_FD is None
     assert service.hold_cpu_latency(0, str(tmp_path / "missing")).startswith("cpu latency request not available")
-
-
-def test_host_steal_is_a_nondecreasing_count_of_seconds():
-    a = dryrun.host_steal_s()
-    if a is None:
-        pytest.skip("no /proc/stat steal column here")
-    b = dryrun.host_steal_s()
-    assert 0.0 <= a <= b < time.monotonic() * os.cpu_count() + 1
