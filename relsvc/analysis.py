@@ -53,6 +53,9 @@ SIM_STALL_SCHEMA = {
     "properties": {
         "t_ns": {"type": "integer", "description": "when the simulator's loop was due"},
         "late_us": {"type": "number", "description": "how late it woke"},
+        "ran_us": {"type": ["number", "null"], "description": "its loop thread's time on a CPU meanwhile"},
+        "waited_us": {"type": ["number", "null"],
+                      "description": "its loop thread's time runnable but not run meanwhile (preempted)"},
     },
     "required": ["t_ns", "late_us"],
 }
@@ -434,42 +437,41 @@ def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dic
             "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
             "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3,
             "deadline_misses_paused": (None if sim_stalls is None else
-                                       _misses_in_pauses(ticks, missed, lat, comp, cpu, sim_stalls, dt)),
+                                       _misses_in_pauses(ticks, missed, lat, comp, sim_stalls, dt)),
             "cpu_percent": cpu_pct}
 
 
-def _misses_in_pauses(ticks, missed, lat, comp, cpu, stalls, dt) -> int:
+def _misses_in_pauses(ticks, missed, lat, comp, stalls, dt) -> int:
     """How many of the missed deadlines fell in a pause of the whole machine. The late tick
     (due at d0, missed: the deadlines it skipped after it) certainly held the loop from d0 to
     e = the later of its compute's end and d0 + missed periods. It was the machine's if the
     simulator's loop, on another CPU, stalled too over all of [d0, e] but PAUSE_SLACK_S (its
-    /sim/stall reports: its 2.5 ms loop and the 2 ms report threshold), and the daemon used at
-    most a quarter of a CPU from the tick before to the tick after: no thread of ours was busy
-    (one holding the GIL would stop the loop too, and a collection after the tick would make
-    it late, but both burn CPU). Why it matters: on a 2-vCPU VM two bare 100 Hz SCHED_FIFO
-    loops, one per CPU, stopped together for 50-77 ms about once a minute; no code in the
-    guest meets a deadline through that. Counted apart, never hidden: deadline_misses keeps
-    every miss."""
-    if not stalls or not missed.any():
+    /sim/stall reports: its 2.5 ms loop and the 2 ms report threshold), in stalls in which it
+    was not kept waiting for its CPU by another task of this machine (waited_us under a
+    quarter of the stall: a thread of ours busy on the simulator's CPU, holding the GIL too,
+    would make both late, but it would keep the simulator waiting). Why not the daemon's own
+    CPU time instead: a pause is charged to whatever task was on each CPU when it began (no
+    steal time is counted here), up to 80 ms of "daemon CPU" in one 90 ms window. Why it
+    matters: on a 2-vCPU VM two bare 100 Hz SCHED_FIFO loops, one per CPU, stopped together
+    for 50-77 ms about once a minute; no code in the guest meets a deadline through that.
+    Counted apart, never hidden: deadline_misses keeps every miss."""
+    host = sorted((r["t_ns"] * 1e-9, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6) for r in stalls
+                  if isinstance(r.get("waited_us"), (int, float)) and r["waited_us"] <= 0.25 * r["late_us"])
+    if not host or not missed.any():
         return 0
-    st = sorted((r["t_ns"] * 1e-9, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6) for r in stalls)
-    starts = np.array([a for a, _ in st])
+    starts = np.array([a for a, _ in host])
     t = np.array([r["t_ns"] for r in ticks], np.int64) * 1e-9
     n = 0
     for i in np.nonzero(missed > 0)[0]:
         d0 = ticks[i]["deadline_ns"] * 1e-9
-        started = t[i] + (comp[i] * 1e-6 if np.isfinite(comp[i]) else 0.0)
-        e = max(started, d0 + missed[i] * dt)
+        e = max(t[i] + (comp[i] * 1e-6 if np.isfinite(comp[i]) else 0.0), d0 + missed[i] * dt)
         covered, reach = 0.0, d0         # overlap of [d0, e] with the union of the stalls
-        for a, b in st[:int(np.searchsorted(starts, e))]:
+        for a, b in host[:int(np.searchsorted(starts, e))]:
             lo, hi = max(a, reach), min(b, e)
             if hi > lo:
                 covered += hi - lo
                 reach = hi
-        quiet = True
-        if 0 < i < len(ticks) - 1 and np.isfinite(cpu[i]) and np.isfinite(cpu[i + 1]):
-            quiet = (cpu[i] + cpu[i + 1]) * 1e-6 <= 0.25 * (t[i + 1] - t[i - 1])
-        if covered >= (e - d0) - PAUSE_SLACK_S and quiet:
+        if covered >= (e - d0) - PAUSE_SLACK_S:
             n += int(missed[i])
     return n
 

@@ -242,6 +242,31 @@ class _Client:
 
 # -- the vehicle ----------------------------------------------------------------------------------
 
+class ThreadSchedStat:
+    """The calling thread's /proc/<pid>/task/<tid>/schedstat: ns on a CPU and ns runnable but
+    waiting for one (Linux; sample() is None elsewhere). A pread of an open file: ~0.5 us."""
+
+    def __init__(self):
+        try:
+            self._fd: int | None = os.open(f"/proc/self/task/{threading.get_native_id()}/schedstat", os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def sample(self) -> tuple[int, int] | None:
+        if self._fd is None:
+            return None
+        try:
+            run_ns, wait_ns = os.pread(self._fd, 128, 0).split()[:2]
+            return int(run_ns), int(wait_ns)
+        except (OSError, ValueError):
+            return None
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
 class SimArduSub:
     """The simulated vehicle. `start()` runs it on a thread (tests), `run()` in the caller's
     thread (main). `ports` are the bound ports (listen on port 0 to get a free one)."""
@@ -253,6 +278,7 @@ class SimArduSub:
         self.pose_sink = pose_sink
         self.truth_sink = truth_sink
         self.stall_sink = stall_sink
+        self._sched: ThreadSchedStat | None = None  # run(): the loop thread's scheduling figures
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._wake_r, self._wake_w = os.pipe()
@@ -392,6 +418,8 @@ class SimArduSub:
                 os.close(fd)
             except OSError:
                 pass
+        if self._sched is not None:
+            self._sched.close()
 
     def __enter__(self):
         return self.start()
@@ -408,18 +436,20 @@ class SimArduSub:
         c = self.cfg
         period = 1.0 / c.loop_hz
         self.t_boot = t0 = self.clock()
+        self._sched = ThreadSchedStat()      # of the thread that runs the loop
         self._wall_minus_mono = time.time() - t0
         self._next_hb = t0
         k = 0
         end = None if duration is None else t0 + duration
         while not self._stop.is_set():
             deadline = t0 + (k + 1) * period
+            sched0 = self._sched.sample()
             self._service_io(deadline)
             now = self.clock()
             if end is not None and now >= end:
                 break
             if now - deadline > STALL_REPORT_S and self.stall_sink is not None:
-                self._report_stall(deadline, now)
+                self._report_stall(deadline, now, sched0)
             # catch up on missed deadlines with extra plant steps, but never more than 50 ms'
             # worth: beyond that the sim declares an overrun and resynchronises
             k_now = int((now - t0) / period)
@@ -745,9 +775,16 @@ class SimArduSub:
             rec["lag_us"] = (self._step_wall - (self.t_boot + t)) * 1e6
         self._emit(self.truth_sink, "truth", rec)
 
-    def _report_stall(self, deadline: float, now: float) -> None:
-        """The loop woke at `now`, due at `deadline` (monotonic clock, shared with the daemon)."""
-        self._emit(self.stall_sink, "stall", {"t_ns": int(deadline * 1e9), "late_us": (now - deadline) * 1e6})
+    def _report_stall(self, deadline: float, now: float, sched0) -> None:
+        """The loop woke at `now`, due at `deadline` (monotonic clock, shared with the daemon),
+        with what the kernel says this thread did since just before its wait began: ran on a
+        CPU, or waited runnable for one (preempted by another task of this machine). A stall
+        with neither is this machine's timer firing late: its host did not run it."""
+        rec = {"t_ns": int(deadline * 1e9), "late_us": (now - deadline) * 1e6, "ran_us": None, "waited_us": None}
+        sched1 = self._sched.sample()
+        if sched0 is not None and sched1 is not None:
+            rec["ran_us"], rec["waited_us"] = (sched1[0] - sched0[0]) * 1e-3, (sched1[1] - sched0[1]) * 1e-3
+        self._emit(self.stall_sink, "stall", rec)
 
     def _emit(self, sink, what: str, rec: dict) -> None:
         """A record to a caller's sink: a failing sink is counted and said once, never fatal."""

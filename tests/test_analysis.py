@@ -379,7 +379,7 @@ def test_fast_reader_reads_what_the_log_reader_reads(tmp_path, compression):
     assert d.complete is False and r.complete is False
 
 
-def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float):
+def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float = 1000.0):
     """100 Hz ticks from t = 1 s, each costing 1 ms of CPU, with one tick (due at 1.5 s)
     starting late_ms late and computing compute_ms: the deadlines it ran past are skipped."""
     ticks, k, seq = [], 0, 0
@@ -395,29 +395,39 @@ def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float)
     return ticks
 
 
+def _stall(t_s: float, late_ms: float, waited_ms: float | None = 0.0) -> dict:
+    return {"t_ns": int(t_s * 1e9), "late_us": late_ms * 1e3, "ran_us": 0.0,
+            "waited_us": None if waited_ms is None else waited_ms * 1e3}
+
+
 def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
-    # the loop woke 42 ms late: 4 deadlines skipped
-    ticks = _ticks_with_a_miss(42.0, 0.3, 900.0)
-    stall = [{"t_ns": int(1.5011e9), "late_us": 40.9e3}]        # the simulator stopped over the same time
-    lp = A._loop_figures(ticks, 0.01, stall)
+    # the loop woke 42 ms late: 4 deadlines skipped; the simulator stopped over the same time
+    ticks = _ticks_with_a_miss(42.0, 0.3)
+    lp = A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])
     assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 4
+    # ... even with the pause charged to the daemon as CPU time (no steal time counted)
+    charged = _ticks_with_a_miss(42.0, 0.3, cpu_us_at_miss=40e3)
+    assert A._loop_figures(charged, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
     # no simulator's report, one of another time, or one far shorter: the daemon's own
     assert A._loop_figures(ticks, 0.01, [])["deadline_misses_paused"] == 0
-    assert A._loop_figures(ticks, 0.01, [{"t_ns": int(1.3e9), "late_us": 40e3}])["deadline_misses_paused"] == 0
-    assert A._loop_figures(ticks, 0.01, [{"t_ns": int(1.5011e9), "late_us": 20e3}])["deadline_misses_paused"] == 0
+    assert A._loop_figures(ticks, 0.01, [_stall(1.3, 40.0)])["deadline_misses_paused"] == 0
+    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0)])["deadline_misses_paused"] == 0
+    # the simulator was kept waiting for its CPU (a thread of ours busy there, holding the
+    # GIL), or cannot say: not a pause of the machine
+    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9, 38.0)])["deadline_misses_paused"] == 0
+    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9, None)])["deadline_misses_paused"] == 0
+    # two reports that together cover the time count as one stall
+    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0), _stall(1.5211, 20.9)])["deadline_misses_paused"] == 4
     # a simulator that never reported stalls (old truth log, a real vehicle): not known
     assert A._loop_figures(ticks, 0.01, None)["deadline_misses_paused"] is None
-    # the same stall, but the daemon burned 40 ms of CPU meanwhile (a thread of ours held the GIL)
-    busy = _ticks_with_a_miss(42.0, 0.3, 40e3)
-    assert A._loop_figures(busy, 0.01, stall)["deadline_misses_paused"] == 0
-    # on time, then 42 ms of compute: a stall of the simulator then does not make it the machine's
-    slow = _ticks_with_a_miss(0.01, 42.0, 1000.0)
-    lp = A._loop_figures(slow, 0.01, [{"t_ns": int(1.5011e9), "late_us": 20e3}])
+    # on time, then 42 ms of compute: a shorter stall of the simulator does not make it the machine's
+    slow = _ticks_with_a_miss(0.01, 42.0)
+    lp = A._loop_figures(slow, 0.01, [_stall(1.5011, 20.0)])
     assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 0
 
 
 def test_daemon_cpu_from_the_per_tick_figure():
-    ticks = _ticks_with_a_miss(42.0, 0.3, 1000.0)
+    ticks = _ticks_with_a_miss(42.0, 0.3)
     # 1 ms of CPU per 10 ms, and 1 ms over the 50 ms of the late tick's interval
     span = (ticks[-1]["t_ns"] - ticks[0]["t_ns"]) * 1e-9
     want = 100 * 1e-3 * (len(ticks) - 1) / span

@@ -14,7 +14,7 @@ from relsvc.io.zenoh import open_session
 from tests.rig import SimSide, rig_config, send_command, wait_for
 
 
-def write_config(path, cfg, log_dir) -> None:
+def write_config(path, cfg, log_dir, controller: str = "") -> None:
     z = cfg.zenoh
     path.write_text(f"""
 [mavlink]
@@ -27,6 +27,8 @@ frame = "{cfg.vehicle.frame}"
 [log]
 directory = "{log_dir}"
 flush_interval_s = 0.5
+[controller]
+{controller}
 """)
 
 
@@ -161,7 +163,10 @@ def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_pa
     truth = tmp_path / "sim.truth.mcap"
     sim = start_sim(mav, simz, frame="vectored_6dof", noise=False, seed=1, truth_log=str(truth))
     log_dir = tmp_path / "logs"
-    write_config(tmp_path / "relsvc.toml", cfg, log_dir)
+    # as root the loop runs SCHED_FIFO, as in a dry run: after the pause it wakes before the
+    # simulator's catching up can delay it (which would be a lateness of this machine's own)
+    write_config(tmp_path / "relsvc.toml", cfg, log_dir,
+                 controller="realtime_priority = 10" if os.geteuid() == 0 else "")
     proc = subprocess.Popen([sys.executable, "-m", "relsvc.cli", "run", "--config", str(tmp_path / "relsvc.toml")],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     status = {}
@@ -198,7 +203,50 @@ def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_pa
     assert d.sim_stalls is not None and max(r["late_us"] for r in d.sim_stalls) > 120e3, d.sim_stalls
     lp = A._loop_figures(d.ticks, 0.01, d.sim_stalls)
     paused = lp["deadline_misses_paused"]
-    assert paused >= 12, lp                                     # the pause of both
+    assert paused >= 12, (lp, [r for r in d.sim_stalls if r["late_us"] > 20e3])    # the pause of both
     assert lp["deadline_misses"] - paused >= 12, lp             # the daemon's own
     # and the daemon's CPU, from the per-tick figure, is a plausible share of a core
     assert 0.5 < lp["cpu_percent"] < 60, lp
+
+
+def test_the_simulators_stall_reports_say_when_another_task_kept_it_waiting(tmp_path):
+    """The witness behind deadline_misses_paused: a stall of `relsvc sim` because a task of
+    this machine held its CPU (a SCHED_FIFO spinner on the same CPU, 150 ms) is reported with
+    that time as waited_us; a SIGSTOP (nothing of this machine ran it, as in a host's pause)
+    with almost none."""
+    import os
+    from relsvc import analysis as A
+    from relsvc.dryrun import free_port, start_sim
+    from relsvc.io.recorder import Recorder
+    from relsvc.tickrecord import TICK_TOPIC
+    if os.geteuid() != 0:
+        pytest.skip("SCHED_FIFO needs root")
+    daemon_log = tmp_path / "dry-run-x.mcap"
+    with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
+        rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
+    sim = start_sim(free_port(), free_port(), frame="vectored", noise=False, seed=1,
+                    truth_log=str(A.truth_log_path(daemon_log)))
+    cpu = max(os.sched_getaffinity(0))
+    spin = ("import os, time; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10)); "
+            "t = time.monotonic()\nwhile time.monotonic() - t < 0.15: pass")
+    try:
+        os.sched_setaffinity(sim.pid, {cpu})
+        time.sleep(2.0)
+        hog = subprocess.run(["taskset", "-c", str(cpu), sys.executable, "-c", spin], capture_output=True,
+                             text=True, timeout=30)
+        assert hog.returncode == 0, hog.stderr
+        time.sleep(0.5)
+        os.kill(sim.pid, signal.SIGSTOP)
+        time.sleep(0.15)
+        os.kill(sim.pid, signal.SIGCONT)
+        time.sleep(0.5)
+    finally:
+        sim.send_signal(signal.SIGCONT)
+        sim.send_signal(signal.SIGTERM)
+        assert sim.wait(10) == 0, sim.stderr.read()
+    stalls = sorted(A.load(daemon_log).sim_stalls, key=lambda r: r["t_ns"])
+    big = [r for r in stalls if r["late_us"] > 100e3]
+    assert len(big) == 2, stalls
+    held, stopped = big
+    assert held["waited_us"] > 0.7 * held["late_us"], held
+    assert stopped["waited_us"] < 0.1 * stopped["late_us"] and stopped["ran_us"] < 0.1 * stopped["late_us"], stopped

@@ -643,7 +643,8 @@ def test_relsvc_sim_keeps_its_truth_log_writer_on_the_given_cpus(tmp_path):
         assert wait_for(lambda: "relsvc-recorder" in threads().values(), 15.0)
         named = threads()
         (writer,) = [t for t, n in named.items() if n == "relsvc-recorder"]
-        assert os.sched_getaffinity(writer) == {cpus[0]}
+        # the thread is named when it starts, its CPUs are set just after the recorder returns
+        assert wait_for(lambda: os.sched_getaffinity(writer) == {cpus[0]}, 5.0), os.sched_getaffinity(writer)
         assert named[proc.pid] == "relsvc-sim"
         assert os.sched_getaffinity(proc.pid) == set(cpus)        # the simulator itself: all CPUs
     finally:
