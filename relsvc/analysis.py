@@ -62,6 +62,7 @@ SIM_STALL_SCHEMA = {
 # the truth log's metadata key saying that its simulator reported its stalls, and above what
 STALL_REPORT_KEY = "stall_report_s"
 PAUSE_SLACK_S = 3e-3        # of a missed deadline's lost time the simulator may not have seen (_misses_in_pauses)
+PAUSE_WAKEUPS = 8           # the loop thread's wake-ups in two ticks around a pause, at most
 
 
 # -- reading ------------------------------------------------------------------------------------
@@ -442,31 +443,40 @@ def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dic
 
 
 def _misses_in_pauses(ticks, missed, lat, comp, stalls, dt) -> int:
-    """How many of the missed deadlines fell in a pause of the whole machine. The late tick
-    (due at d0, missed: the deadlines it skipped after it) certainly held the loop from d0 to
-    e = the later of its compute's end and d0 + missed periods. It was the machine's if the
-    simulator's loop, on another CPU, stalled too over all of [d0, e] but PAUSE_SLACK_S (its
-    /sim/stall reports: its 2.5 ms loop and the 2 ms report threshold), in stalls in which it
-    was not kept waiting for its CPU by another task of this machine (waited_us under a
-    quarter of the stall: a thread of ours busy on the simulator's CPU, holding the GIL too,
-    would make both late, but it would keep the simulator waiting). Why not the daemon's own
-    CPU time instead: a pause is charged to whatever task was on each CPU when it began (no
-    steal time is counted here), up to 80 ms of "daemon CPU" in one 90 ms window. Why it
-    matters: on a 2-vCPU VM two bare 100 Hz SCHED_FIFO loops, one per CPU, stopped together
-    for 50-77 ms about once a minute; no code in the guest meets a deadline through that.
-    Counted apart, never hidden: deadline_misses keeps every miss."""
-    host = sorted((r["t_ns"] * 1e-9, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6) for r in stalls
-                  if isinstance(r.get("waited_us"), (int, float)) and r["waited_us"] <= 0.25 * r["late_us"])
-    if not host or not missed.any():
+    """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
+    stopped. The late tick (due at d0; `missed`: the deadlines it skipped) certainly held the
+    loop from d0 to e = the later of its compute's end and d0 + missed periods.
+    - The loop's CPU stopped: its thread was not kept waiting, neither runnable behind another
+      task nor woken again and again for the GIL (a thread of ours holding it wakes the
+      waiter every switch interval, 0.5 ms): in the two ticks' records around [d0, e], at
+      most PAUSE_WAKEUPS wake-ups and PAUSE_SLACK_S runnable.
+    - The other CPU stopped: the simulator's loop there stalled too over all of [d0, e] but
+      PAUSE_SLACK_S (its /sim/stall reports: a 2.5 ms loop, a 2 ms report threshold).
+    Neither the CPU times nor the simulator's own wait can tell a pause from a busy thread: a
+    pause is charged to whatever was on each CPU when it began (no steal time is counted
+    here), e.g. 80.5 ms of daemon CPU in a 90 ms window in which the simulator stalled 81 ms,
+    or a simulator "waiting" 51 ms behind a helper. Why it matters: on a 2-vCPU VM two bare
+    100 Hz SCHED_FIFO loops, one per CPU, stopped together for 50-77 ms about once a minute;
+    no code in the guest meets a deadline through that. Counted apart, never hidden:
+    deadline_misses keeps every miss."""
+    st = sorted((r["t_ns"] * 1e-9, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6) for r in stalls)
+    if not st or not missed.any():
         return 0
-    starts = np.array([a for a, _ in host])
+    starts = np.array([a for a, _ in st])
     t = np.array([r["t_ns"] for r in ticks], np.int64) * 1e-9
+    tim = [r.get("timing") or {} for r in ticks]
+    wakeups, waited = _fcol(tim, "loop_wakeups"), _fcol(tim, "loop_waited_us") * 1e-6
     n = 0
     for i in np.nonzero(missed > 0)[0]:
+        both = slice(i, i + 2)
+        w, q = wakeups[both], waited[both]
+        if not (len(w) == 2 and np.isfinite(w).all() and np.isfinite(q).all()
+                and w.sum() <= PAUSE_WAKEUPS and q.sum() <= PAUSE_SLACK_S):
+            continue
         d0 = ticks[i]["deadline_ns"] * 1e-9
         e = max(t[i] + (comp[i] * 1e-6 if np.isfinite(comp[i]) else 0.0), d0 + missed[i] * dt)
         covered, reach = 0.0, d0         # overlap of [d0, e] with the union of the stalls
-        for a, b in host[:int(np.searchsorted(starts, e))]:
+        for a, b in st[:int(np.searchsorted(starts, e))]:
             lo, hi = max(a, reach), min(b, e)
             if hi > lo:
                 covered += hi - lo

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import os
 import sys
 import threading
 from typing import Iterator
@@ -60,3 +61,31 @@ class NamedThread(threading.Thread):
     def run(self) -> None:
         set_os_thread_name(self.name)
         super().run()
+
+
+class ThreadSchedStat:
+    """The calling thread's scheduling figures from the kernel (/proc/self/task/TID/schedstat):
+    ns on a CPU, ns runnable but waiting for one, and how many times it was put on a CPU (its
+    wake-ups, near enough). A pread of a file kept open: ~0.5 us. sample() is None where
+    there is no such file (not Linux, no schedstats)."""
+
+    def __init__(self):
+        try:
+            self._fd: int | None = os.open(f"/proc/self/task/{threading.get_native_id()}/schedstat", os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def sample(self) -> tuple[int, int, int] | None:
+        if self._fd is None:
+            return None
+        try:
+            run_ns, wait_ns, slices = os.pread(self._fd, 128, 0).split()[:3]
+            return int(run_ns), int(wait_ns), int(slices)
+        except (OSError, ValueError):
+            return None
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+

@@ -38,6 +38,7 @@ from dataclasses import replace
 from relsvc.align import TelemetryAligner
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
 from relsvc.core.views import raw
+from relsvc.osthread import ThreadSchedStat
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
@@ -149,7 +150,10 @@ class Service:
         c = cfg.controller
         self.aligner = TelemetryAligner(self.period, c.telemetry_lead_ms * 1e-3) if c.align_telemetry else None
         self.phase_s = 0.0                          # run()'s deadlines: t0 + k period + phase_s
-        self._tick_cpu_s: float | None = None       # run(): process CPU since the last tick began
+        # run(), since the last tick began: the process's CPU, and the loop thread's time
+        # runnable but waiting for its CPU and its wake-ups (the kernel's schedstat)
+        self._tick_cpu_s: float | None = None
+        self._tick_sched: tuple | None = None
 
     # -- events and status -------------------------------------------------------------------
     def _event(self, now: float, kind: str, message: str, **detail) -> None:
@@ -359,7 +363,8 @@ class Service:
                                state=self.mode, reason=self.reason, reset=reset, inputs=inputs, out=out,
                                sent=sent, sent_ok=sent_at is not None,
                                timing=timing_record(now, deadline, t_computed, sent_at,
-                                                    None if att is None else att.t, self._tick_cpu_s))
+                                                    None if att is None else att.t, self._tick_cpu_s,
+                                                    self._tick_sched))
         if self.seq % TF_EVERY == 0:
             for tf in tfs:
                 self.recorder.record_tf(*tf)
@@ -382,7 +387,8 @@ class Service:
         cpu0 = time.process_time()
         k = 0
         spin = self.SPIN_S
-        cpu_prev = None
+        cpu_prev = sched_prev = None
+        sched = ThreadSchedStat()
         try:
             while not self._stop.is_set():
                 deadline = t0 + k * self.period + self.phase_s
@@ -393,11 +399,15 @@ class Service:
                     time.sleep(deadline - spin - now)
                 while (now := self.clock()) < deadline:
                     pass
-                # every thread's CPU, per tick in the log: what the daemon costs, and whether a
-                # late tick was the daemon's own doing (analysis._misses_in_pauses)
-                cpu = time.process_time()
+                # per tick in the log: every thread's CPU (what the daemon costs), and whether
+                # the loop's thread was woken and kept waiting (for its CPU, or the GIL: a
+                # wake-up every switch interval) or not woken at all, as in a pause of the
+                # whole machine (analysis._misses_in_pauses)
+                cpu, sch = time.process_time(), sched.sample()
                 self._tick_cpu_s = None if cpu_prev is None else cpu - cpu_prev
-                cpu_prev = cpu
+                self._tick_sched = (None if sch is None or sched_prev is None else
+                                    ((sch[1] - sched_prev[1]) * 1e-9, sch[2] - sched_prev[2]))
+                cpu_prev, sched_prev = cpu, sch
                 try:
                     self._inputs = None
                     self.tick(now, deadline)
@@ -417,6 +427,7 @@ class Service:
         finally:
             self.wall_s = self.clock() - t0
             self.cpu_s = time.process_time() - cpu0
+            sched.close()
             gc.unfreeze()
             if gc_on:
                 gc.enable()
@@ -457,7 +468,8 @@ class Service:
             self.recorder.record(TICK_TOPIC, {
                 "seq": self.seq, "t_ns": int(now * 1e9), "deadline_ns": int(deadline * 1e9),
                 "state": self.mode, "reason": self.reason, "reset": reset, "inputs": inputs,
-                "timing": timing_record(now, deadline, self.clock(), None, None, self._tick_cpu_s),
+                "timing": timing_record(now, deadline, self.clock(), None, None, self._tick_cpu_s,
+                                        self._tick_sched),
                 "error": f"{type(e).__name__}: {e}"}, int(now * 1e9))
         self._inputs = None
         self.seq += 1

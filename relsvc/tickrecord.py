@@ -23,16 +23,20 @@ TICK_TOPIC = "/relsvc/tick"
 
 
 def timing_record(now: float, deadline: float, t_computed: float, sent_at: float | None,
-                  sample_t: float | None, cpu_s: float | None = None) -> dict:
+                  sample_t: float | None, cpu_s: float | None = None,
+                  loop_sched: tuple | None = None) -> dict:
     """Loop timing of one tick [us]: lateness of the start against its deadline, compute time,
-    tick start to the command's send, the age of the newest telemetry sample, and the process's
-    CPU time (all its threads) since the previous tick started (absent where not measured:
-    the offline runner, the first tick)."""
+    tick start to the command's send, the age of the newest telemetry sample; and since the
+    previous tick started, the process's CPU time (all its threads) and the loop thread's
+    (time runnable but not run [s], wake-ups) (each absent where not measured: the offline
+    runner, the first tick)."""
     rec = {"lateness_us": (now - deadline) * 1e6, "compute_us": (t_computed - now) * 1e6,
            "to_send_us": None if sent_at is None else (sent_at - now) * 1e6,
            "sample_age_us": None if sample_t is None else (now - sample_t) * 1e6}
     if cpu_s is not None:
         rec["cpu_us"] = cpu_s * 1e6
+    if loop_sched is not None:
+        rec["loop_waited_us"], rec["loop_wakeups"] = loop_sched[0] * 1e6, loop_sched[1]
     return rec
 
 

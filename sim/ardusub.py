@@ -74,6 +74,7 @@ os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil im
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from relsvc.core.so3 import R_to_euler, R_to_quat, euler_to_R, quat_to_R  # noqa: E402
+from relsvc.osthread import ThreadSchedStat  # noqa: E402
 
 from . import thrusters as thr  # noqa: E402
 from .pilot import Pilot, PilotParams, accept_manual_control, accept_rc_override  # noqa: E402
@@ -241,31 +242,6 @@ class _Client:
 
 
 # -- the vehicle ----------------------------------------------------------------------------------
-
-class ThreadSchedStat:
-    """The calling thread's /proc/<pid>/task/<tid>/schedstat: ns on a CPU and ns runnable but
-    waiting for one (Linux; sample() is None elsewhere). A pread of an open file: ~0.5 us."""
-
-    def __init__(self):
-        try:
-            self._fd: int | None = os.open(f"/proc/self/task/{threading.get_native_id()}/schedstat", os.O_RDONLY)
-        except OSError:
-            self._fd = None
-
-    def sample(self) -> tuple[int, int] | None:
-        if self._fd is None:
-            return None
-        try:
-            run_ns, wait_ns = os.pread(self._fd, 128, 0).split()[:2]
-            return int(run_ns), int(wait_ns)
-        except (OSError, ValueError):
-            return None
-
-    def close(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
-
 
 class SimArduSub:
     """The simulated vehicle. `start()` runs it on a thread (tests), `run()` in the caller's

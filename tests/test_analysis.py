@@ -379,25 +379,28 @@ def test_fast_reader_reads_what_the_log_reader_reads(tmp_path, compression):
     assert d.complete is False and r.complete is False
 
 
-def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float = 1000.0):
-    """100 Hz ticks from t = 1 s, each costing 1 ms of CPU, with one tick (due at 1.5 s)
-    starting late_ms late and computing compute_ms: the deadlines it ran past are skipped."""
+def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float = 1000.0,
+                       wakeups_at_miss: int = 1, waited_ms_at_miss: float = 0.0):
+    """100 Hz ticks from t = 1 s, each costing 1 ms of CPU and one wake-up of the loop's
+    thread, with one tick (due at 1.5 s) starting late_ms late and computing compute_ms: the
+    deadlines it ran past are skipped."""
     ticks, k, seq = [], 0, 0
     while k < 100:
         d = 1.0 + 0.01 * k
-        late, comp, cpu = 1e-5, 3e-4, 1000.0
+        late, comp, cpu, wake, waited = 1e-5, 3e-4, 1000.0, 1, 0.0
         if k == 50:
-            late, comp, cpu = late_ms * 1e-3, compute_ms * 1e-3, cpu_us_at_miss
+            late, comp, cpu, wake, waited = (late_ms * 1e-3, compute_ms * 1e-3, cpu_us_at_miss, wakeups_at_miss,
+                                             waited_ms_at_miss)
         ticks.append({"seq": seq, "t_ns": int((d + late) * 1e9), "deadline_ns": int(d * 1e9), "state": "ready",
-                      "timing": {"lateness_us": late * 1e6, "compute_us": comp * 1e6, "cpu_us": cpu}})
+                      "timing": {"lateness_us": late * 1e6, "compute_us": comp * 1e6, "cpu_us": cpu,
+                                 "loop_wakeups": wake, "loop_waited_us": waited * 1e3}})
         seq += 1
         k += 1 if k != 50 else int((late + comp) / 0.01) + 1
     return ticks
 
 
-def _stall(t_s: float, late_ms: float, waited_ms: float | None = 0.0) -> dict:
-    return {"t_ns": int(t_s * 1e9), "late_us": late_ms * 1e3, "ran_us": 0.0,
-            "waited_us": None if waited_ms is None else waited_ms * 1e3}
+def _stall(t_s: float, late_ms: float, waited_ms: float = 0.0) -> dict:
+    return {"t_ns": int(t_s * 1e9), "late_us": late_ms * 1e3, "ran_us": 0.0, "waited_us": waited_ms * 1e3}
 
 
 def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
@@ -405,21 +408,28 @@ def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
     ticks = _ticks_with_a_miss(42.0, 0.3)
     lp = A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])
     assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 4
-    # ... even with the pause charged to the daemon as CPU time (no steal time counted)
+    # ... even with the pause charged as CPU time to the daemon, or as waiting to the
+    # simulator (queued behind one of our threads when it began): no steal time is counted
     charged = _ticks_with_a_miss(42.0, 0.3, cpu_us_at_miss=40e3)
-    assert A._loop_figures(charged, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
+    assert A._loop_figures(charged, 0.01, [_stall(1.5011, 40.9, 38.0)])["deadline_misses_paused"] == 4
     # no simulator's report, one of another time, or one far shorter: the daemon's own
     assert A._loop_figures(ticks, 0.01, [])["deadline_misses_paused"] == 0
     assert A._loop_figures(ticks, 0.01, [_stall(1.3, 40.0)])["deadline_misses_paused"] == 0
     assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0)])["deadline_misses_paused"] == 0
-    # the simulator was kept waiting for its CPU (a thread of ours busy there, holding the
-    # GIL), or cannot say: not a pause of the machine
-    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9, 38.0)])["deadline_misses_paused"] == 0
-    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9, None)])["deadline_misses_paused"] == 0
+    # the loop's thread was woken over and over (blocked on the GIL a helper held: every
+    # 0.5 ms), or waited runnable for its CPU: this machine's own doing
+    gil = _ticks_with_a_miss(42.0, 0.3, wakeups_at_miss=80)
+    assert A._loop_figures(gil, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
+    queued = _ticks_with_a_miss(42.0, 0.3, waited_ms_at_miss=38.0)
+    assert A._loop_figures(queued, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
     # two reports that together cover the time count as one stall
     assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0), _stall(1.5211, 20.9)])["deadline_misses_paused"] == 4
     # a simulator that never reported stalls (old truth log, a real vehicle): not known
     assert A._loop_figures(ticks, 0.01, None)["deadline_misses_paused"] is None
+    # a log without the loop's scheduling figures cannot tell
+    for r in ticks:
+        del r["timing"]["loop_wakeups"]
+    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
     # on time, then 42 ms of compute: a shorter stall of the simulator does not make it the machine's
     slow = _ticks_with_a_miss(0.01, 42.0)
     lp = A._loop_figures(slow, 0.01, [_stall(1.5011, 20.0)])

@@ -1,11 +1,12 @@
 """Thread names reach the operating system (what top -H, ps -L and a kernel trace show)."""
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
 
-from relsvc.osthread import NamedThread, os_thread_name, set_os_thread_name
+from relsvc.osthread import NamedThread, ThreadSchedStat, os_thread_name, set_os_thread_name
 from tests.waits import poll
 
 linux = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl PR_SET_NAME is Linux's")
@@ -63,3 +64,30 @@ def test_os_thread_name_holds_for_the_block_and_restores():
     t.start()
     t.join(5)
     assert out == {"inside": "relsvc-loop", "after": "before"}
+
+
+def test_thread_schedstat_counts_its_own_threads_wakeups_and_cpu():
+    got = {}
+
+    def body():
+        s = ThreadSchedStat()
+        a = s.sample()
+        if a is None:
+            got["none"] = True
+            return
+        for _ in range(20):
+            time.sleep(0.002)           # 20 wake-ups
+        t = time.thread_time()
+        while time.thread_time() - t < 0.02:
+            pass                        # 20 ms on a CPU
+        got["delta"] = [b - x for b, x in zip(s.sample(), a)]
+        s.close()
+        assert s.sample() is None
+
+    th = threading.Thread(target=body)
+    th.start()
+    th.join()
+    if got.get("none"):
+        pytest.skip("no schedstat here")
+    run_ns, wait_ns, slices = got["delta"]
+    assert slices >= 20 and run_ns >= 20e6 and wait_ns >= 0, got
