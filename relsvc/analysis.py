@@ -446,10 +446,11 @@ def _misses_in_pauses(ticks, missed, lat, comp, stalls, dt) -> int:
     """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
     stopped. The late tick (due at d0; `missed`: the deadlines it skipped) certainly held the
     loop from d0 to e = the later of its compute's end and d0 + missed periods.
-    - The loop's CPU stopped: its thread was not kept waiting, neither runnable behind another
-      task nor woken again and again for the GIL (a thread of ours holding it wakes the
-      waiter every switch interval, 0.5 ms): in the two ticks' records around [d0, e], at
-      most PAUSE_WAKEUPS wake-ups and PAUSE_SLACK_S runnable.
+    - The loop's CPU stopped: its thread was not woken again and again for the GIL (a thread
+      of ours holding it wakes the waiter every switch interval, 0.5 ms): in the two ticks'
+      records around [d0, e], at most PAUSE_WAKEUPS wake-ups. (Its time runnable is no
+      witness: a pause that strikes between its timer and its switch-in is charged to it as
+      waiting, 14-26 ms in dry runs where it was the only SCHED_FIFO 20 task on its CPU.)
     - The other CPU stopped: the simulator's loop there stalled too over all of [d0, e] but
       PAUSE_SLACK_S (its /sim/stall reports: a 2.5 ms loop, a 2 ms report threshold).
     Neither the CPU times nor the simulator's own wait can tell a pause from a busy thread: a
@@ -465,13 +466,11 @@ def _misses_in_pauses(ticks, missed, lat, comp, stalls, dt) -> int:
     starts = np.array([a for a, _ in st])
     t = np.array([r["t_ns"] for r in ticks], np.int64) * 1e-9
     tim = [r.get("timing") or {} for r in ticks]
-    wakeups, waited = _fcol(tim, "loop_wakeups"), _fcol(tim, "loop_waited_us") * 1e-6
+    wakeups = _fcol(tim, "loop_wakeups")
     n = 0
     for i in np.nonzero(missed > 0)[0]:
-        both = slice(i, i + 2)
-        w, q = wakeups[both], waited[both]
-        if not (len(w) == 2 and np.isfinite(w).all() and np.isfinite(q).all()
-                and w.sum() <= PAUSE_WAKEUPS and q.sum() <= PAUSE_SLACK_S):
+        w = wakeups[i:i + 2]
+        if not (len(w) == 2 and np.isfinite(w).all() and w.sum() <= PAUSE_WAKEUPS):
             continue
         d0 = ticks[i]["deadline_ns"] * 1e-9
         e = max(t[i] + (comp[i] * 1e-6 if np.isfinite(comp[i]) else 0.0), d0 + missed[i] * dt)

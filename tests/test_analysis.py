@@ -417,11 +417,12 @@ def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
     assert A._loop_figures(ticks, 0.01, [_stall(1.3, 40.0)])["deadline_misses_paused"] == 0
     assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0)])["deadline_misses_paused"] == 0
     # the loop's thread was woken over and over (blocked on the GIL a helper held: every
-    # 0.5 ms), or waited runnable for its CPU: this machine's own doing
+    # 0.5 ms): this machine's own doing
     gil = _ticks_with_a_miss(42.0, 0.3, wakeups_at_miss=80)
     assert A._loop_figures(gil, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
-    queued = _ticks_with_a_miss(42.0, 0.3, waited_ms_at_miss=38.0)
-    assert A._loop_figures(queued, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
+    # ... while time runnable is charged to it by the pause itself
+    queued = _ticks_with_a_miss(42.0, 0.3, waited_ms_at_miss=25.0)
+    assert A._loop_figures(queued, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
     # two reports that together cover the time count as one stall
     assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0), _stall(1.5211, 20.9)])["deadline_misses_paused"] == 4
     # a simulator that never reported stalls (old truth log, a real vehicle): not known
