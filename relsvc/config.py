@@ -231,12 +231,15 @@ class ControllerConfig:
     # instead of halting, so the loop wakes on a warm CPU; -1 leaves the system's setting
     cpu_dma_latency_us: int = integer(-1, min=-1, max=1_000_000)
     # phase-lock the ticks to the telemetry (relsvc/align.py): each tick that follows a
-    # telemetry burst starts telemetry_lead_ms after it arrived, so it uses a fresh sample. Off
-    # by default: measured in dry runs it halved the samples' mean age without a tracking gain
-    # the run-to-run spread could show, and the MAVLink reader's work then falls just before a
-    # tick (tick-to-send p99 up ~0.1 ms on this VM)
-    align_telemetry: bool = boolean(False)
-    telemetry_lead_ms: float = num(1.0, min=0.0, max=5.0)
+    # telemetry burst starts telemetry_lead_ms after it arrived. On by default for its
+    # robustness, not the samples' age: left at a random phase, 3 of 24 60 s dry runs had
+    # ArduSub's 50 Hz bursts arriving at the tick boundary, so that jitter put consecutive
+    # samples 1 or 3 ticks apart instead of 2 in 10-43 % of them (at most 1.7 % in the other 21),
+    # and exactly those three tracked roll at 0.70-0.86 deg against 0.42-0.56. 3 ms keeps the
+    # arrivals that far from the boundary and the MAVLink reader's decoding out of the tick's
+    # start (with 1 ms, tick-to-send p99 rose ~0.1 ms on this VM)
+    align_telemetry: bool = boolean(True)
+    telemetry_lead_ms: float = num(3.0, min=0.0, max=5.0)
 
 
 def _reference_section(cls) -> Callable:
