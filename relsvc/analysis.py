@@ -438,11 +438,11 @@ def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dic
             "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
             "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3,
             "deadline_misses_paused": (None if sim_stalls is None else
-                                       _misses_in_pauses(ticks, missed, lat, comp, sim_stalls, dt)),
+                                       _misses_in_pauses(ticks, missed, comp, sim_stalls, dt)),
             "cpu_percent": cpu_pct}
 
 
-def _misses_in_pauses(ticks, missed, lat, comp, stalls, dt) -> int:
+def _misses_in_pauses(ticks, missed, comp, stalls, dt) -> int:
     """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
     stopped. The late tick (due at d0; `missed`: the deadlines it skipped) certainly held the
     loop from d0 to e = the later of its compute's end and d0 + missed periods.

@@ -1,4 +1,4 @@
-"""Threads that carry their names to the operating system.
+"""Threads that carry their names to the operating system, and what the kernel says of them.
 
 CPython names its threads for Python only: top -H, ps -L, /proc/PID/task/*/comm, a kernel
 trace and so `relsvc latetrace` see every one of them as "python". A NamedThread also sets
