@@ -438,13 +438,13 @@ def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dic
             "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
             "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3,
             "deadline_misses_paused": (None if sim_stalls is None else
-                                       _misses_in_pauses(ticks, missed, comp, sim_stalls, dt)),
+                                       _misses_in_pauses(ticks, tim, ts * 1e-9, missed, comp, sim_stalls, dt)),
             "cpu_percent": cpu_pct}
 
 
-def _misses_in_pauses(ticks, missed, comp, stalls, dt) -> int:
+def _misses_in_pauses(ticks, tim, t, missed, comp, stalls, dt) -> int:
     """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
-    stopped. The late tick (due at d0; `missed`: the deadlines it skipped) certainly held the
+    stopped (tim, t: the ticks' timing records and start times [s]). The late tick (due at d0; `missed`: the deadlines it skipped) certainly held the
     loop from d0 to e = the later of its compute's end and d0 + missed periods.
     - The loop's CPU stopped: its thread was not woken again and again for the GIL (a thread
       of ours holding it wakes the waiter every switch interval, 0.5 ms): in the two ticks'
@@ -464,8 +464,6 @@ def _misses_in_pauses(ticks, missed, comp, stalls, dt) -> int:
     if not st or not missed.any():
         return 0
     starts = np.array([a for a, _ in st])
-    t = np.array([r["t_ns"] for r in ticks], np.int64) * 1e-9
-    tim = [r.get("timing") or {} for r in ticks]
     wakeups = _fcol(tim, "loop_wakeups")
     n = 0
     for i in np.nonzero(missed > 0)[0]:

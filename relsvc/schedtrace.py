@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import bisect
 import json
-import os
 import re
 import subprocess
 import sys
