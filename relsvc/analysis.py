@@ -61,8 +61,8 @@ SIM_STALL_SCHEMA = {
 }
 # the truth log's metadata key saying that its simulator reported its stalls, and above what
 STALL_REPORT_KEY = "stall_report_s"
-PAUSE_SLACK_S = 3e-3        # of a missed deadline's lost time the simulator may not have seen (_misses_in_pauses)
-PAUSE_WAKEUPS = 8           # the loop thread's wake-ups in two ticks around a pause, at most
+PAUSE_SLACK_S = 3e-3        # a simulator's stall may begin (or end) this much off its report (_misses_in_pauses)
+PAUSE_WAKEUPS = 8           # the loop thread's wake-ups in the tick record around a pause, at most
 
 
 # -- reading ------------------------------------------------------------------------------------
@@ -438,48 +438,50 @@ def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dic
             "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
             "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3,
             "deadline_misses_paused": (None if sim_stalls is None else
-                                       _misses_in_pauses(ticks, tim, ts * 1e-9, missed, comp, sim_stalls, dt)),
+                                       _misses_in_pauses(ticks, tim, ts * 1e-9, missed, sim_stalls, dt)),
             "cpu_percent": cpu_pct}
 
 
-def _misses_in_pauses(ticks, tim, t, missed, comp, stalls, dt) -> int:
+def _misses_in_pauses(ticks, tim, t, missed, stalls, dt) -> int:
     """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
-    stopped (tim, t: the ticks' timing records and start times [s]). The late tick (due at d0; `missed`: the deadlines it skipped) certainly held the
-    loop from d0 to e = the later of its compute's end and d0 + missed periods.
-    - The loop's CPU stopped: its thread was not woken again and again for the GIL (a thread
-      of ours holding it wakes the waiter every switch interval, 0.5 ms): in the two ticks'
-      records around [d0, e], at most PAUSE_WAKEUPS wake-ups. (Its time runnable is no
-      witness: a pause that strikes between its timer and its switch-in is charged to it as
-      waiting, 14-26 ms in dry runs where it was the only SCHED_FIFO 20 task on its CPU.)
-    - The other CPU stopped: the simulator's loop there stalled too over all of [d0, e] but
-      PAUSE_SLACK_S (its /sim/stall reports: a 2.5 ms loop, a 2 ms report threshold).
-    Neither the CPU times nor the simulator's own wait can tell a pause from a busy thread: a
-    pause is charged to whatever was on each CPU when it began (no steal time is counted
-    here), e.g. 80.5 ms of daemon CPU in a 90 ms window in which the simulator stalled 81 ms,
-    or a simulator "waiting" 51 ms behind a helper. Why it matters: on a 2-vCPU VM two bare
-    100 Hz SCHED_FIFO loops, one per CPU, stopped together for 50-77 ms about once a minute;
-    no code in the guest meets a deadline through that. Counted apart, never hidden:
-    deadline_misses keeps every miss."""
-    st = sorted((r["t_ns"] * 1e-9, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6) for r in stalls)
-    if not st or not missed.any():
+    stopped (tim, t: the ticks' timing records and start times [s]). A deadline the loop
+    skipped (after tick i's, due at d0: d0 + k dt, k = 1 .. missed[i]) counts when, at it,
+    - the loop's CPU was stopped: its thread was not woken again and again for the GIL (a
+      thread of ours holding it wakes the waiter every switch interval, 0.5 ms, so a hold that
+      costs a deadline wakes it 20 times): the timing record whose window (the previous tick's
+      start to its own) holds the deadline has at most PAUSE_WAKEUPS wake-ups. (Its time
+      runnable is no witness: a pause that strikes between its timer and its switch-in is
+      charged to it as waiting, 14-26 ms in dry runs where it was the only SCHED_FIFO 20 task
+      on its CPU.)
+    - the other CPU was stopped: the simulator's loop there was in one of its reported stalls
+      (/sim/stall), widened by PAUSE_SLACK_S (a 2.5 ms loop, a 2 ms report threshold: a stall
+      begins up to that much before its report says).
+    Per deadline, not per late tick: the work after a pause (the late tick's compute, 0.3-2 ms
+    with the backlog of telemetry) is the daemon's, and a pause that covers only part of a long
+    miss explains only that part. Neither the CPU times nor the simulator's own wait can tell a
+    pause from a busy thread: a pause is charged to whatever was on each CPU when it began (no
+    steal time is counted here), e.g. 80.5 ms of daemon CPU in a 90 ms window in which the
+    simulator stalled 81 ms, or a simulator "waiting" 51 ms behind a helper. Why it matters: on
+    a 2-vCPU VM two bare 100 Hz SCHED_FIFO loops, one per CPU, stopped together for 50-77 ms
+    about once a minute; no code in the guest meets a deadline through that. Counted apart,
+    never hidden: deadline_misses keeps every miss."""
+    if not stalls or not missed.any():
         return 0
-    starts = np.array([a for a, _ in st])
+    st = sorted((r["t_ns"] * 1e-9 - PAUSE_SLACK_S, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6 + PAUSE_SLACK_S)
+                for r in stalls)
+    starts, ends = np.array([a for a, _ in st]), np.maximum.accumulate([b for _, b in st])
     wakeups = _fcol(tim, "loop_wakeups")
     n = 0
     for i in np.nonzero(missed > 0)[0]:
-        w = wakeups[i:i + 2]
-        if not (len(w) == 2 and np.isfinite(w).all() and w.sum() <= PAUSE_WAKEUPS):
-            continue
-        d0 = ticks[i]["deadline_ns"] * 1e-9
-        e = max(t[i] + (comp[i] * 1e-6 if np.isfinite(comp[i]) else 0.0), d0 + missed[i] * dt)
-        covered, reach = 0.0, d0         # overlap of [d0, e] with the union of the stalls
-        for a, b in st[:int(np.searchsorted(starts, e))]:
-            lo, hi = max(a, reach), min(b, e)
-            if hi > lo:
-                covered += hi - lo
-                reach = hi
-        if covered >= (e - d0) - PAUSE_SLACK_S:
-            n += int(missed[i])
+        skipped = ticks[i]["deadline_ns"] * 1e-9 + dt * np.arange(1, int(missed[i]) + 1)
+        # the record j covers (t[j-1], t[j]]: the late tick's own (i) or, for a deadline passed
+        # in its compute, the next one's
+        j = np.minimum(np.searchsorted(t, skipped, side="left"), len(t) - 1)
+        quiet = np.isfinite(wakeups[j]) & (wakeups[j] <= PAUSE_WAKEUPS)
+        # in a stall: the last stall to begin before the deadline, or any before it, reaches past it
+        k = np.searchsorted(starts, skipped, side="right") - 1
+        stalled = (k >= 0) & (ends[np.maximum(k, 0)] >= skipped)
+        n += int(np.sum(quiet & stalled))
     return n
 
 

@@ -380,10 +380,12 @@ def test_fast_reader_reads_what_the_log_reader_reads(tmp_path, compression):
 
 
 def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float = 1000.0,
-                       wakeups_at_miss: int = 1, waited_ms_at_miss: float = 0.0):
+                       wakeups_at_miss: int = 1, waited_ms_at_miss: float = 0.0, wakeups_after: int = 1):
     """100 Hz ticks from t = 1 s, each costing 1 ms of CPU and one wake-up of the loop's
     thread, with one tick (due at 1.5 s) starting late_ms late and computing compute_ms: the
-    deadlines it ran past are skipped."""
+    deadlines it ran past are skipped. The late tick's record (since the tick before it
+    started) holds wakeups_at_miss wake-ups, the next one's (over the late tick's compute)
+    wakeups_after."""
     ticks, k, seq = [], 0, 0
     while k < 100:
         d = 1.0 + 0.01 * k
@@ -391,6 +393,8 @@ def _ticks_with_a_miss(late_ms: float, compute_ms: float, cpu_us_at_miss: float 
         if k == 50:
             late, comp, cpu, wake, waited = (late_ms * 1e-3, compute_ms * 1e-3, cpu_us_at_miss, wakeups_at_miss,
                                              waited_ms_at_miss)
+        elif k > 50 and ticks[-1]["deadline_ns"] == int(1.5 * 1e9):
+            wake = wakeups_after
         ticks.append({"seq": seq, "t_ns": int((d + late) * 1e9), "deadline_ns": int(d * 1e9), "state": "ready",
                       "timing": {"lateness_us": late * 1e6, "compute_us": comp * 1e6, "cpu_us": cpu,
                                  "loop_wakeups": wake, "loop_waited_us": waited * 1e3}})
@@ -412,10 +416,14 @@ def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
     # simulator (queued behind one of our threads when it began): no steal time is counted
     charged = _ticks_with_a_miss(42.0, 0.3, cpu_us_at_miss=40e3)
     assert A._loop_figures(charged, 0.01, [_stall(1.5011, 40.9, 38.0)])["deadline_misses_paused"] == 4
-    # no simulator's report, one of another time, or one far shorter: the daemon's own
+    # ... and with the late tick's compute after the pause slow (the telemetry's backlog)
+    backlog = _ticks_with_a_miss(42.0, 5.0)
+    assert A._loop_figures(backlog, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
+    # no simulator's report, or one of another time: the daemon's own
     assert A._loop_figures(ticks, 0.01, [])["deadline_misses_paused"] == 0
     assert A._loop_figures(ticks, 0.01, [_stall(1.3, 40.0)])["deadline_misses_paused"] == 0
-    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0)])["deadline_misses_paused"] == 0
+    # a stall of the first 20 ms explains the deadlines in it (1.51, 1.52 s), not the later two
+    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0)])["deadline_misses_paused"] == 2
     # the loop's thread was woken over and over (blocked on the GIL a helper held: every
     # 0.5 ms): this machine's own doing
     gil = _ticks_with_a_miss(42.0, 0.3, wakeups_at_miss=80)
@@ -431,10 +439,14 @@ def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
     for r in ticks:
         del r["timing"]["loop_wakeups"]
     assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
-    # on time, then 42 ms of compute: a shorter stall of the simulator does not make it the machine's
+    # on time, then 42 ms of compute: the stall of the simulator explains the deadlines it
+    # covers; a hold of the GIL over that compute (the next record's wake-ups) none of them
     slow = _ticks_with_a_miss(0.01, 42.0)
     lp = A._loop_figures(slow, 0.01, [_stall(1.5011, 20.0)])
-    assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 0
+    assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 2
+    held = _ticks_with_a_miss(0.01, 42.0, wakeups_after=80)
+    assert A._loop_figures(held, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
+    assert A._loop_figures(slow, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
 
 
 def test_daemon_cpu_from_the_per_tick_figure():

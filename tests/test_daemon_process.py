@@ -203,7 +203,8 @@ def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_pa
     assert d.sim_stalls is not None and max(r["late_us"] for r in d.sim_stalls) > 120e3, d.sim_stalls
     lp = A._loop_figures(d.ticks, 0.01, d.sim_stalls)
     paused = lp["deadline_misses_paused"]
-    assert paused >= 12, (lp, [r for r in d.sim_stalls if r["late_us"] > 20e3])    # the pause of both
+    late = [(r["deadline_ns"], r["timing"]) for r in d.ticks if (r.get("timing") or {}).get("lateness_us", 0) > 20e3]
+    assert paused >= 12, (lp, late, [r for r in d.sim_stalls if r["late_us"] > 20e3])    # the pause of both
     assert lp["deadline_misses"] - paused >= 12, lp             # the daemon's own
     # and the daemon's CPU, from the per-tick figure, is a plausible share of a core
     assert 0.5 < lp["cpu_percent"] < 60, lp
