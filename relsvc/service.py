@@ -336,7 +336,7 @@ class Service:
             # two phases. From its arrival, not its stamp: the tick must follow the reader.
             self.phase_s += self.aligner.update(deadline - pos.t_rx)
         if self.recorder is not None:
-            self._record(now, deadline, reset, inputs, out, sent, sent_at, t_computed)
+            self._record(now, deadline, reset, inputs, out, sent, sent_at, t_computed, att)
         self.seq += 1
         if self.zlink is not None and self.seq % self._status_every == 0:
             self.zlink.set_status(self.status(now))
@@ -357,8 +357,9 @@ class Service:
             return self.link.send_manual_control(*cmd)
         return self.link.send_rc_override(cmd)
 
-    def _record(self, now, deadline, reset, inputs, out, sent, sent_at, t_computed) -> None:
-        att = self.link.attitude
+    def _record(self, now, deadline, reset, inputs, out, sent, sent_at, t_computed, att) -> None:
+        # att: the attitude the tick read at its start, not the link's newest (one may have
+        # arrived while it computed: its age would be the log's and not the tick's)
         rec, tfs = tick_record(seq=self.seq, t_ns=int(now * 1e9), deadline_ns=int(deadline * 1e9),
                                state=self.mode, reason=self.reason, reset=reset, inputs=inputs, out=out,
                                sent=sent, sent_ok=sent_at is not None,

@@ -226,7 +226,7 @@ def test_record_builder_matches_the_daemons_record(fresh):
         svc.mode, svc.reason, svc.seq, svc.link, svc.recorder = "engaged", "x", k, Link(), FakeRecorder()
         svc._tick_cpu_s, svc._tick_sched = 4.2e-4, (1e-5, 2)
         now, deadline, t_comp, sent_at = 1.0, 0.9995, 1.0002, 1.0003
-        svc._record(now, deadline, False, inputs, out, (1, 2), sent_at, t_comp)
+        svc._record(now, deadline, False, inputs, out, (1, 2), sent_at, t_comp, Att())
         mine, tfs = tick_record(seq=k, t_ns=int(now * 1e9), deadline_ns=int(deadline * 1e9), state="engaged",
                                 reason="x", reset=False, inputs=inputs, out=out, sent=(1, 2), sent_ok=True,
                                 timing=timing_record(now, deadline, t_comp, sent_at, Att.t, 4.2e-4, (1e-5, 2)))

@@ -3,6 +3,8 @@ import gc
 import os
 import threading
 
+import pytest
+
 from relsvc import dryrun, service
 from relsvc.config import Config
 from relsvc.params import step_params
@@ -118,3 +120,34 @@ def test_cpu_latency_request_is_held_and_released(tmp_path):
     service.release_cpu_latency()
     assert service._LATENCY_FD is None
     assert service.hold_cpu_latency(0, str(tmp_path / "missing")).startswith("cpu latency request not available")
+
+
+def test_the_logged_sample_age_is_that_of_the_sample_the_tick_used(monkeypatch):
+    """A telemetry sample that arrives while a tick computes is the next tick's: the tick's
+    record (and its loop figure) give the age of the one it read at its start."""
+    from relsvc.core.samples import AttitudeSample
+
+    class Recorder:
+        records = []
+
+        def record(self, topic, data, t_ns):
+            self.records.append(data)
+
+        def record_tf(self, *a):
+            pass
+
+    cfg = Config()
+    link = _Link()
+    now = 100.0
+    link.attitude = AttitudeSample(now - 0.004, now - 0.003, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    real_step = service.step
+
+    def step_while_a_sample_arrives(params, state, inputs):
+        link.attitude = AttitudeSample(now + 0.001, now + 0.001, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        return real_step(params, state, inputs)
+    monkeypatch.setattr(service, "step", step_while_a_sample_arrives)
+    svc = service.Service(cfg, step_params(cfg), link, None, Recorder())
+    svc.tick(now, now)
+    rec, = Recorder.records
+    assert rec["timing"]["sample_age_us"] == pytest.approx(4000.0, abs=1e-3)
+    assert svc.figures.summary()["sample_age_p50_ms"] == pytest.approx(4.0, abs=1e-6)
