@@ -139,6 +139,8 @@ class Service:
         self._sent_count = 0
         self._neutral_sent = 0
         self._nonfinite_blocked = 0
+        self._held_late = 0                         # late ticks that held instead of judging ages
+        self._held_last = False                     # ... and whether the tick before was one
         self.errors = 0                             # ticks that raised (logged, counted)
         self._summary = None                        # (seq, loop figures) for the status
         self._engaged_now = False                   # an engage was accepted in this tick
@@ -187,6 +189,7 @@ class Service:
                        "object": None if est is None or not math.isfinite(est.pose_age_s) else est.pose_age_s},
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
+            "held_late_ticks": self._held_late,
             "loop": self._loop_summary(),
             "telemetry_align": None if self.aligner is None else
             {"locked": self.aligner.locked, "shift_ms": self.phase_s * 1e3},
@@ -298,11 +301,17 @@ class Service:
         t_computed = self.clock()
         self._last_out = out
 
+        hold = False
         if self.mode == ENGAGED:
             est = out.estimate
-            if tel_age > fs.telemetry_timeout_s:
+            tel_old = tel_age > fs.telemetry_timeout_s
+            obj_old = est is None or not est.ready or est.pose_age_s > fs.object_timeout_s
+            hold = self._hold_late_tick(now - deadline, tel_old or obj_old)
+            if hold:
+                pass
+            elif tel_old:
                 self._set_mode(now, FAILSAFE, f"telemetry {tel_age:.3f} s old (timeout {fs.telemetry_timeout_s} s)")
-            elif est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
+            elif obj_old:
                 age = math.inf if est is None else est.pose_age_s
                 self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
             elif out.rel is not None and (dist := math.hypot(*raw(out.rel, "P"))) > fs.max_relative_distance_m:
@@ -310,7 +319,7 @@ class Service:
                                f"(limit {fs.max_relative_distance_m} m)")
 
         sent_at, sent = None, None
-        if self.mode == ENGAGED and out.commands is not None:
+        if self.mode == ENGAGED and out.commands is not None and not hold:
             sent = self._command_of(out.commands)
             if not _finite(sent):
                 self._nonfinite_blocked += 1
@@ -342,6 +351,21 @@ class Service:
             self.zlink.set_status(self.status(now))
         if self.recorder is not None and self.seq % KICK_EVERY == 0:
             self.recorder.kick()
+
+    def _hold_late_tick(self, lateness: float, inputs_old: bool) -> bool:
+        """Whether this engaged tick holds (sends nothing, judges no age) rather than fail safe
+        on inputs that look older than their timeout. Only a tick that starts over a period late
+        holds, and never two in a row: the daemon itself was stopped (its computer stalled), and
+        the loop, above the MAVLink reader and zenoh in priority, runs before they have read
+        what arrived meanwhile. Its newest samples are then as old as the stop even though the
+        vehicle never stopped sending; the tick after it has them (measured: SIGSTOP of the
+        daemon alone for 300 ms failed safe on "telemetry 0.303 s old" every time). ArduSub keeps
+        the last command over one tick. Samples still old on the next tick: failsafe then."""
+        hold = inputs_old and lateness > self.period and not self._held_last
+        self._held_last = hold
+        if hold:
+            self._held_late += 1
+        return hold
 
     def _manual(self) -> bool:
         return self.cfg.mavlink.command == "manual_control"

@@ -33,12 +33,12 @@ flush_interval_s = 0.5
 
 
 class Daemon:
-    def __init__(self, tmp_path):
+    def __init__(self, tmp_path, controller: str = ""):
         self.cfg, (mav, simz, self.dz) = rig_config()
         self.side = SimSide(self.cfg, mav, simz)
         self.log_dir = tmp_path / "logs"
         cfg_path = tmp_path / "relsvc.toml"
-        write_config(cfg_path, self.cfg, self.log_dir)
+        write_config(cfg_path, self.cfg, self.log_dir, controller)
         self.proc = subprocess.Popen([sys.executable, "-m", "relsvc.cli", "run", "--config", str(cfg_path)],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True)
@@ -94,6 +94,31 @@ def test_sigterm_sends_neutral_and_closes_the_log(daemon):
     assert rd.complete, rd.error
     assert "shutdown" in [e["kind"] for e in topics["/relsvc/event"]]
     assert any(t["state"] == "engaged" for t in topics["/relsvc/tick"])
+
+
+def test_a_stop_of_the_daemon_alone_is_no_telemetry_loss(tmp_path):
+    """SIGSTOP of `relsvc run` for 300 ms (its computer stalled; the vehicle went on sending):
+    the first tick after it runs before the MAVLink reader has read what arrived meanwhile, so
+    its newest sample is older than the telemetry timeout; the tick after that has the
+    backlog read and it is not. No failsafe: the telemetry never stopped. Then the vehicle
+    does go away: failsafe."""
+    import os
+    d = Daemon(tmp_path, controller="realtime_priority = 10" if os.geteuid() == 0 else "")
+    try:
+        d.engage()
+        time.sleep(1.0)
+        for _ in range(3):
+            os.kill(d.proc.pid, signal.SIGSTOP)
+            time.sleep(0.3)
+            os.kill(d.proc.pid, signal.SIGCONT)
+            time.sleep(0.5)
+            assert d.status.get("state") == "engaged", d.status
+        assert d.status["held_late_ticks"] >= 1, d.status     # the first tick after a stop held
+        d.side.sim.close()                          # the vehicle goes away
+        wait_for(lambda: d.status.get("state") == "failsafe", 3.0, "failsafe once the vehicle stops")
+        assert "telemetry" in d.status["reason"], d.status
+    finally:
+        d.close()
 
 
 def test_sigkill_leaves_a_log_readable_up_to_its_last_second(daemon):
