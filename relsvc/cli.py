@@ -135,7 +135,7 @@ def format_metrics(m: dict) -> str:
     if m.get("daemon_cpu_percent") is not None:
         lines.append(f"daemon CPU: {m['daemon_cpu_percent']:.1f} % of a core")
     for ep in m.get("failsafe_episodes", []):
-        lines.append(f"failsafe at {ep['start_s']:.2f} s for {ep['duration_s']:.2f} s: {ep['cause']}")
+        lines.append(f"failsafe at +{ep['since_start_s']:.2f} s (from the log's start) for {ep['duration_s']:.2f} s: {ep['cause']}")
     return "\n".join(lines)
 
 

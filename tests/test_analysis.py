@@ -132,6 +132,10 @@ def test_failsafe_episodes_saturation_and_loop_figures(tmp_path):
     assert lp["period_jitter_max_ms"] == pytest.approx(0.05)
     assert lp["period_jitter_p50_ms"] == pytest.approx(0.0)
     assert m["states_s"] == pytest.approx({"engaged": 1.0, "failsafe": 0.3, "ready": 0.2})
+    # the dry run's text says when, from the log's start (not the monotonic clock's)
+    from relsvc.cli import format_metrics
+    text = format_metrics(m)
+    assert "failsafe at +1.00 s (from the log's start) for 0.30 s: telemetry 0.250 s old" in text, text
 
 
 def _est(p_WB, R_WB, p_WC, v_WC=(0.0, 0.0, 0.0)):
