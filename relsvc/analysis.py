@@ -632,6 +632,9 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
     for r in ticks:
         states[r["state"]] = states.get(r["state"], 0.0) + dt
     m["states_s"] = states
+    # engaged ticks that sent nothing: the holds after a stall of the daemon (Service._hold_late_tick)
+    m["held_ticks"] = sum(1 for r in ticks if r["state"] == "engaged" and "commands" in r
+                          and r["commands"].get("sent") is None)
     est = _estimator_figures(ticks, tr)
     if est:
         m["estimator"] = est
@@ -709,7 +712,8 @@ def format_report(m: dict) -> str:
             lines.append(f"  estimate vs truth (RMS): vehicle {_f(ev['vehicle_pos_rms_mm'], '.1f')} mm, object "
                          f"{_f(ev['object_pos_rms_mm'], '.1f')} mm, relative P {_f(ev['relative_pos_rms_mm'], '.1f')} mm")
     states = ", ".join(f"{k} {v:.1f} s" for k, v in m.get("states_s", {}).items())
-    lines.append(f"  states: {states}")
+    held = m.get("held_ticks")
+    lines.append(f"  states: {states}" + (f"; {held} engaged ticks held after a stall of the daemon" if held else ""))
     eps = m.get("failsafe_episodes", [])
     lines.append(f"  failsafe episodes: {len(eps)}")
     for ep in eps:

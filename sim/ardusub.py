@@ -116,6 +116,7 @@ EARTH_R = 6378137.0
 _FRESH = {M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED}
 TRUTH_HZ = 100.0                # the true state for dry runs, at the daemon's rate
 STALL_REPORT_S = 2e-3           # a loop wake-up this late is reported to stall_sink (its normal: < 0.5 ms)
+CATCH_UP_MAX_S = 1.0            # a stall up to this long is integrated through (run()); longer: resynchronised
 
 
 @dataclass(frozen=True)
@@ -426,11 +427,15 @@ class SimArduSub:
                 break
             if now - deadline > STALL_REPORT_S and self.stall_sink is not None:
                 self._report_stall(deadline, now, sched0)
-            # catch up on missed deadlines with extra plant steps, but never more than 50 ms'
-            # worth: beyond that the sim declares an overrun and resynchronises
+            # catch up on missed deadlines with extra plant steps (the last commands held, as
+            # ArduSub holds them): a vehicle keeps moving while this machine stalls. Skipping the
+            # time froze the plant while the clock, the object and the daemon's estimator went on:
+            # after a 210 ms stall the estimate ran 116 mm ahead of the vehicle and the relative
+            # error kicked the surge command to 47 N. Only a longer stop (a debugger, SIGSTOP of
+            # seconds) is an overrun: resynchronised, counted. 400 steps cost ~11 ms here.
             k_now = int((now - t0) / period)
             n = k_now - k
-            if n > int(0.05 / period):
+            if n > int(CATCH_UP_MAX_S / period):
                 self.stats["overruns"] += 1
                 k = k_now - 1
                 n = 1

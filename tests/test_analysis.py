@@ -18,7 +18,7 @@ I3 = np.eye(3).tolist()
 
 def tick(k, *, state="engaged", P=(0.0, -5.0, -1.0), P_d=(0.0, -5.0, -1.0), R_CB=I3, R_d=I3,
          tau=(0.0,) * 6, sat=(False,) * 6, reason="", lateness_us=0.0, compute_us=100.0, t_ns=None,
-         deadline_ns=None, estimate=None, inputs=None, with_error=True):
+         deadline_ns=None, estimate=None, inputs=None, with_error=True, sent=True):
     t_ns = k * DT_NS if t_ns is None else t_ns
     r = {"seq": k, "t_ns": t_ns, "deadline_ns": t_ns if deadline_ns is None else deadline_ns,
          "state": state, "reason": reason, "reset": state != "engaged",
@@ -28,7 +28,8 @@ def tick(k, *, state="engaged", P=(0.0, -5.0, -1.0), P_d=(0.0, -5.0, -1.0), R_CB
          "timing": {"lateness_us": lateness_us, "compute_us": compute_us, "to_send_us": 200.0,
                     "sample_age_us": 5000.0},
          "commands": {"manual": [0, 0, 500, 0, 0, 0], "rc_pwm": [1500] * 6 + [65535] * 2,
-                      "motor_pwm": [1500] * 6, "saturated": list(sat), "sent": None, "sent_ok": True}}
+                      "motor_pwm": [1500] * 6, "saturated": list(sat),
+                      "sent": [0, 0, 500, 0, 0, 0] if sent else None, "sent_ok": sent}}
     if with_error:
         r["error_C"] = {"Cx_e": [0.0] * 6, "Cxdot_e": [0.0] * 6, "P": list(P), "R_CB": R_CB}
     if estimate is not None:
@@ -105,7 +106,8 @@ def test_failsafe_episodes_saturation_and_loop_figures(tmp_path):
     ticks = []
     k = 0
     for _ in range(100):                         # engaged, X saturated on every 4th tick
-        ticks.append(tick(k, sat=(k % 4 == 0, False, k % 2 == 0, False, False, False), lateness_us=50.0 * (k % 2)))
+        ticks.append(tick(k, sat=(k % 4 == 0, False, k % 2 == 0, False, False, False), lateness_us=50.0 * (k % 2),
+                          sent=k != 40))         # one tick held (sent nothing)
         k += 1
     for _ in range(30):                          # 0.3 s of failsafe
         ticks.append(tick(k, state="failsafe", reason="telemetry 0.250 s old (timeout 0.2 s)", with_error=False))
@@ -132,6 +134,8 @@ def test_failsafe_episodes_saturation_and_loop_figures(tmp_path):
     assert lp["period_jitter_max_ms"] == pytest.approx(0.05)
     assert lp["period_jitter_p50_ms"] == pytest.approx(0.0)
     assert m["states_s"] == pytest.approx({"engaged": 1.0, "failsafe": 0.3, "ready": 0.2})
+    assert m["held_ticks"] == 1
+    assert "1 engaged ticks held after a stall of the daemon" in A.format_report(m)
     # the dry run's text says when, from the log's start (not the monotonic clock's)
     from relsvc.cli import format_metrics
     text = format_metrics(m)

@@ -7,6 +7,7 @@ import sys
 import time
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from relsvc.io.recorder import LogReader
@@ -276,3 +277,38 @@ def test_the_simulators_stall_reports_say_when_another_task_kept_it_waiting(tmp_
     held, stopped = big
     assert held["waited_us"] > 0.7 * held["late_us"], held
     assert stopped["waited_us"] < 0.1 * stopped["late_us"] and stopped["ran_us"] < 0.1 * stopped["late_us"], stopped
+
+
+def test_the_simulated_vehicle_moves_on_through_a_stall_of_its_process(tmp_path):
+    """A stop of `relsvc sim` (SIGSTOP, 300 ms: what a host's pause does to it) is integrated
+    through, as the real vehicle would have moved on: its truth has a state every 10 ms across
+    the stop, computed late (lag_us) right after it, and no overrun; not a frozen plant with
+    a 300 ms hole in its time."""
+    import os
+    from relsvc import analysis as A
+    from relsvc.dryrun import free_port, start_sim
+    from relsvc.io.recorder import Recorder
+    from relsvc.tickrecord import TICK_TOPIC
+    daemon_log = tmp_path / "dry-run-x.mcap"
+    with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
+        rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
+    sim = start_sim(free_port(), free_port(), frame="vectored", noise=False, seed=1,
+                    truth_log=str(A.truth_log_path(daemon_log)))
+    try:
+        time.sleep(1.5)
+        os.kill(sim.pid, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(sim.pid, signal.SIGCONT)
+        time.sleep(0.7)
+    finally:
+        sim.send_signal(signal.SIGCONT)
+        sim.send_signal(signal.SIGTERM)
+        out, err = sim.communicate(timeout=10)
+        assert sim.returncode == 0, err
+    assert " 0 overruns" in err, err
+    truth = sorted(A.load(daemon_log).truth, key=lambda r: r["t_ns"])
+    t = np.array([r["t_ns"] for r in truth]) * 1e-9
+    assert t[-1] - t[0] > 2.0
+    assert np.diff(t).max() < 0.0101, np.diff(t).max()          # no hole in the vehicle's time
+    lag = np.array([r.get("lag_us", 0.0) for r in truth])
+    assert lag.max() > 250e3, lag.max()                          # the stop's states, computed after it
