@@ -306,9 +306,8 @@ class Service:
             est = out.estimate
             tel_old = tel_age > fs.telemetry_timeout_s
             obj_old = est is None or not est.ready or est.pose_age_s > fs.object_timeout_s
-            hold = self._hold_late_tick(now - deadline, tel_old or obj_old)
-            if hold:
-                pass
+            if self._hold_late_tick(now - deadline, tel_old or obj_old):
+                hold = True
             elif tel_old:
                 self._set_mode(now, FAILSAFE, f"telemetry {tel_age:.3f} s old (timeout {fs.telemetry_timeout_s} s)")
             elif obj_old:

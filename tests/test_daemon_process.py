@@ -74,6 +74,21 @@ class Daemon:
         self.side.close()
 
 
+def sim_beside_a_daemon_log(tmp_path):
+    """`relsvc sim` writing its truth log beside a one-tick daemon log (where a dry run puts
+    it, so that relsvc.analysis.load finds it): (the process, the daemon log's path)."""
+    from relsvc.analysis import truth_log_path
+    from relsvc.dryrun import free_port, start_sim
+    from relsvc.io.recorder import Recorder
+    from relsvc.tickrecord import TICK_TOPIC
+    daemon_log = tmp_path / "dry-run-x.mcap"
+    with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
+        rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
+    sim = start_sim(free_port(), free_port(), frame="vectored", noise=False, seed=1,
+                    truth_log=str(truth_log_path(daemon_log)))
+    return sim, daemon_log
+
+
 @pytest.fixture
 def daemon(tmp_path):
     d = Daemon(tmp_path)
@@ -153,14 +168,7 @@ def test_the_simulators_truth_log_is_found_beside_the_daemons(tmp_path):
     """`relsvc sim --truth-log` (what a dry run starts) records the true state at 100 Hz in its
     own closed log; relsvc.analysis.load reads it for the daemon's log it sits beside."""
     from relsvc.analysis import load, truth_log_path
-    from relsvc.dryrun import free_port, start_sim
-    from relsvc.io.recorder import Recorder
-    from relsvc.tickrecord import TICK_TOPIC
-    daemon_log = tmp_path / "dry-run-x.mcap"
-    with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
-        rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
-    sim = start_sim(free_port(), free_port(), frame="vectored", noise=False, seed=1,
-                    truth_log=str(truth_log_path(daemon_log)))
+    sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
     try:
         time.sleep(2.5)
     finally:
@@ -243,16 +251,9 @@ def test_the_simulators_stall_reports_say_when_another_task_kept_it_waiting(tmp_
     with almost none."""
     import os
     from relsvc import analysis as A
-    from relsvc.dryrun import free_port, start_sim
-    from relsvc.io.recorder import Recorder
-    from relsvc.tickrecord import TICK_TOPIC
     if os.geteuid() != 0:
         pytest.skip("SCHED_FIFO needs root")
-    daemon_log = tmp_path / "dry-run-x.mcap"
-    with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
-        rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
-    sim = start_sim(free_port(), free_port(), frame="vectored", noise=False, seed=1,
-                    truth_log=str(A.truth_log_path(daemon_log)))
+    sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
     cpu = max(os.sched_getaffinity(0))
     spin = ("import os, time; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10)); "
             "t = time.monotonic()\nwhile time.monotonic() - t < 0.15: pass")
@@ -286,14 +287,7 @@ def test_the_simulated_vehicle_moves_on_through_a_stall_of_its_process(tmp_path)
     a 300 ms hole in its time."""
     import os
     from relsvc import analysis as A
-    from relsvc.dryrun import free_port, start_sim
-    from relsvc.io.recorder import Recorder
-    from relsvc.tickrecord import TICK_TOPIC
-    daemon_log = tmp_path / "dry-run-x.mcap"
-    with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
-        rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
-    sim = start_sim(free_port(), free_port(), frame="vectored", noise=False, seed=1,
-                    truth_log=str(A.truth_log_path(daemon_log)))
+    sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
     try:
         time.sleep(1.5)
         os.kill(sim.pid, signal.SIGSTOP)
