@@ -74,6 +74,17 @@ class Daemon:
         self.side.close()
 
 
+def stop_for(pids, s: float) -> None:
+    """SIGSTOP the processes for s seconds (what a host's pause does to them), resumed in the
+    reverse order."""
+    import os
+    for p in pids:
+        os.kill(p, signal.SIGSTOP)
+    time.sleep(s)
+    for p in reversed(pids):
+        os.kill(p, signal.SIGCONT)
+
+
 def sim_beside_a_daemon_log(tmp_path):
     """`relsvc sim` writing its truth log beside a one-tick daemon log (where a dry run puts
     it, so that relsvc.analysis.load finds it): (the process, the daemon log's path)."""
@@ -124,9 +135,7 @@ def test_a_stop_of_the_daemon_alone_is_no_telemetry_loss(tmp_path):
         d.engage()
         time.sleep(1.0)
         for _ in range(3):
-            os.kill(d.proc.pid, signal.SIGSTOP)
-            time.sleep(0.3)
-            os.kill(d.proc.pid, signal.SIGCONT)
+            stop_for([d.proc.pid], 0.3)
             time.sleep(0.5)
             assert d.status.get("state") == "engaged", d.status
         assert d.status["held_late_ticks"] >= 1, d.status     # the first tick after a stop held
@@ -208,12 +217,8 @@ def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_pa
     sub = session.declare_subscriber(cfg.zenoh.status_key,
                                      lambda s: status.update(json.loads(s.payload.to_bytes())))
 
-    def pause(pids, s=0.15):
-        for p in pids:
-            os.kill(p, signal.SIGSTOP)
-        time.sleep(s)
-        for p in reversed(pids):
-            os.kill(p, signal.SIGCONT)
+    def pause(pids):
+        stop_for(pids, 0.15)
         time.sleep(0.6)
 
     try:
@@ -264,9 +269,7 @@ def test_the_simulators_stall_reports_say_when_another_task_kept_it_waiting(tmp_
                              text=True, timeout=30)
         assert hog.returncode == 0, hog.stderr
         time.sleep(0.5)
-        os.kill(sim.pid, signal.SIGSTOP)
-        time.sleep(0.15)
-        os.kill(sim.pid, signal.SIGCONT)
+        stop_for([sim.pid], 0.15)
         time.sleep(0.5)
     finally:
         sim.send_signal(signal.SIGCONT)
@@ -285,14 +288,11 @@ def test_the_simulated_vehicle_moves_on_through_a_stall_of_its_process(tmp_path)
     through, as the real vehicle would have moved on: its truth has a state every 10 ms across
     the stop, computed late (lag_us) right after it, and no overrun; not a frozen plant with
     a 300 ms hole in its time."""
-    import os
     from relsvc import analysis as A
     sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
     try:
         time.sleep(1.5)
-        os.kill(sim.pid, signal.SIGSTOP)
-        time.sleep(0.3)
-        os.kill(sim.pid, signal.SIGCONT)
+        stop_for([sim.pid], 0.3)
         time.sleep(0.7)
     finally:
         sim.send_signal(signal.SIGCONT)
