@@ -109,6 +109,18 @@ def percentile_sorted(vals: list, q: float) -> float:
     return vals[lo] + (vals[hi] - vals[lo]) * (pos - lo)
 
 
+def holds_late_tick(lateness_s: float, period_s: float, inputs_old: bool, held_last: bool) -> bool:
+    """Whether an engaged tick holds (sends nothing, judges no age) rather than fail safe on
+    inputs that look older than their timeout. Only a tick that starts over a period late
+    holds, and never two in a row: the daemon itself was stopped (its computer stalled), and
+    the loop, above the MAVLink reader and zenoh in priority, runs before they have read what
+    arrived meanwhile. Its newest samples are then as old as the stop even though the vehicle
+    never stopped sending; the tick after it has them (measured: SIGSTOP of the daemon alone
+    for 300 ms failed safe on "telemetry 0.303 s old" every time). ArduSub keeps the last
+    command over one tick. Samples still old on the next tick: failsafe then."""
+    return inputs_old and lateness_s > period_s and not held_last
+
+
 class Service:
     """The daemon's loop around a MAVLink link, a zenoh link and a recorder (any may be absent
     in tests: recorder None records nothing). `params` is the StepParams built from the config."""
@@ -352,15 +364,7 @@ class Service:
             self.recorder.kick()
 
     def _hold_late_tick(self, lateness: float, inputs_old: bool) -> bool:
-        """Whether this engaged tick holds (sends nothing, judges no age) rather than fail safe
-        on inputs that look older than their timeout. Only a tick that starts over a period late
-        holds, and never two in a row: the daemon itself was stopped (its computer stalled), and
-        the loop, above the MAVLink reader and zenoh in priority, runs before they have read
-        what arrived meanwhile. Its newest samples are then as old as the stop even though the
-        vehicle never stopped sending; the tick after it has them (measured: SIGSTOP of the
-        daemon alone for 300 ms failed safe on "telemetry 0.303 s old" every time). ArduSub keeps
-        the last command over one tick. Samples still old on the next tick: failsafe then."""
-        hold = inputs_old and lateness > self.period and not self._held_last
+        hold = holds_late_tick(lateness, self.period, inputs_old, self._held_last)
         self._held_last = hold
         if hold:
             self._held_late += 1

@@ -3,6 +3,7 @@ module publishing the object's pose on zenoh, and the daemon's real links and lo
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 import time
@@ -76,23 +77,26 @@ class Rig:
     """SimSide plus the daemon's real links and loop, the loop on a thread of its own."""
 
     def __init__(self, tmp_path=None, *, record: bool = True, sim_cfg: dict | None = None,
-                 cfg_changes=None):
+                 cfg_changes=None, loop: bool = True):
         cfg, (self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port) = rig_config(cfg_changes)
         self.cfg = cfg
         self.ticks: list = []               # (now, mode, oldest telemetry rx time) per tick
         self.position_rx: list = []         # (now, arrival of the newest LOCAL_POSITION_NED) per tick
+        self.pose_ages: list = []           # the object estimate's pose age per tick (inf: not ready)
         self._closed = False
         self.side = SimSide(cfg, self.mav_port, self.sim_zenoh_port, sim_cfg)
         self.sim, self.zs = self.side.sim, self.side.zs
         self.link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
-        self.zlink = wait_for(self._open_zenoh, 5.0, "the daemon's zenoh session")
+        self.zlink = wait_for(self._open_zenoh, 30.0, "the daemon's zenoh session")
         self.recorder = None
         if record:
             self.log_path = tmp_path / "rig.mcap"
             self.recorder = Recorder(self.log_path, topics={TICK_TOPIC: TICK_SCHEMA}, config=cfg.to_dict())
         self.svc = Service(cfg, step_params(cfg), self.link, self.zlink, self.recorder)
-        self.thread = threading.Thread(target=self.svc.run, kwargs={"on_tick": self._on_tick}, daemon=True)
-        self.thread.start()
+        self.thread = None
+        if loop:        # else the test drives svc.tick itself, on a clock it chooses (drive())
+            self.thread = threading.Thread(target=self.svc.run, kwargs={"on_tick": self._on_tick}, daemon=True)
+            self.thread.start()
 
     def _open_zenoh(self):
         try:
@@ -113,29 +117,51 @@ class Rig:
         att, pos = svc.link.attitude, svc.link.position
         self.ticks.append((now, svc.mode, None if att is None or pos is None else min(att.t_rx, pos.t_rx)))
         self.position_rx.append((now, None if pos is None else pos.t_rx))
+        out = svc._last_out
+        est = None if out is None else out.estimate
+        self.pose_ages.append(None if est is None else est.pose_age_s if est.ready else math.inf)
+
+    def drive(self, until, timeout: float, what: str = "condition") -> None:
+        """Without the loop thread (loop=False): tick on time, every period by the real clock,
+        until `until()` holds; a tick's lateness is then what the test gives it, not the machine's."""
+        end = time.monotonic() + timeout
+        while not until():
+            if time.monotonic() > end:
+                raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            now = time.monotonic()
+            self.svc.tick(now, now)
+            self._on_tick(self.svc, now)
+            time.sleep(self.svc.period)
+
+    def ticks_since(self, mode: str) -> int:
+        """How many ticks the rig has recorded (all of _on_tick done) since the first in `mode`."""
+        n = len(self.pose_ages)         # appended last in _on_tick
+        first = next((k for k in range(n) if self.ticks[k][1] == mode), None)
+        return 0 if first is None else n - first
 
     def command(self, cmd: dict) -> dict:
         return send_command(self.cfg, self.daemon_zenoh_port, cmd)
 
-    def ready(self, timeout: float = 10.0) -> None:
+    def ready(self, timeout: float = 30.0) -> None:
         wait_for(lambda: self.svc.mode == "ready", timeout, "state ready")
         wait_for(lambda: self.svc._last_out is not None and self.svc._last_out.estimate is not None
                  and self.svc._last_out.estimate.ready, timeout, "an object estimate")
 
-    def arm_and_engage(self, timeout: float = 10.0) -> None:
+    def arm_and_engage(self, timeout: float = 30.0) -> None:
         self.ready(timeout)
         self.link.set_mode("MANUAL")
         self.link.arm()
         reply = self.command({"cmd": "engage"})
         assert reply["accepted"], reply
-        wait_for(lambda: self.svc.mode == "engaged", 3.0, f"engaged (events {self.svc.events[-3:]})")
+        wait_for(lambda: self.svc.mode == "engaged", 30.0, f"engaged (events {self.svc.events[-3:]})")
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
         self.svc.stop()
-        self.thread.join(5.0)
+        if self.thread is not None:
+            self.thread.join(5.0)
         self.zlink.close()
         self.link.close()
         if self.recorder is not None:

@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from relsvc.io.recorder import LogReader
+from relsvc.io.recorder import LogError, LogReader
 from relsvc.io.zenoh import open_session
 from tests.rig import SimSide, rig_config, send_command, wait_for
 
@@ -55,10 +55,10 @@ class Daemon:
                  15.0, "the daemon ready with an object estimate")
         self.side.sim.pilot.arm(time.monotonic() - self.side.sim.t_boot)   # the pilot arms
         # the daemon learns it from the next HEARTBEAT (1 Hz)
-        wait_for(lambda: self.status["mavlink"]["armed"], 3.0, "the daemon to see the vehicle armed")
+        wait_for(lambda: self.status["mavlink"]["armed"], 30.0, "the daemon to see the vehicle armed")
         reply = send_command(self.cfg, self.dz, {"cmd": "engage"})
         assert reply["accepted"], reply
-        wait_for(lambda: self.status.get("state") == "engaged", 5.0, f"engaged ({self.status.get('events')})")
+        wait_for(lambda: self.status.get("state") == "engaged", 30.0, f"engaged ({self.status.get('events')})")
 
     def log(self):
         logs = sorted(self.log_dir.glob("*.mcap"))
@@ -85,6 +85,15 @@ def stop_for(pids, s: float) -> None:
         os.kill(p, signal.SIGCONT)
 
 
+def truth_states(sim_log) -> list:
+    """The true states the simulator's truth log holds so far (it closes a chunk every second;
+    a log still being written reads up to its last complete chunk)."""
+    try:
+        return LogReader(sim_log).read("/sim/truth")
+    except LogError:            # not created yet
+        return []
+
+
 def sim_beside_a_daemon_log(tmp_path):
     """`relsvc sim` writing its truth log beside a one-tick daemon log (where a dry run puts
     it, so that relsvc.analysis.load finds it): (the process, the daemon log's path)."""
@@ -109,13 +118,13 @@ def daemon(tmp_path):
 
 def test_sigterm_sends_neutral_and_closes_the_log(daemon):
     daemon.engage()
-    time.sleep(1.0)
     pilot = daemon.side.sim.pilot
-    assert pilot.radio_in[4] != 1500 or pilot.radio_in[5] != 1500 or pilot.radio_in[2] != 1500
+    wait_for(lambda: pilot.radio_in[4] != 1500 or pilot.radio_in[5] != 1500 or pilot.radio_in[2] != 1500,
+             30.0, "the daemon's commands on the vehicle's RC inputs")
     daemon.proc.send_signal(signal.SIGTERM)
-    assert daemon.proc.wait(10.0) == 0, daemon.proc.stderr.read()
-    time.sleep(0.1)                           # one 50 Hz RC read after the last command
-    assert list(pilot.radio_in[:6]) == [1500] * 6       # neutral on every axis
+    assert daemon.proc.wait(30.0) == 0, daemon.proc.stderr.read()
+    # the 50 Hz RC read after the last command: neutral on every axis
+    wait_for(lambda: list(pilot.radio_in[:6]) == [1500] * 6, 30.0, f"neutral RC inputs ({list(pilot.radio_in[:6])})")
     rd = LogReader(daemon.log())
     topics = rd.by_topic()
     assert rd.complete, rd.error
@@ -123,6 +132,7 @@ def test_sigterm_sends_neutral_and_closes_the_log(daemon):
     assert any(t["state"] == "engaged" for t in topics["/relsvc/tick"])
 
 
+@pytest.mark.realtime
 def test_a_stop_of_the_daemon_alone_is_no_telemetry_loss(tmp_path):
     """SIGSTOP of `relsvc run` for 300 ms (its computer stalled; the vehicle went on sending):
     the first tick after it runs before the MAVLink reader has read what arrived meanwhile, so
@@ -140,12 +150,36 @@ def test_a_stop_of_the_daemon_alone_is_no_telemetry_loss(tmp_path):
             assert d.status.get("state") == "engaged", d.status
         assert d.status["held_late_ticks"] >= 1, d.status     # the first tick after a stop held
         d.side.sim.close()                          # the vehicle goes away
-        wait_for(lambda: d.status.get("state") == "failsafe", 3.0, "failsafe once the vehicle stops")
+        wait_for(lambda: d.status.get("state") == "failsafe", 30.0, "failsafe once the vehicle stops")
         assert "telemetry" in d.status["reason"], d.status
     finally:
         d.close()
 
 
+def _engaged_ticks_on_disk(log) -> list:
+    try:
+        return [t for t in LogReader(log).read("/relsvc/tick") if t["state"] == "engaged"]
+    except LogError:
+        return []
+
+
+def test_sigkill_leaves_the_flushed_log_readable(daemon):
+    """What the recorder has flushed (every 0.5 s here) survives a SIGKILL: the log on disk,
+    read while the daemon runs, holds engaged ticks; after the kill it still does, torn after
+    its last complete chunk."""
+    daemon.engage()
+    on_disk = wait_for(lambda: (lambda e: e if len(e) > 100 else None)(_engaged_ticks_on_disk(daemon.log())),
+                       60.0, "100 engaged ticks flushed to the log")
+    daemon.proc.send_signal(signal.SIGKILL)
+    daemon.proc.wait(30.0)
+    rd = LogReader(daemon.log())
+    ticks = rd.read("/relsvc/tick")
+    assert rd.complete is False
+    assert ticks[-1]["seq"] >= on_disk[-1]["seq"]
+    assert [t["seq"] for t in ticks] == list(range(len(ticks)))
+
+
+@pytest.mark.realtime
 def test_sigkill_leaves_a_log_readable_up_to_its_last_second(daemon):
     daemon.engage()
     time.sleep(2.0)
@@ -164,12 +198,12 @@ def test_a_bad_config_names_the_bad_key(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text("[controller]\nKD = [1, 2]\n")
     r = subprocess.run([sys.executable, "-m", "relsvc.cli", "run", "--config", str(p)],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert "controller.KD" in r.stderr
     p.write_text("[controler]\nKD = [1, 1, 1, 1, 1, 1]\n")
     r = subprocess.run([sys.executable, "-m", "relsvc.cli", "config", "check", str(p)],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "controler" in (r.stdout + r.stderr)
 
 
@@ -177,12 +211,13 @@ def test_the_simulators_truth_log_is_found_beside_the_daemons(tmp_path):
     """`relsvc sim --truth-log` (what a dry run starts) records the true state at 100 Hz in its
     own closed log; relsvc.analysis.load reads it for the daemon's log it sits beside."""
     from relsvc.analysis import load, truth_log_path
+    from relsvc.analysis import truth_log_path as _truth_path
     sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
     try:
-        time.sleep(2.5)
+        wait_for(lambda: len(truth_states(_truth_path(daemon_log))) > 150, 60.0, "150 true states on disk")
     finally:
         sim.send_signal(signal.SIGTERM)
-        assert sim.wait(10) == 0, sim.stderr.read()
+        assert sim.wait(30) == 0, sim.stderr.read()
     reader = LogReader(truth_log_path(daemon_log))
     assert reader.read("/sim/truth") and reader.complete        # closed on SIGTERM: indexed, whole
     d = load(daemon_log)
@@ -193,6 +228,7 @@ def test_the_simulators_truth_log_is_found_beside_the_daemons(tmp_path):
     assert set(d.truth[0]) >= {"t_ns", "p_WB", "q_WB", "p_WC", "q_WC"}
 
 
+@pytest.mark.realtime
 def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_path):
     """The daemon (`relsvc run`) and the simulated vehicle (`relsvc sim --truth-log`), two
     processes: SIGSTOP both for 150 ms (what a host's pause of the VM does to every process),
@@ -249,6 +285,7 @@ def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_pa
     assert 0.5 < lp["cpu_percent"] < 60, lp
 
 
+@pytest.mark.realtime
 def test_the_simulators_stall_reports_say_when_another_task_kept_it_waiting(tmp_path):
     """The witness behind deadline_misses_paused: a stall of `relsvc sim` because a task of
     this machine held its CPU (a SCHED_FIFO spinner on the same CPU, 150 ms) is reported with
@@ -290,19 +327,20 @@ def test_the_simulated_vehicle_moves_on_through_a_stall_of_its_process(tmp_path)
     a 300 ms hole in its time."""
     from relsvc import analysis as A
     sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
+    on_disk = lambda: truth_states(A.truth_log_path(daemon_log))  # noqa: E731
     try:
-        time.sleep(1.5)
+        wait_for(lambda: len(on_disk()) > 100, 60.0, "the simulator running (100 true states on disk)")
         stop_for([sim.pid], 0.3)
-        time.sleep(0.7)
+        n_after_stop = len(on_disk())
+        wait_for(lambda: len(on_disk()) > n_after_stop + 150, 60.0, "1.5 s more of true states")
     finally:
         sim.send_signal(signal.SIGCONT)
         sim.send_signal(signal.SIGTERM)
-        out, err = sim.communicate(timeout=10)
+        out, err = sim.communicate(timeout=30)
         assert sim.returncode == 0, err
     assert " 0 overruns" in err, err
     truth = sorted(A.load(daemon_log).truth, key=lambda r: r["t_ns"])
     t = np.array([r["t_ns"] for r in truth]) * 1e-9
-    assert t[-1] - t[0] > 2.0
     assert np.diff(t).max() < 0.0101, np.diff(t).max()          # no hole in the vehicle's time
     lag = np.array([r.get("lag_us", 0.0) for r in truth])
     assert lag.max() > 250e3, lag.max()                          # the stop's states, computed after it

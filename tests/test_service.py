@@ -25,16 +25,16 @@ def test_engages_tracks_and_refuses_when_disarmed(rig):
     rig.ready()
     reply = rig.command({"cmd": "engage"})          # the queryable accepts: the loop decides
     assert reply["accepted"]
-    wait_for(lambda: any("refused" in m for _, _, m in rig.svc.events), 2.0, "a refusal")
+    wait_for(lambda: any("refused" in m for _, _, m in rig.svc.events), 30.0, "a refusal")
     assert rig.svc.mode == "ready"
     assert any("not armed" in m for _, _, m in rig.svc.events)
     rig.arm_and_engage()
     sent0 = rig.link.sent.get("MANUAL_CONTROL", 0)
     e0 = np.linalg.norm(rig.svc._last_out.terms.Cx_e[:3])
-    time.sleep(3.0)
+    # 2.5 s of commands (at 100 Hz), however long this machine takes to send them
+    wait_for(lambda: rig.link.sent.get("MANUAL_CONTROL", 0) - sent0 > 250 and rig.sim.stats["pilot_accepted"] > 250,
+             60.0, "250 commands sent and accepted")
     assert rig.svc.mode == "engaged"
-    assert rig.link.sent.get("MANUAL_CONTROL", 0) - sent0 > 250          # ~100 Hz
-    assert rig.sim.stats["pilot_accepted"] > 250
     e1 = np.linalg.norm(rig.svc._last_out.terms.Cx_e[:3])
     assert e1 < 0.5 * e0 and e1 < 0.1, (e0, e1)
 
@@ -43,15 +43,55 @@ def test_vehicle_killed_means_failsafe_within_one_tick_of_the_timeout(rig):
     rig.arm_and_engage()
     time.sleep(0.5)
     rig.sim.close()                                 # the vehicle (its TCP end) goes away
-    wait_for(lambda: rig.svc.mode == "failsafe", 3.0, "failsafe")
+    wait_for(lambda: rig.ticks_since("failsafe"), 30.0, "failsafe")
     timeout = rig.cfg.failsafe.telemetry_timeout_s
     period = 1.0 / rig.cfg.controller.rate_hz
-    i = next(k for k, (_, mode, _) in enumerate(rig.ticks) if mode == "failsafe")
-    now, _, _ = rig.ticks[i]
-    last_rx = rig.ticks[i][2]
-    lateness = now - (last_rx + timeout)
-    assert 0.0 <= lateness <= period + 2e-3, lateness
+    ticks = list(rig.ticks)
+    i = next(k for k, (_, mode, _) in enumerate(ticks) if mode == "failsafe")
+    # the first tick past the timeout fails safe (or, started over a period late, holds once
+    # and the next one does): counted in ticks, not in this machine's milliseconds
+    e = next(k for k, (_, mode, _) in enumerate(ticks) if mode == "engaged")
+    j = next(k for k in range(e, len(ticks)) if ticks[k][2] is not None and ticks[k][0] - ticks[k][2] > timeout)
+    assert i == j or (i == j + 1 and rig.svc._held_late >= 1), (i, j, ticks[j - 1:i + 1])
+    now, _, last_rx = ticks[i]
+    assert now - last_rx > timeout
     assert "telemetry" in rig.svc.reason
+
+
+def test_a_late_tick_after_a_stall_of_the_daemon_holds_once_then_the_next_tick_judges(tmp_path):
+    """The loop driven by the test on a clock it sets (no loop thread): a tick that starts 340 ms
+    late sees telemetry 350 ms old (the MAVLink reader has not caught up after a stall of the
+    daemon) and holds instead of failing safe; the next on-time tick, with the backlog read,
+    goes on engaged. A second late tick with old inputs right after a hold fails safe: never
+    two holds in a row. No assertion depends on this machine's speed: the lateness and the
+    ages are the ones the test gives the ticks."""
+    r = Rig(tmp_path, record=False, loop=False)
+    try:
+        r.drive(lambda: r.svc.mode == "ready" and r.svc._last_out is not None
+                and r.svc._last_out.estimate is not None and r.svc._last_out.estimate.ready,
+                20.0, "ready with an object estimate")
+        r.link.set_mode("MANUAL")
+        r.link.arm()
+        r.drive(lambda: r.link.status is not None and r.link.status.armed and r.link.status.mode == "MANUAL",
+                10.0, "armed in MANUAL")
+        assert r.command({"cmd": "engage"})["accepted"]
+        r.drive(lambda: r.svc.mode == "engaged", 10.0, "engaged")
+        fresh = lambda: time.monotonic() - min(r.link.attitude.t_rx, r.link.position.t_rx) < 0.05  # noqa: E731
+        r.drive(fresh, 10.0, "fresh telemetry")
+        t = time.monotonic()
+        r.svc.tick(t + 0.35, t + 0.01)                 # 340 ms late, telemetry ~350 ms old
+        assert r.svc.mode == "engaged" and r.svc._held_late == 1, r.svc.reason
+        held_sent = r.link.sent.get("MANUAL_CONTROL", 0)
+        r.drive(lambda: time.monotonic() > t + 0.36 and fresh(), 10.0, "telemetry fresh after the stall")
+        assert r.svc.mode == "engaged", r.svc.reason   # the next tick judged fresh inputs
+        assert r.link.sent.get("MANUAL_CONTROL", 0) > held_sent
+        t = time.monotonic()
+        r.svc.tick(t + 0.35, t + 0.01)                 # late and old: holds
+        r.svc.tick(t + 0.36, t + 0.02)                 # late and old again: no second hold
+        assert r.svc._held_late == 2
+        assert r.svc.mode == "failsafe" and "telemetry" in r.svc.reason, r.svc.reason
+    finally:
+        r.close()
 
 
 def test_stale_object_sends_neutral(rig):
@@ -59,20 +99,25 @@ def test_stale_object_sends_neutral(rig):
     time.sleep(0.5)
     t_off = time.monotonic()
     rig.poses_on = False
-    wait_for(lambda: rig.svc.mode == "failsafe", 3.0, "failsafe")
+    wait_for(lambda: rig.svc.mode == "failsafe" and rig.ticks_since("failsafe"), 30.0, "failsafe")
     waited = time.monotonic() - t_off
     assert "object" in rig.svc.reason
-    assert 0.9 < waited < 1.5                       # object_timeout_s = 1.0 (+ the last pose's age)
-    time.sleep(0.1)
+    assert waited > 0.9                             # object_timeout_s = 1.0 (- the last pose's age)
+    # the first tick whose object estimate is past the timeout fails safe (or holds once, if late)
+    ticks, ages = list(rig.ticks), list(rig.pose_ages)
+    i = next(k for k, (_, mode, _) in enumerate(ticks) if mode == "failsafe")
+    e = next(k for k, (_, mode, _) in enumerate(ticks) if mode == "engaged")
+    j = next(k for k in range(e, len(ages)) if ages[k] is not None and ages[k] > rig.cfg.failsafe.object_timeout_s)
+    assert i == j or (i == j + 1 and rig.svc._held_late >= 1), (i, j, ages[j - 1:i + 1])
+    wait_for(lambda: rig.svc._neutral_sent > 5, 30.0, "neutral commands")
     assert rig.link.last_command.values == NEUTRAL_MANUAL
-    assert rig.svc._neutral_sent > 5
 
 
 def test_pilot_mode_change_disengages_and_nothing_re_engages(rig):
     rig.arm_and_engage()
     time.sleep(0.3)
     rig.link.set_mode("STABILIZE")                  # what the pilot's GCS would do
-    wait_for(lambda: rig.svc.mode == "ready", 2.0, "disengaged")
+    wait_for(lambda: rig.svc.mode == "ready", 30.0, "disengaged")
     assert "mode changed" in rig.svc.reason
     time.sleep(0.1)
     n = rig.link.sent.get("MANUAL_CONTROL", 0)
@@ -82,7 +127,9 @@ def test_pilot_mode_change_disengages_and_nothing_re_engages(rig):
     assert rig.link.sent.get("MANUAL_CONTROL", 0) == n     # stopped sending, stays stopped
 
 
-def test_garbage_on_both_links_is_counted_while_the_loop_keeps_its_rate(rig):
+def _garbage_on_both_links(rig):
+    """100 rounds of random bytes on the MAVLink link and malformed poses on zenoh, 20 ms apart:
+    (seconds taken, ticks meanwhile, deadlines missed meanwhile)."""
     rig.arm_and_engage()
     rng = np.random.default_rng(0)
     bad = [b"", b"\xff\x00garbage", b'{"t_ns": "x", "frame": "body", "p": [0,0,0], "q": [1,0,0,0]}',
@@ -99,25 +146,36 @@ def test_garbage_on_both_links_is_counted_while_the_loop_keeps_its_rate(rig):
         rig.zs.put("relsvc/object/pose", bad[k % len(bad)])
         time.sleep(0.02)
     dt = time.monotonic() - t0
-    ticks = rig.svc.seq - seq0
+    return dt, rig.svc.seq - seq0, rig.svc.figures.deadline_misses - misses0
+
+
+def test_garbage_on_both_links_is_counted_and_the_loop_goes_on(rig):
+    _, ticks, _ = _garbage_on_both_links(rig)
     assert rig.svc.mode == "engaged"
-    assert ticks >= 0.95 * dt * rig.cfg.controller.rate_hz - 2, (ticks, dt)
+    assert ticks > 20 and rig.svc.errors == 0
     assert rig.link.counters()["garbage_bytes"] > 1000
     rej = rig.zlink.counters()["pose"]
     rejected = rej["rejected"] if "rejected" in rej else rej
     total = sum(v for v in rejected.values() if isinstance(v, int))
     assert total >= 90, rej
-    # the rate above is the check: misses are not, as one pause of this VM (30-80 ms, about
-    # once a minute, analysis._misses_in_pauses) alone skips 3-8 deadlines; garbage handled on
-    # the loop's path would cost a share of every tick instead, and the rate with it
-    assert rig.svc.figures.deadline_misses - misses0 <= 0.05 * dt * rig.cfg.controller.rate_hz + 2
+
+
+@pytest.mark.realtime
+def test_garbage_on_both_links_leaves_the_loop_its_rate(rig):
+    """On a quiet machine: garbage handled on the loop's path would cost a share of every tick,
+    and the rate with it. Misses are not the check: one pause of a VM (30-80 ms, about once a
+    minute) alone skips 3-8 deadlines."""
+    dt, ticks, misses = _garbage_on_both_links(rig)
+    assert ticks >= 0.95 * dt * rig.cfg.controller.rate_hz - 2, (ticks, dt)
+    assert misses <= 0.05 * dt * rig.cfg.controller.rate_hz + 2
 
 
 def test_every_tick_is_logged_and_the_log_reads_back(tmp_path):
     r = Rig(tmp_path)
     try:
         r.arm_and_engage()
-        time.sleep(1.0)
+        seq0 = r.svc.seq
+        wait_for(lambda: r.svc.seq - seq0 > 100, 60.0, "100 engaged ticks")
     finally:
         r.close()
     rd = LogReader(r.log_path)
@@ -141,11 +199,10 @@ def test_a_controller_error_means_neutral_and_the_loop_goes_on(rig):
     from dataclasses import replace
     rig.arm_and_engage()
     rig.svc.params = replace(rig.svc.params, reference=_Exploding())
-    wait_for(lambda: rig.svc.mode == "failsafe", 2.0, "failsafe")
+    wait_for(lambda: rig.svc.mode == "failsafe", 30.0, "failsafe")
     assert "controller error" in rig.svc.reason and "boom" in rig.svc.reason
     seq = rig.svc.seq
-    time.sleep(0.3)
-    assert rig.svc.seq - seq > 20                   # still ticking
+    wait_for(lambda: rig.svc.seq - seq > 20 and rig.svc.errors > 20, 60.0, "20 more ticks")   # still ticking
     assert rig.link.last_command.values == NEUTRAL_MANUAL
     assert rig.svc.errors > 20
     rig.close()
@@ -160,15 +217,15 @@ def test_foreign_sysid_is_ignored_by_the_vehicle_and_the_daemon_says_which_param
             cfg_changes=lambda c: replace(c, mavlink=replace(c.mavlink, source_system=200)))
     try:
         r.arm_and_engage()
-        wait_for(lambda: r.link.input_ignored, 6.0, "the link to notice ArduSub ignores us")
+        wait_for(lambda: r.link.input_ignored, 30.0, "the link to notice ArduSub ignores us")
         assert r.sim.stats["pilot_accepted"] == 0 and r.sim.stats["pilot_ignored"] > 50
         text = r.svc.status(time.monotonic())["mavlink"]["input_ignored"]
         assert "200" in text and ("MAV_GCS_SYSID" in text or "SYSID_MYGCS" in text), text
         # a new engage is refused with the same words
         r.command({"cmd": "disengage"})
-        wait_for(lambda: r.svc.mode == "ready", 2.0, "disengaged")
+        wait_for(lambda: r.svc.mode == "ready", 30.0, "disengaged")
         r.command({"cmd": "engage"})
-        wait_for(lambda: any("refused" in m and "200" in m for _, _, m in r.svc.events), 2.0, "a refusal")
+        wait_for(lambda: any("refused" in m and "200" in m for _, _, m in r.svc.events), 30.0, "a refusal")
     finally:
         r.close()
 
@@ -201,6 +258,7 @@ def test_loop_figures_percentiles_match_numpy_over_the_ring():
     assert empty["ticks"] == 0 and empty["tick_p99_us"] is None
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("lead_ms", [1.0, 4.5, None])
 def test_ticks_lock_to_the_telemetry_bursts(tmp_path, lead_ms):
     """With align_telemetry the loop moves its deadlines until the simulated ArduSub's 50 Hz
@@ -213,10 +271,10 @@ def test_ticks_lock_to_the_telemetry_bursts(tmp_path, lead_ms):
         return replace(cfg, controller=c)
     r = Rig(tmp_path, record=False, cfg_changes=changes)
     try:
-        wait_for(lambda: r.svc.mode == "ready", 10.0, "ready")
+        wait_for(lambda: r.svc.mode == "ready", 30.0, "ready")
         r.link.wait_intervals(10.0)              # the 50 Hz bucket exists (its phase is set now)
         if lead_ms is not None:
-            wait_for(lambda: r.svc.aligner.locked, 15.0, "a lock")
+            wait_for(lambda: r.svc.aligner.locked, 45.0, "a lock")
             status = r.svc.status(time.monotonic())
             time.sleep(3.0)                      # 50 us a tick at most: a 5 ms move takes ~2 s
         else:

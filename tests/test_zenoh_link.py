@@ -17,7 +17,7 @@ from test_zenoh_decode import ros_bytes
 from relsvc.dryrun import free_port
 from tests.waits import poll
 
-TIMEOUT = 5.0
+TIMEOUT = 30.0
 
 
 def wait_until(pred, timeout=TIMEOUT, step=0.01):
