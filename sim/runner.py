@@ -16,6 +16,7 @@ from relsvc.core.step import StepInputs, StepParams, VehicleState, initial_state
 from relsvc.core.so3 import euler_to_R, rotation_angle
 
 from .ocean import DriftingObject, current_toward
+from .plant import PlantSpec
 from .sensors import Sensors
 from .vehicle import Plant, VehicleParams
 
@@ -33,6 +34,17 @@ class Scenario:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     sensing: Any = None     # None: the controller sees the truth; sensors.SensingConfig: it sees samples
     actuators: Any = None   # None: ideal actuation; thrusters.ChainSpec: pilot input -> mixing -> T200s
+    # the body wrench acting on the plant is authority * the actuation's (per axis X Y Z K M N)
+    authority: tuple = (1.0,) * 6
+
+    @staticmethod
+    def of_plant(plant: PlantSpec, *, actuated: bool, command_mode: str = "manual_control",
+                 **kw) -> "Scenario":
+        """The scenario flown by `plant` (sim/plant.py): its body, current and authority, and
+        (`actuated`) its actuator chain, commanded with the controller's `command_mode`."""
+        return Scenario(vehicle=plant.vehicle_params(), current_W_m_s=plant.current_W_mps,
+                        actuators=plant.chain_spec(command_mode) if actuated else None,
+                        authority=plant.authority, **kw)
 
 
 @dataclass
@@ -63,6 +75,7 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
     plant.set_state(sc.vehicle_p0_m, euler_to_R(*sc.vehicle_euler0_rad), np.zeros(6))
     n = int(round(sc.duration_s / sc.control_dt_s))
     dt = sc.control_dt_s
+    auth = tuple(float(a) for a in sc.authority)
     state = initial_state(params)
     out = {k: [] for k in ("pos_err", "R_CB", "R_d", "tau_req", "tau_body", "p_WB", "p_WC", "P_d")}
     sensors = None if sc.sensing is None else Sensors(sc.sensing)
@@ -111,8 +124,9 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
         out["p_WC"].append(obj.p_WC)
         out["P_d"].append(o.ref.P_d)
         if chain is None:
-            out["tau_body"].append(o.tau_applied)
-            plant.advance(o.tau_applied, dt)
+            w = [a * x for a, x in zip(auth, o.tau_applied)]
+            out["tau_body"].append(np.array(w))
+            plant.advance(w, dt)
         else:
             # commands -> sim.pilot -> 50 Hz read -> mixing -> T200 + lag, at the plant's sub-step
             cm = o.commands
@@ -122,7 +136,7 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
                 chain.send_manual_control(t, *cm.manual)
             acc = [0.0] * 6
             for j in range(n_sub):
-                w = chain.advance(t + j * h_sub, h_sub)
+                w = [a * x for a, x in zip(auth, chain.advance(t + j * h_sub, h_sub))]
                 plant.advance(w, h_sub)
                 acc = [a + b for a, b in zip(acc, w)]
             out["tau_body"].append(np.array(acc) / n_sub)

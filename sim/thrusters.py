@@ -17,6 +17,8 @@ import math
 from operator import mul as _mul
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from .pilot import r32
 
 # the vehicle's facts (thruster layout, T200 table) are shared with the daemon's allocation
@@ -51,10 +53,15 @@ class T200:
     limits: bool = True
 
     @staticmethod
-    def at_voltage(voltage: float = 16.0, *, dead_band: bool = True, limits: bool = True) -> "T200":
+    def at_voltage(voltage: float = 16.0, *, dead_band: bool = True, limits: bool = True,
+                   dead_zone_us: float | None = None) -> "T200":
+        """The published curve at `voltage`; `dead_zone_us` (None: the table's own band)
+        replaces its zero-thrust band by 1500 +- dead_zone_us (with_dead_zone)."""
         pwm, F = t200_curve_at(voltage)
         if not dead_band:
             pwm, F = close_dead_band(pwm, F)
+        elif dead_zone_us is not None:
+            pwm, F = with_dead_zone(pwm, F, dead_zone_us)
         return T200(tuple(float(p) for p in pwm), tuple(float(f) for f in F), limits)
 
     def __post_init__(self):
@@ -83,6 +90,62 @@ class T200:
                     hi = mid
             i = lo
         return F[i] + (F[i + 1] - F[i]) * (pwm - p[i]) / (p[i + 1] - p[i])
+
+
+def zero_band_us(pwm_us, thrust_N) -> tuple[float, float]:
+    """(below, above): how far the curve's zero-thrust band reaches below and above 1500 us
+    (the published 16 V curve: 28 and 28, 1472-1528 us; other voltages are asymmetric)."""
+    pwm = np.asarray(pwm_us, float)
+    F = np.asarray(thrust_N, float)
+    i = int(np.argmin(np.abs(pwm - 1500.0)))
+    if pwm[i] != 1500.0 or F[i] != 0.0:
+        raise ValueError("the curve has no zero-thrust point at 1500 us")
+    lo = hi = i
+    while lo > 0 and F[lo - 1] == 0.0:
+        lo -= 1
+    while hi < len(F) - 1 and F[hi + 1] == 0.0:
+        hi += 1
+    return 1500.0 - pwm[lo], pwm[hi] - 1500.0
+
+
+def with_dead_zone(pwm_us, thrust_N, half_width_us: float) -> tuple[np.ndarray, np.ndarray]:
+    """The curve with its zero-thrust band replaced by 1500 +- half_width_us: each side's
+    active part is stretched (or shrunk) linearly between the new band edge and its end
+    (1100 / 1900 us), so that full thrust stays at the ends. A half width equal to the band's
+    own on both sides returns the same curve."""
+    if not 0.0 <= half_width_us < 400.0:
+        raise ValueError(f"dead zone half width {half_width_us} us outside 0..400")
+    pwm = np.asarray(pwm_us, float)
+    F = np.asarray(thrust_N, float)
+    below, above = zero_band_us(pwm, F)
+    lo, hi = 1500.0 - below, 1500.0 + above
+    a, b = 1500.0 - half_width_us, 1500.0 + half_width_us
+    neg, pos = pwm < lo, pwm > hi
+    p0, p1 = pwm[0], pwm[-1]
+    new_neg = a - (lo - pwm[neg]) * ((a - p0) / (lo - p0))
+    new_pos = b + (pwm[pos] - hi) * ((p1 - b) / (p1 - hi))
+    edges = [a] if a == b else [a, b]
+    return (np.concatenate((new_neg, edges, new_pos)),
+            np.concatenate((F[neg], [0.0] * len(edges), F[pos])))
+
+
+@dataclass(frozen=True)
+class QuadraticThruster:
+    """A thruster without a table: T = max_thrust_N * u |u|, u = (pwm - 1500) / 400, no
+    thrust within +-dead_zone_us of 1500, saturated at 1100 / 1900 us (`limits` False:
+    extrapolated, the ablation switch T200 has too)."""
+    max_thrust_N: float
+    dead_zone_us: float = 0.0
+    limits: bool = True
+
+    def thrust(self, pwm: float) -> float:
+        d = float(pwm) - 1500.0
+        if abs(d) <= self.dead_zone_us:
+            return 0.0
+        u = d / 400.0
+        if self.limits:
+            u = -1.0 if u < -1.0 else (1.0 if u > 1.0 else u)
+        return self.max_thrust_N * u * abs(u)
 
 
 # ------------------------------------------------------------------------------------------
@@ -185,7 +248,7 @@ class ThrusterBank:
     """Each thruster's thrust follows its static curve through a first-order lag
     (dF/dt = (F_static(pwm) - F) / lag_s; bluerov2.md 2c: von Benzon's dominant time constant
     is about 0.076 s, so 0.08 s by default; 0 means no lag). Mutable: the simulator owns it."""
-    t200: T200
+    curve: "T200 | QuadraticThruster"     # each thruster's static thrust(pwm)
     positions: tuple
     directions: tuple
     lag_s: float = 0.08
@@ -207,7 +270,7 @@ class ThrusterBank:
     def set_pwm(self, pwms) -> None:
         if len(pwms) != len(self.F):
             raise ValueError(f"{len(self.F)} PWMs expected, got {len(pwms)}")
-        self._setpoint = [self.t200.thrust(p) for p in pwms]
+        self._setpoint = [self.curve.thrust(p) for p in pwms]
 
     def advance(self, h: float) -> list:
         """Advance the lag by h seconds; returns each thruster's mean thrust over the step
@@ -293,6 +356,9 @@ class ChainSpec:
     frame: int = FRAME_VECTORED_6DOF
     voltage: float = 16.0
     lag_s: float = 0.08
+    thrust_curve: str = "t200"          # or "quadratic" (QuadraticThruster)
+    max_thrust_N: float = 40.0          # "quadratic" only
+    dead_zone_us: float | None = None   # half width around 1500 us; None: the T200 table's own
     pilot_gain: float = 0.5             # JS_GAIN_DEFAULT (the gain in force at boot)
     rc_read_period_s: float = 0.02      # ArduSub reads RC at 50 Hz
     rc_read_phase_s: float = 0.005      # the vehicle's read schedule against the control ticks
@@ -304,8 +370,15 @@ class ChainSpec:
     dead_band: bool = True              # False: the T200 curve with its dead band closed
     limits: bool = True                 # False: no channel / mixer / PWM limits
 
-    def t200(self) -> T200:
-        return T200.at_voltage(self.voltage, dead_band=self.dead_band, limits=self.limits)
+    def thruster(self):
+        """The static thrust curve of every thruster (an object with thrust(pwm) -> N)."""
+        if self.thrust_curve == "quadratic":
+            dz = 0.0 if not self.dead_band or self.dead_zone_us is None else self.dead_zone_us
+            return QuadraticThruster(self.max_thrust_N, dz, self.limits)
+        if self.thrust_curve != "t200":
+            raise ValueError(f"thrust curve {self.thrust_curve!r}: expected 't200' or 'quadratic'")
+        return T200.at_voltage(self.voltage, dead_band=self.dead_band, limits=self.limits,
+                               dead_zone_us=self.dead_zone_us)
 
 
 def build_chain(spec: ChainSpec, sub_step_s: float = 0.0025) -> ActuatorChain:
@@ -323,7 +396,7 @@ def build_chain(spec: ChainSpec, sub_step_s: float = 0.0025) -> ActuatorChain:
     # a motor with MOT_n_DIRECTION = -1 is one whose propeller/wiring pushes the other way
     sgn = motors.directions
     push = tuple(tuple(s * v for v in d) for s, d in zip(sgn, dirs))
-    bank = ThrusterBank(spec.t200(), pos, push, spec.lag_s)
+    bank = ThrusterBank(spec.thruster(), pos, push, spec.lag_s)
     return ActuatorChain(pilot, motors, bank, spec.latency_s)
 
 

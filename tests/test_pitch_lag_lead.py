@@ -109,7 +109,7 @@ def _pitch(chain, duration, allocation, true_lag=None):
     sc = Scenario(duration_s=duration, actuators=vehicle,
                   sensing=SensingConfig() if chain == "full" else None)
     log = run(sc, StepParams(actuation=allocation(build_allocation(spec)),
-                             estimator=estimator_for(chain, "wave", sc)))
+                             estimator=estimator_for(chain, "wave")))
     assert log.diverged_s is None
     return rmse_from(log, 5.0)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,16 +27,18 @@ SENSED_CHAINS = ("sensing", "full")       # chains that see samples (sim/sensors
 ESTIMATORS = ("kf", "kf4", "wave", "poly", "raw")
 
 
-def estimator_for(chain: str, kind: str, sc):
+def estimator_for(chain: str, kind: str):
     """The estimator for a sensed chain (None: the controller sees the truth). The twist
-    filter predicts with the vehicle's rigid-body + added-mass diagonal (what a config's
-    vehicle model gives the daemon); the issue's raw mode is newest samples, differences."""
+    filter predicts with the nominal vehicle's rigid-body + added-mass diagonal (what a
+    config's vehicle model gives the daemon: the controller is never told the plant's); the
+    issue's raw mode is newest samples, differences."""
     if chain not in SENSED_CHAINS:
         return None
     from relsvc.core.estimator import EstimatorParams
+    from sim.vehicle import VehicleParams
     if kind == "raw":
         return EstimatorParams.raw()
-    return EstimatorParams(object_model=kind, model_inertia=tuple(float(v) for v in np.diag(sc.vehicle.M())))
+    return EstimatorParams(object_model=kind, model_inertia=tuple(float(v) for v in np.diag(VehicleParams().M())))
 ACTUATED_CHAINS = ("actuators", "full")   # chains that run the ArduSub actuator chain
 
 
@@ -69,24 +72,52 @@ def rmse_from(log, t0: float) -> dict:
     return dict(zip(AXES, (float(v) for v in np.concatenate((p, o)))))
 
 
-def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str = "wave") -> dict:
+def controller_params(chain: str, estimator: str | None, cfg=None) -> tuple[StepParams, float]:
+    """(StepParams of the proposed controller, control period) for `chain`. With a relsvc
+    Config: exactly the daemon's (relsvc.params.step_params), less what the chain does not
+    simulate (no allocation on the ideal chain, no estimator without sensing). Without: the
+    built-in defaults as this tool has always built them."""
+    if cfg is None:
+        spec = actuator_spec(chain)
+        est = estimator_for(chain, estimator or "wave")
+        return StepParams(moving_object=True, actuation=actuation_for(spec), estimator=est), 0.01
+    if estimator is not None:
+        raise SystemExit("table1: --estimator applies without --config (with one, the estimator is the daemon's)")
+    from relsvc.params import step_params
+    p = step_params(cfg)
+    p = replace(p, moving_object=True,
+                actuation=p.actuation if chain in ACTUATED_CHAINS else None,
+                estimator=p.estimator if chain in SENSED_CHAINS else None)
+    return p, 1.0 / cfg.controller.rate_hz
+
+
+def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | None = None, *,
+              plant=None, cfg=None) -> dict:
+    """Both controllers on `plant` (sim.plant.PlantSpec; None: the default Heavy), the
+    controller's side from `cfg` (a relsvc Config; None: the built-in defaults)."""
     if chain not in CHAINS:
         raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
-    if estimator not in ESTIMATORS:
+    if estimator is not None and estimator not in ESTIMATORS:
         raise SystemExit(f"unknown estimator {estimator!r}; choose from {', '.join(ESTIMATORS)}")
-    spec = actuator_spec(chain)
+    from sim.plant import PlantSpec, require_frame
+    world = PlantSpec() if plant is None else plant
+    require_frame(world, "vectored_6dof" if cfg is None else cfg.vehicle.frame)
+    params, dt = controller_params(chain, estimator, cfg)
     sensing = None
     if chain in SENSED_CHAINS:
         from sim.sensors import SensingConfig
         sensing = SensingConfig()
-    sc = Scenario(duration_s=duration_s, actuators=spec, sensing=sensing)
-    est = estimator_for(chain, estimator, sc)
+    command = "manual_control" if cfg is None else cfg.mavlink.command
+    sc = Scenario.of_plant(world, actuated=chain in ACTUATED_CHAINS, command_mode=command,
+                           duration_s=duration_s, control_dt_s=dt, sensing=sensing)
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
-    if est is not None:
-        result["estimator_mode"] = estimator
+    if params.estimator is not None:
+        result["estimator_mode"] = estimator or ("wave" if cfg is None else "config")
+    if plant is not None:
+        result["plant"] = plant.to_dict()
     for name, moving in (("proposed", True), ("compared", False)):
         # the compared controller gets the same sensing and estimator (it ignores the motion)
-        log = run(sc, StepParams(moving_object=moving, actuation=actuation_for(spec), estimator=est))
+        log = run(sc, replace(params, moving_object=moving))
         result["controllers"][name] = log.metrics(sc.control_dt_s)
         if duration_s > STEADY_FROM_S:
             result["controllers"][name]["rmse_after_10s"] = rmse_from(log, STEADY_FROM_S)
@@ -142,10 +173,25 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--chain", default="ideal", choices=CHAINS, help="actuation/sensing chain")
     ap.add_argument("--duration", type=float, default=120.0, help="mission length [s]")
-    ap.add_argument("--estimator", default="wave", choices=ESTIMATORS,
-                    help="object estimator on the sensed chains (raw: newest samples, differences)")
+    ap.add_argument("--estimator", default=None, choices=ESTIMATORS,
+                    help="object estimator on the sensed chains without --config (default wave; raw: "
+                         "newest samples, differences)")
+    ap.add_argument("--plant", metavar="FILE", help="the simulated vehicle: a [plant] file (config/plants/, "
+                    "docs/plants.md); default the BlueROV2 Heavy")
+    ap.add_argument("--plant-draw", metavar="SEED:INDEX", help="with a family file as --plant: fly its plant INDEX "
+                    "drawn with SEED")
+    ap.add_argument("--config", metavar="FILE", help="the controller's side, as `relsvc run --config` builds it "
+                    "(default: the built-in defaults)")
     a = ap.parse_args(argv)
-    res = run_table(a.chain, a.duration, a.estimator)
+    from relsvc import config as config_mod
+    from sim.plant import resolve_plant
+    try:
+        cfg = None if a.config is None else config_mod.load(a.config)
+        plant = None if a.plant is None and a.plant_draw is None else resolve_plant(a.plant, a.plant_draw)
+        res = run_table(a.chain, a.duration, a.estimator, plant=plant, cfg=cfg)
+    except config_mod.ConfigError as e:
+        print(f"table1: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(res) if a.json else format_table(res))
     return 0
 
