@@ -98,6 +98,7 @@ def _cmd_sim(a, rest) -> int:
 
 
 def _cmd_dry_run(a) -> int:
+    from relsvc.config import ConfigError
     from relsvc.dryrun import dry_run
     set_os_thread_name("relsvc")            # the loop thread takes relsvc-loop when it starts
 
@@ -106,7 +107,11 @@ def _cmd_dry_run(a) -> int:
             print(f"  {t:6.1f} s  {svc.mode}", file=sys.stderr, flush=True)
     try:
         m = dry_run(a.duration, config_path=a.config, log_dir=a.log_dir, noise=not a.no_noise,
-                    seed=a.seed, realtime=not a.no_realtime, progress=progress)
+                    seed=a.seed, realtime=not a.no_realtime, progress=progress,
+                    plant_path=a.plant, plant_draw=a.plant_draw)
+    except ConfigError as e:
+        print(f"relsvc dry-run: {e}", file=sys.stderr)
+        return 2
     except (RuntimeError, TimeoutError, OSError) as e:
         print(f"relsvc dry-run: {e}", file=sys.stderr)
         return 1
@@ -168,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", default=None)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--no-noise", action="store_true", help="perfect sensing in the simulator")
+    p.add_argument("--plant", metavar="FILE", help="the simulated vehicle: a [plant] file (config/plants/, "
+                   "docs/plants.md; default the BlueROV2 Heavy); its frame must be the config's vehicle.frame")
+    p.add_argument("--plant-draw", metavar="SEED:INDEX", help="with a family file as --plant: its plant INDEX "
+                   "drawn with SEED")
     p.add_argument("--no-realtime", action="store_true",
                    help="normal scheduling (default as root: SCHED_FIFO, controller.realtime_priority or 20)")
     p = sub.add_parser("config", help="configuration tools")

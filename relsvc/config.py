@@ -430,6 +430,9 @@ def from_dict(d: dict) -> Config:
         raise ConfigError("", "expected a table at the top level")
     kw = {}
     for name, raw in d.items():
+        if name == "plant":     # the simulated world (sim/plant.py), never the controller's
+            raise ConfigError(name, "the simulated vehicle is no part of the daemon's configuration: "
+                                    "give a [plant] file to relsvc sim, dry-run or tools/table1.py as --plant")
         if name not in SECTIONS:
             raise ConfigError(name, f"unknown section (known sections: {', '.join(SECTIONS)})")
         kw[name] = _section(name, SECTIONS[name], raw)

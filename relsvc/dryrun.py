@@ -135,8 +135,11 @@ def dry_run_priority(configured: int) -> int:
 
 
 def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None = None,
-            noise: bool = True, seed: int = 1, realtime: bool = True, progress=None) -> dict:
-    """Fly the mission; returns the metrics record (and where the log is)."""
+            noise: bool = True, seed: int = 1, realtime: bool = True, progress=None,
+            plant_path=None, plant_draw: str | None = None) -> dict:
+    """Fly the mission; returns the metrics record (and where the log is). The simulated
+    vehicle is `plant_path`'s (sim/plant.py; a family file with `plant_draw` "SEED:INDEX"),
+    default the Heavy; the daemon never sees it, but it must have the configured frame."""
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
@@ -144,7 +147,12 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     from relsvc.service import (TICK_TOPIC, Service, hold_cpu_latency, loop_cpu_plan, normal_scheduling,
                                 realtime_loop, release_cpu_latency, try_realtime, tune_process)
 
+    from sim.plant import require_frame, resolve_plant
     base = config_mod.load(config_path)
+    plant = resolve_plant(plant_path, plant_draw)      # before anything runs: a bad file is one line
+    require_frame(plant, base.vehicle.frame)
+    plant_args = (() if plant_path is None else ("--plant", str(plant_path))) + \
+        (() if plant_draw is None else ("--plant-draw", plant_draw))
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
     cfg = loopback_config(base, mav_port, zenoh_port, daemon_port)
     prio = dry_run_priority(cfg.controller.realtime_priority) if realtime else 0
@@ -163,7 +171,7 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     # named after the daemon's log once both are closed (the daemon's is created below)
     truth_tmp = log_directory / f".truth-{os.getpid()}-{mav_port}.mcap"
     sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed,
-                    truth_log=str(truth_tmp), extra=sim_extra)
+                    truth_log=str(truth_tmp), extra=sim_extra + plant_args)
     # before any of our threads starts: they inherit the helpers' scheduling
     rt = tune_process(prio, pin=cfg.controller.pin_loop) + f", simulator {sim_rt}"
     # not by default: on this 2-vCPU VM polling idle CPUs made the hypervisor take them away
@@ -185,7 +193,8 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
             raise RuntimeError("dry run: cannot reach the simulator's zenoh endpoint")
         recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, prefix="dry-run",
                                        directory=log_directory,
-                                       metadata={"kind": "dry-run", "seed": seed, "noise": noise})
+                                       metadata={"kind": "dry-run", "seed": seed, "noise": noise,
+                                                 "plant": json.dumps(plant.to_dict())})
         params = step_params(cfg)
         service = Service(cfg, params, link, zlink, recorder)
         pilot = Pilot(service, link, cfg, daemon_port)

@@ -31,7 +31,9 @@ What it does, and where each behaviour comes from:
   pilot input for FS_PILOT_TIMEOUT (3 s) -> STATUSTEXT "Lost manual control" (severity 2),
   neutral, "Disarming motors" (FS_PILOT_INPUT=2), system_status 5 until input resumes.
 - Paced in real time on absolute deadlines (400 Hz, ArduSub's main loop); the plant
-  (sim/vehicle.py) and the thrusters' lag step once per loop. Telemetry optionally through
+  (sim/vehicle.py) and the thrusters' lag step once per loop. The vehicle in the water is a
+  sim/plant.py PlantSpec (`--plant FILE`: body, thrust curve, lag, control authority, current;
+  default the Wu 2018 Heavy), which no MAVLink message reveals. Telemetry optionally through
   sim/sensors.py's noise models (`noise=True`).
 - PARAM_REQUEST_READ / _LIST for a few read-only parameters (4.7 names: MAV_SYSID,
   MAV_GCS_SYSID, MAV_GCS_SYSID_HI, FRAME_CONFIG, JS_GAIN_DEFAULT, JS_THR_GAIN, FS_PILOT_INPUT,
@@ -66,7 +68,7 @@ import socket
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -78,8 +80,9 @@ from relsvc.osthread import ThreadSchedStat  # noqa: E402
 
 from . import thrusters as thr  # noqa: E402
 from .pilot import Pilot, PilotParams, accept_manual_control, accept_rc_override  # noqa: E402
-from .ocean import DriftingObject, current_toward  # noqa: E402
-from .vehicle import Plant, VehicleParams  # noqa: E402
+from .ocean import DriftingObject  # noqa: E402
+from .plant import PlantSpec, resolve_plant  # noqa: E402
+from .vehicle import Plant  # noqa: E402
 
 MAV_TYPE_SUBMARINE = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -126,7 +129,6 @@ class SimConfig:
     compid: int = 1
     gcs_sysid: int = 255            # SYSID_MYGCS / MAV_GCS_SYSID
     gcs_sysid_hi: int = 0           # MAV_GCS_SYSID_HI (4.7): > gcs_sysid makes the GCS ids a range
-    frame: str = "vectored_6dof"    # SITL --model: "vectored" (BlueROV2) | "vectored_6dof" (Heavy)
     js_gain_default: float = 0.5    # JS_GAIN_DEFAULT: the PilotGain at boot
     js_thr_gain: float = 1.0        # JS_THR_GAIN
     fs_pilot_input: int = 2         # FS_PILOT_INPUT: 0 off, 1 warn, 2 disarm
@@ -134,8 +136,6 @@ class SimConfig:
     rc_override_time_s: float = 3.0  # RC_OVERRIDE_TIME
     loop_hz: float = 400.0
     heartbeat_hz: float = 1.0       # ArduSub: 1 Hz (a faster one only shortens tests)
-    thrust_lag_s: float = 0.08
-    battery_v: float = 16.0
     noise: bool = False             # telemetry and object pose through sim/sensors.py
     # Until the motors first turn (armed and a servo off 1500: the controller's first command)
     # carry the vehicle rigidly with the object at the relative pose it starts in, so the
@@ -151,13 +151,15 @@ class SimConfig:
     pose_frame: str = "body"
     vehicle_p0_m: tuple = (5.0, 0.0, 1.0)        # the paper's start (sim/runner.py Scenario)
     vehicle_euler0_rad: tuple = (0.0, 0.0, math.pi / 2)
-    current_W_m_s: tuple = current_toward(0.2, 45.0)
     obj: DriftingObject = field(default_factory=DriftingObject)
-    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    # the vehicle in the water (sim/plant.py): frame (SITL --model), body, thrusters, authority, current
+    plant: PlantSpec = field(default_factory=PlantSpec)
+
+    @property
+    def frame(self) -> str:
+        return self.plant.frame
 
     def __post_init__(self):
-        if self.frame not in ("vectored", "vectored_6dof"):
-            raise ValueError(f"frame {self.frame!r}: expected 'vectored' or 'vectored_6dof'")
         for k in ("sysid", "gcs_sysid"):
             if not 1 <= getattr(self, k) <= 255:
                 raise ValueError(f"{k}: expected 1..255, got {getattr(self, k)!r}")
@@ -274,11 +276,13 @@ class SimArduSub:
     # -- construction -----------------------------------------------------------------------------
     def _build_vehicle(self):
         c = self.cfg
-        frame = thr.FRAME_VECTORED_6DOF if c.frame == "vectored_6dof" else thr.FRAME_VECTORED
-        self.motors = thr.Motors6DOF(frame=frame)
-        pos, dirs = thr.thruster_layout(frame)      # MOT_n_DIRECTION all +1 (ArduSub's default)
-        self.bank = thr.ThrusterBank(thr.T200.at_voltage(c.battery_v), pos, dirs, lag_s=c.thrust_lag_s)
-        self.plant = Plant(c.vehicle, current_W=c.current_W_m_s, dt_max=1.0 / c.loop_hz + 1e-9)
+        spec = c.plant.chain_spec()
+        self.motors = thr.Motors6DOF(frame=spec.frame)
+        pos, dirs = thr.thruster_layout(spec.frame)     # MOT_n_DIRECTION all +1 (ArduSub's default)
+        self.bank = thr.ThrusterBank(spec.thruster(), pos, dirs, lag_s=spec.lag_s)
+        self._authority = c.plant.authority
+        self.plant = Plant(c.plant.vehicle_params(), current_W=c.plant.current_W_mps,
+                           dt_max=1.0 / c.loop_hz + 1e-9)
         self.plant.set_state(c.vehicle_p0_m, euler_to_R(*c.vehicle_euler0_rad), np.zeros(6))
         self.servo_pwm = self.motors.neutral_pwm()
         # ArduSub's pilot-input rules, RC channels and failsafe (sim/pilot.py); no RC receiver,
@@ -735,7 +739,7 @@ class SimArduSub:
             else:
                 self.stats["held_steps"] = self.stats.get("held_steps", 0) + 1
         if not self._holding():
-            self.plant.advance(tau, h)
+            self.plant.advance([a * x for a, x in zip(self._authority, tau)], h)
         elif self.cfg.hold_until_thrust:
             self._carry(t)
         self.stats["steps"] += 1
@@ -910,7 +914,7 @@ class SimArduSub:
             cl.send(M.MAVLink_rc_channels_message(bms, n, *ch, 255))
             return
         if mid == M.MAVLINK_MSG_ID_SYS_STATUS:
-            cl.send(M.MAVLink_sys_status_message(0, 0, 0, 100, int(self.cfg.battery_v * 1000), -1, -1,
+            cl.send(M.MAVLink_sys_status_message(0, 0, 0, 100, int(self.cfg.plant.battery_voltage_v * 1000), -1, -1,
                                                  0, 0, 0, 0, 0, 0))
             return
         if mid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
@@ -955,7 +959,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="SYSID_MYGCS / MAV_GCS_SYSID: the only sender whose pilot input counts (default 255)")
     ap.add_argument("--gcs-sysid-hi", type=int, default=d.gcs_sysid_hi,
                     help="MAV_GCS_SYSID_HI (ArduSub 4.7): accept GCS ids gcs-sysid..this (default 0: off)")
-    ap.add_argument("--frame", choices=("vectored", "vectored_6dof"), default=d.frame)
+    ap.add_argument("--frame", choices=("vectored", "vectored_6dof"), default=None,
+                    help=f"SITL --model (default: the plant's, {d.frame})")
+    ap.add_argument("--plant", metavar="FILE", help="the vehicle in the water: a [plant] file "
+                    "(config/plants/, docs/plants.md); default the BlueROV2 Heavy")
+    ap.add_argument("--plant-draw", metavar="SEED:INDEX",
+                    help="with a family file as --plant: its plant INDEX drawn with SEED")
     ap.add_argument("--gain", type=float, default=d.js_gain_default, help="JS_GAIN_DEFAULT (PilotGain at boot)")
     ap.add_argument("--fs-pilot-input", type=int, choices=(0, 1, 2), default=d.fs_pilot_input)
     ap.add_argument("--fs-pilot-timeout", type=float, default=d.fs_pilot_timeout_s)
@@ -974,9 +983,21 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def plant_from_args(args) -> PlantSpec:
+    """--plant [--plant-draw] and --frame: a --frame alone is the default plant on that frame;
+    with a plant it must agree with the plant's."""
+    plant = resolve_plant(args.plant, args.plant_draw)
+    if args.frame is None or args.frame == plant.frame:
+        return plant
+    if args.plant is not None:
+        raise ValueError(f"--frame {args.frame} differs from the plant's frame {plant.frame!r} ({args.plant})")
+    return replace(plant, frame=args.frame)
+
+
 def config_from_args(args) -> SimConfig:
     return SimConfig(listen=tuple(args.listen) if args.listen else SimConfig().listen, sysid=args.sysid,
-                     gcs_sysid=args.gcs_sysid, gcs_sysid_hi=args.gcs_sysid_hi, frame=args.frame, js_gain_default=args.gain,
+                     gcs_sysid=args.gcs_sysid, gcs_sysid_hi=args.gcs_sysid_hi, plant=plant_from_args(args),
+                     js_gain_default=args.gain,
                      fs_pilot_input=args.fs_pilot_input, fs_pilot_timeout_s=args.fs_pilot_timeout,
                      noise=args.noise, seed=args.seed, hold_until_thrust=args.hold_until_thrust,
                      freeze_until_thrust=args.freeze_until_thrust,
@@ -998,7 +1019,8 @@ def main(argv=None, pose_sink=None, truth_sink=None, stall_sink=None) -> int:
     stop = lambda *_: sim.stop_soon()   # noqa: E731
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"relsvc sim: ArduSub ({cfg.frame}) sysid {cfg.sysid}, GCS sysid {cfg.gcs_sysid}, on "
-          f"{', '.join(cfg.listen)}; object pose {'published' if pose_sink else 'not published'}",
+          f"{', '.join(cfg.listen)}; object pose {'published' if pose_sink else 'not published'}"
+          + (f"; plant {args.plant}: {cfg.plant.summary()}" if args.plant else ""),
           file=sys.stderr, flush=True)
     try:
         sim.run(duration=args.duration)

@@ -1,5 +1,6 @@
 """The vehicle's side of actuation: ArduSub's AP_Motors6DOF MANUAL-mode mixing, the Blue Robotics
-T200 thruster (published thrust table, dead band, weaker reverse, first-order lag) and the
+T200 thruster (published thrust table, dead band, weaker reverse, first-order lag; or, for plant
+variants, a quadratic curve and another dead band, sim/plant.py) and the
 thruster layout of the BlueROV2 (FRAME_CONFIG 1, SUB_FRAME_VECTORED, 6 thrusters) and the
 BlueROV2 Heavy (FRAME_CONFIG 2, SUB_FRAME_VECTORED_6DOF, 8 thrusters).
 
@@ -94,7 +95,7 @@ class T200:
 
 def zero_band_us(pwm_us, thrust_N) -> tuple[float, float]:
     """(below, above): how far the curve's zero-thrust band reaches below and above 1500 us
-    (the published 16 V curve: 28 and 28, 1472-1528 us; other voltages are asymmetric)."""
+    (the published table: 28 and 28 at 16 V, 1472-1528 us; 36 / 36 at 12 V, 24 / 28 at 20 V)."""
     pwm = np.asarray(pwm_us, float)
     F = np.asarray(thrust_N, float)
     i = int(np.argmin(np.abs(pwm - 1500.0)))
@@ -105,7 +106,7 @@ def zero_band_us(pwm_us, thrust_N) -> tuple[float, float]:
         lo -= 1
     while hi < len(F) - 1 and F[hi + 1] == 0.0:
         hi += 1
-    return 1500.0 - pwm[lo], pwm[hi] - 1500.0
+    return float(1500.0 - pwm[lo]), float(pwm[hi] - 1500.0)
 
 
 def with_dead_zone(pwm_us, thrust_N, half_width_us: float) -> tuple[np.ndarray, np.ndarray]:

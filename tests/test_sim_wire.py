@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from relsvc.core.so3 import quat_to_R
 from relsvc.io.mavlink import LinkSettings, MavlinkLink
 from sim.ardusub import SimArduSub, SimConfig
+from sim.plant import PlantSpec
 from tests.waits import poll as wait_for
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
@@ -428,8 +429,8 @@ def test_main_serves_and_stops_on_sigterm():
 
 
 def test_bad_sim_config_is_a_clear_error():
-    with pytest.raises(ValueError, match="frame"):
-        SimConfig(frame="quad")
+    with pytest.raises(ValueError, match="plant.frame"):
+        SimConfig(plant=PlantSpec(frame="quad"))
     with pytest.raises(ValueError, match="listen"):
         SimArduSub(SimConfig(listen=("serial:/dev/x",)))
     with pytest.raises(ValueError, match="FS_PILOT_TIMEOUT"):
