@@ -49,6 +49,7 @@ def _write_10_minutes(path: Path) -> None:
         w.finish()
 
 
+@pytest.mark.benchmark
 def test_ten_minute_log_is_analysed_in_a_few_seconds(tmp_path):
     p = tmp_path / "ten_minutes.mcap"
     _write_10_minutes(p)

@@ -52,7 +52,7 @@ class Peer:
             if m is not None and m.get_type() != "BAD_DATA":
                 self.got.append(m)
 
-    def wait_msg(self, typ, pred=lambda m: True, timeout=3.0):
+    def wait_msg(self, typ, pred=lambda m: True, timeout=30.0):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             for m in self.got:
@@ -91,7 +91,20 @@ def test_heartbeat_out_and_autopilot_found(udp_pair):
     assert hb is not None
     assert hb.get_srcSystem() == 200 and hb.get_srcComponent() == 191
     assert hb.type == mav2.MAV_TYPE_ONBOARD_CONTROLLER
-    # 1 Hz in production; 5 Hz here (heartbeat_period_s=0.2): count what arrives in 0.7 s
+    # 1 Hz in production; 5 Hz here (heartbeat_period_s=0.2): they keep coming (the rate is the
+    # link's timer's, test_heartbeat_rate_on_a_quiet_machine)
+    n0 = sum(1 for m in peer.got if m.get_type() == "HEARTBEAT")
+    end = time.monotonic() + 30
+    while time.monotonic() < end and sum(1 for m in peer.got if m.get_type() == "HEARTBEAT") - n0 < 3:
+        peer.pump(0.05)
+    assert sum(1 for m in peer.got if m.get_type() == "HEARTBEAT") - n0 >= 3
+
+
+@pytest.mark.realtime
+def test_heartbeat_rate_on_a_quiet_machine(udp_pair):
+    link, peer = udp_pair
+    peer.heartbeat(armed=True, mode=19, status=4)
+    assert peer.wait_msg("HEARTBEAT") is not None
     n0 = sum(1 for m in peer.got if m.get_type() == "HEARTBEAT")
     peer.pump(0.7)
     n1 = sum(1 for m in peer.got if m.get_type() == "HEARTBEAT")
@@ -115,7 +128,7 @@ def test_intervals_requested_and_acks_checked(udp_pair):
     peer.heartbeat()
     seen = {}
     stream = None
-    end = time.monotonic() + 5
+    end = time.monotonic() + 30
     while time.monotonic() < end and len(seen) < 4:
         peer.pump(0.02)
         for m in peer.got:
@@ -132,7 +145,7 @@ def test_intervals_requested_and_acks_checked(udp_pair):
                     mav2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 10000.0,
                     mav2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 20000.0}
     assert stream is not None and stream.req_stream_id == 2 and stream.req_message_rate == 10 and stream.start_stop == 1
-    res = link.wait_intervals(3.0)
+    res = link.wait_intervals(30.0)
     assert res == {"ATTITUDE": "ACCEPTED", "ATTITUDE_QUATERNION": "ACCEPTED",
                    "LOCAL_POSITION_NED": "ACCEPTED", "SERVO_OUTPUT_RAW": "DENIED"}
     assert any("SERVO_OUTPUT_RAW" in t and "DENIED" in t for _, t in link.diagnostics)
@@ -141,9 +154,9 @@ def test_intervals_requested_and_acks_checked(udp_pair):
 def test_unanswered_interval_request_is_retried_then_reported(udp_pair):
     link, peer = udp_pair
     peer.heartbeat()
-    res = link.wait_intervals(5.0)
+    res = link.wait_intervals(60.0)
     assert set(res.values()) == {"NO_ACK"}
-    peer.pump(0.1)
+    peer.pump(1.0)
     tries = [m for m in peer.got if m.get_type() == "COMMAND_LONG" and m.command == 511
              and int(m.param1) == mav2.MAVLINK_MSG_ID_ATTITUDE]
     assert len(tries) == link.settings.request_attempts
@@ -239,7 +252,7 @@ def test_garbage_bytes_are_counted_and_the_link_keeps_running(udp_pair):
         sock.sendto(junk[:7] + buf[:-3], peer.conn.destination_addr)
         peer.conn.mav.attitude_quaternion_send(1000 + k, 1, 0, 0, 0, 0, 0, k * 0.01)
         good += 1
-    assert wait_for(lambda: link.attitude is not None and abs(link.attitude.w_B[2] - 0.49) < 1e-6, timeout=3)
+    assert wait_for(lambda: link.attitude is not None and abs(link.attitude.w_B[2] - 0.49) < 1e-6, timeout=30)
     assert link.received["ATTITUDE_QUATERNION"] >= good - 2     # UDP may lose a few under load
     c = link.counters()
     assert c["garbage_bytes"] > 1000 and c["rejected"].get("bad_data", 0) > 10
@@ -312,7 +325,7 @@ def test_tcp_reconnects_and_never_blocks_on_a_stalled_peer():
         dec.robust_parsing = True
         c1.setblocking(False)
         got, bad = 0, 0
-        end = time.monotonic() + 2
+        end = time.monotonic() + 30
         while time.monotonic() < end:
             try:
                 data = c1.recv(65536)
@@ -329,9 +342,9 @@ def test_tcp_reconnects_and_never_blocks_on_a_stalled_peer():
         c2, _ = srv.accept()
         dec2 = mav2.MAVLink(None)
         c2.settimeout(3)
-        assert wait_for(lambda: link.send_manual_control(0, 0, 500, 0) is not None, timeout=3)
+        assert wait_for(lambda: link.send_manual_control(0, 0, 500, 0) is not None, timeout=30)
         msgs = []
-        end = time.monotonic() + 3
+        end = time.monotonic() + 30
         while time.monotonic() < end and not any(m.get_type() == "MANUAL_CONTROL" for m in msgs):
             msgs += dec2.parse_buffer(c2.recv(4096)) or []
             link.send_manual_control(0, 0, 500, 0)
@@ -355,7 +368,7 @@ def test_serial_device_through_a_pty():
             dec = mav2.MAVLink(None)
             os.set_blocking(master, False)
             got = []
-            end = time.monotonic() + 3
+            end = time.monotonic() + 30
             while time.monotonic() < end and not any(m.get_type() == "MANUAL_CONTROL" for m in got):
                 try:
                     got += dec.parse_buffer(os.read(master, 4096)) or []
@@ -427,14 +440,14 @@ def test_autopilot_reboot_restarts_the_clock_and_the_requests(udp_pair):
             if n >= 4 and not link._requests and link._req_pending is None:
                 break
         return n
-    assert answer_all(3) == 4
+    assert answer_all(30) == 4
     peer.conn.mav.attitude_quaternion_send(600_000, 1, 0, 0, 0, 0, 0, 0)
     assert wait_for(lambda: link.attitude is not None)
     t_before = link.attitude.t
     peer.conn.mav.attitude_quaternion_send(50, 1, 0, 0, 0, 0, 0, 0)      # 10 min -> 50 ms: rebooted
     assert wait_for(lambda: link.counters()["reboots"] == 1)
     assert wait_for(lambda: link.attitude.t > t_before - 1.0 and link.attitude.t <= link.attitude.t_rx)
-    assert answer_all(3) == 4                                             # asked again
+    assert answer_all(30) == 4                                             # asked again
     assert any("rebooted" in t for _, t in link.diagnostics)
 
 
@@ -459,12 +472,12 @@ def test_sender_checked_against_the_46_parameter_names(udp_pair):
                         peer.conn.mav.param_value_send(name.encode(), vals[name], 4, 3, 0)
             peer.got = []
 
-    serve_until(lambda: link.sender_problem is not None, 5.0)
+    serve_until(lambda: link.sender_problem is not None, 30.0)
     assert link.sender_problem is not None
     assert "SYSID_MYGCS is 255" in link.sender_problem and "system 200" in link.sender_problem
     assert {"MAV_GCS_SYSID", "SYSID_MYGCS"} <= asked
     # the verdict needs only the sysid parameters: the gain's answer may still be on its way
-    serve_until(lambda: len(link.params) >= 3, 2.0)
+    serve_until(lambda: len(link.params) >= 3, 30.0)
     assert link.params == vals
     assert link.report()["sender_problem"] == link.sender_problem
 

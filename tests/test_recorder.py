@@ -401,6 +401,7 @@ def test_sigkill_leaves_a_log_readable_up_to_its_last_second(tmp_path):
     assert recover(p, out)["messages"] >= len(seqs)
 
 
+@pytest.mark.benchmark
 def test_reading_speed(tmp_path):
     """Figures for issue 6 (a 10-minute log should analyse in seconds); no assertion on time."""
     p = tmp_path / "big.mcap"
@@ -418,6 +419,7 @@ def test_reading_speed(tmp_path):
           f"file {p.stat().st_size / n:.0f} B/tick, read {n / (t3 - t2):.0f} ticks/s")
 
 
+@pytest.mark.benchmark
 def test_loop_lateness_figures(tmp_path):
     """Benchmark, printed not asserted: how late a 100 Hz sleeper wakes while the recorder
     writes a ~1 KB tick and two transforms per tick, with Python's default GIL switch interval

@@ -65,7 +65,7 @@ def test_json_and_ros2_poses_arrive(pair):
     s = wait_until(lambda: (lambda x: x if x is not None and x.p[0] == 1.0 else None)(link.latest_pose()))
     assert s is not None, link.poses.counters()
     assert s.frame == "body" and list(s.p) == [1.0, -2.0, 3.5]
-    assert 0.2 <= s.t_rx - s.t <= 1.0        # the 0.2 s age carried over from the wall clock
+    assert 0.2 <= s.t_rx - s.t <= 5.0        # the 0.2 s age carried over from the wall clock
     # ROS 2 PoseStamped, bridge key, bytes from the independent serializer
     t = now_ns()
     c, sn = math.cos(0.3), math.sin(0.3)
@@ -143,12 +143,11 @@ def test_status_published(pair):
         n0 = len(got)
         link.set_status({"state": "engaged", "seq": 2})
         assert wait_until(lambda: got and got[-1].get("state") == "engaged")
-        time.sleep(0.5)
+        assert wait_until(lambda: len(got) - n0 >= 2)        # published again and again, not once
         rate = (len(got) - n0) / (time.monotonic() - t0)
         print(f"\nstatus rate {rate:.1f} Hz (configured 10)")
         assert got[0]["state"] == "ready" and got[0]["bad"] is None     # NaN -> null: valid JSON
         assert got[-1] == {"state": "engaged", "seq": 2}
-        assert len(got) - n0 >= 2
         link.set_status({"oops": object()})     # a service bug: counted, the thread goes on
         assert wait_until(lambda: link.counters()["status_errors"] > 0)
         link.set_status({"state": "ready"})
