@@ -21,6 +21,7 @@ def _cmd_run(a) -> int:
     set_os_thread_name("relsvc")
     from relsvc import config as config_mod
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
+    from relsvc.io.live import LiveUnavailable, describe, live_for_config
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
@@ -34,13 +35,21 @@ def _cmd_run(a) -> int:
     rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
     from relsvc.service import hold_cpu_latency
     rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
+    try:
+        live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
+    except LiveUnavailable as e:
+        print(f"relsvc run: {e}", file=sys.stderr)
+        return 2
+    for line in describe(live) if live is not None else ():
+        print(f"relsvc run: {line}", file=sys.stderr)
     link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
     zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
     recorder = None
     if cfg.log.enabled:
         recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, metadata={"kind": "run"})
         print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
-    service = Service(cfg, step_params(cfg), link, zlink, recorder)
+    service = Service(cfg, step_params(cfg), link, zlink, recorder, live=live,
+                      log_clock=None if recorder is None else recorder.clock)
     install_signal_handlers(service)
     rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
@@ -49,6 +58,8 @@ def _cmd_run(a) -> int:
         with os_thread_name("relsvc-loop"):     # this thread runs the loop (ps, top -H, latetrace)
             figures = service.run(duration_s=a.duration)
     finally:
+        if live is not None:
+            live.close()
         zlink.close()
         link.close()
         if recorder is not None:
@@ -87,8 +98,8 @@ def _cmd_sim(a, rest) -> int:
             os.sched_setaffinity(truth_log._thread.native_id, a.truth_log_cpus)
     try:
         sinks = {} if truth_log is None else {
-            "truth_sink": lambda r: truth_log.record(TRUTH_TOPIC, r, int(r["t_ns"])),
-            "stall_sink": lambda r: truth_log.record(SIM_STALL_TOPIC, r, int(r["t_ns"]))}
+            "truth_sink": lambda r: truth_log.record(TRUTH_TOPIC, r, truth_log.clock.wall_ns(int(r["t_ns"]))),
+            "stall_sink": lambda r: truth_log.record(SIM_STALL_TOPIC, r, truth_log.clock.wall_ns(int(r["t_ns"])))}
         return sim_ardusub.main(rest, pose_sink=pub.put, **sinks)
     finally:
         pub.close()
@@ -106,7 +117,8 @@ def _cmd_dry_run(a) -> int:
             print(f"  {t:6.1f} s  {svc.mode}", file=sys.stderr, flush=True)
     try:
         m = dry_run(a.duration, config_path=a.config, log_dir=a.log_dir, noise=not a.no_noise,
-                    seed=a.seed, realtime=not a.no_realtime, progress=progress)
+                    seed=a.seed, realtime=not a.no_realtime, progress=progress, foxglove=a.foxglove,
+                    say=lambda line: print(f"relsvc dry-run: {line}", file=sys.stderr, flush=True))
     except (RuntimeError, TimeoutError, OSError) as e:
         print(f"relsvc dry-run: {e}", file=sys.stderr)
         return 1
@@ -146,12 +158,17 @@ def _cmd_config(a) -> int:
     return 0 if report.ok else 1
 
 
+FOXGLOVE_HELP = ("live view: a Foxglove WebSocket server there (a bare PORT: on 127.0.0.1; overrides "
+                 "[foxglove] listen)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="relsvc", description="Relative-space TDC for ArduSub vehicles")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("run", help="the daemon against a vehicle")
     p.add_argument("--config", required=True, help="TOML file (see config/default.toml)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None, help=FOXGLOVE_HELP)
     p = sub.add_parser("sim", help="the simulated ArduSub vehicle (other options: relsvc sim -- --help)",
                        add_help=False)
     p.add_argument("--zenoh-listen", action="append", help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
@@ -170,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="perfect sensing in the simulator")
     p.add_argument("--no-realtime", action="store_true",
                    help="normal scheduling (default as root: SCHED_FIFO, controller.realtime_priority or 20)")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None, help=FOXGLOVE_HELP)
     p = sub.add_parser("config", help="configuration tools")
     csub = p.add_subparsers(dest="config_cmd", required=True)
     c = csub.add_parser("check", help="validate a file and print the Theorem 1 check")

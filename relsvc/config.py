@@ -146,6 +146,31 @@ def str_map(default: dict, values: tuple) -> Any:
     return field(default=tuple(sorted(default.items())), metadata={"check": check, "table": True})
 
 
+def parse_listen(text: str) -> tuple[str, int] | None:
+    """"[HOST:]PORT" -> (host, port); a bare port listens on 127.0.0.1; "" -> None (off).
+    Port 0: any free port. ValueError says what is wrong."""
+    if not isinstance(text, str):
+        raise ValueError(f"expected \"[HOST:]PORT\" or \"\" (off), got {_fmt(text)}")
+    text = text.strip()
+    if not text:
+        return None
+    host, _, port = text.rpartition(":")
+    host = host.strip("[]") if host else "127.0.0.1"
+    if not port.isdigit() or int(port) > 65535 or not host or any(c.isspace() for c in host):
+        raise ValueError(f"expected \"[HOST:]PORT\" with a port 0..65535, e.g. \"127.0.0.1:8765\", got {_fmt(text)}")
+    return host, int(port)
+
+
+def listen_address(default: str) -> Any:
+    def check(key, v):
+        try:
+            parse_listen(v)
+        except ValueError as e:
+            raise ConfigError(key, str(e)) from None
+        return v.strip()
+    return field(default=default, metadata={"check": check})
+
+
 # -- sections -----------------------------------------------------------------------------------
 
 # ArduSub's flight modes (custom_mode names, AP ArduSub/mode.h).
@@ -373,6 +398,14 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class FoxgloveConfig:
+    """The live view (relsvc/io/live.py): a Foxglove WebSocket server with the log's channels."""
+    listen: str = listen_address("")             # "" off; "[HOST:]PORT", e.g. "127.0.0.1:8765"
+    rate_hz: float = num(20.0, positive=True, max=1000.0)   # tick records sent (decimated)
+    queue_size: int = integer(256, min=8, max=100_000)      # the loop's hand-off; full: dropped, counted
+
+
+@dataclass(frozen=True)
 class Config:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
@@ -383,6 +416,7 @@ class Config:
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
 
     def to_dict(self) -> dict:
         """Plain TOML/JSON-shaped dict: lists for vectors, tables for maps."""
@@ -441,6 +475,8 @@ def from_dict(d: dict) -> Config:
 def _cross_checks(cfg: Config) -> None:
     if cfg.zenoh.mode == "client" and not cfg.zenoh.connect and not cfg.zenoh.multicast_scouting:
         raise ConfigError("zenoh.connect", "client mode needs at least one endpoint (or multicast_scouting = true)")
+    if cfg.foxglove.rate_hz > cfg.controller.rate_hz:
+        raise ConfigError("foxglove.rate_hz", f"expected at most the control rate ({cfg.controller.rate_hz} Hz)")
     if cfg.failsafe.telemetry_timeout_s < 1.0 / cfg.controller.rate_hz:
         raise ConfigError("failsafe.telemetry_timeout_s",
                           f"expected at least one control period ({1.0 / cfg.controller.rate_hz} s)")

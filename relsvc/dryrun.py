@@ -135,8 +135,11 @@ def dry_run_priority(configured: int) -> int:
 
 
 def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None = None,
-            noise: bool = True, seed: int = 1, realtime: bool = True, progress=None) -> dict:
-    """Fly the mission; returns the metrics record (and where the log is)."""
+            noise: bool = True, seed: int = 1, realtime: bool = True, progress=None,
+            foxglove: str | None = None, say=None) -> dict:
+    """Fly the mission; returns the metrics record (and where the log is). `foxglove`
+    ([HOST:]PORT) overrides the configuration's live view; `say(line)` is told where it is."""
+    from relsvc.io.live import describe, live_for_config
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
@@ -169,8 +172,11 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     # not by default: on this 2-vCPU VM polling idle CPUs made the hypervisor take them away
     # for tens of ms (see hold_cpu_latency); on real hardware it is the usual real-time setting
     rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
-    link = zlink = recorder = None
+    link = zlink = recorder = live = None
     try:
+        live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, foxglove)
+        for line in describe(live) if live is not None and say is not None else ():
+            say(line)
         link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
         # the simulator opens its zenoh listener a moment after start: retry the connect
         for attempt in range(50):
@@ -187,7 +193,7 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
                                        directory=log_directory,
                                        metadata={"kind": "dry-run", "seed": seed, "noise": noise})
         params = step_params(cfg)
-        service = Service(cfg, params, link, zlink, recorder)
+        service = Service(cfg, params, link, zlink, recorder, live=live, log_clock=recorder.clock)
         pilot = Pilot(service, link, cfg, daemon_port)
         pilot.start()
         rt += f", loop thread {realtime_loop(prio)}"         # after the pilot's thread started
@@ -219,7 +225,10 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         except Exception:
             pass
         loop = service.figures.summary()
+        live_stats = None if live is None else live.stats()
     finally:
+        if live is not None:
+            live.close()
         release_cpu_latency()
         if zlink is not None:
             zlink.close()
@@ -242,4 +251,5 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     m["daemon_cpu_percent"] = (100.0 * (cpu["c1"] - cpu["c0"]) / (cpu["t1"] - cpu["t0"])
                                if "c1" in cpu else None)
     m["loop_live"] = loop
+    m["live_view"] = live_stats
     return m

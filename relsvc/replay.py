@@ -134,10 +134,9 @@ def _drive(data, cfg, on_tick) -> None:
 def _replayed_record(r: dict, inputs, out) -> dict:
     """The record the daemon's builder makes of the replayed outputs (timing and what was
     sent are the daemon's, not step's: not compared)."""
-    rec, _ = tick_record(seq=r.get("seq"), t_ns=r["t_ns"], deadline_ns=r["deadline_ns"], state=r["state"],
-                         reason=r.get("reason"), reset=r.get("reset"), inputs=inputs, out=out, sent=None,
-                         sent_ok=False, timing=timing_record(0.0, 0.0, 0.0, None, None))
-    return rec
+    return tick_record(seq=r.get("seq"), t_ns=r["t_ns"], deadline_ns=r["deadline_ns"], state=r["state"],
+                       reason=r.get("reason"), reset=r.get("reset"), inputs=inputs, out=out, sent=None,
+                       sent_ok=False, timing=timing_record(0.0, 0.0, 0.0, None, None))
 
 
 def replay(path, *, data=None) -> dict:

@@ -36,9 +36,11 @@ from array import array
 from dataclasses import replace
 
 from relsvc.align import TelemetryAligner
+from relsvc.logclock import LogClock
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
 from relsvc.core.views import raw
 from relsvc.osthread import ThreadSchedStat
+from relsvc.io.recorder import TOPIC_EVENT, event_record
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
@@ -46,7 +48,6 @@ log = logging.getLogger("relsvc.service")
 WAITING, READY, ENGAGED, FAILSAFE = "waiting", "ready", "engaged", "failsafe"
 NEUTRAL_MANUAL = (0, 0, 500, 0, 0, 0)          # MANUAL_CONTROL: z 500 is no vertical thrust
 NEUTRAL_RC = (1500,) * 6 + (65535, 65535)       # RC override ch1..6 neutral, ch7/8 untouched
-TF_EVERY = 5            # /tf for Foxglove's 3D view at 20 Hz: smooth to the eye, a fifth of the cost
 GC_SLACK_S = 3e-3       # collect garbage only when at least this long is left before the next tick
 GC_FORCE = 20           # ... unless it has been put off this many times the usual threshold
 KICK_EVERY = 20         # wake the recorder's writer every 20 ticks, right after the tick: its batch
@@ -111,17 +112,22 @@ def percentile_sorted(vals: list, q: float) -> float:
 
 class Service:
     """The daemon's loop around a MAVLink link, a zenoh link and a recorder (any may be absent
-    in tests: recorder None records nothing). `params` is the StepParams built from the config."""
+    in tests: recorder None records nothing). `params` is the StepParams built from the config.
+    `live` (relsvc.io.live.LiveView) gets the records the recorder gets; `log_clock` maps the
+    loop's clock to their log times (pass the recorder's)."""
 
     SPIN_S = 5e-5           # the last part of the wait spent spinning (run())
 
     def __init__(self, cfg, params: StepParams, link, zlink, recorder=None, *,
-                 clock=time.monotonic, references: dict | None = None):
+                 clock=time.monotonic, references: dict | None = None, live=None,
+                 log_clock: LogClock | None = None):
         self.cfg = cfg
         self.params = params
         self.link = link
         self.zlink = zlink
         self.recorder = recorder
+        self.live = live
+        self.log_clock = LogClock() if log_clock is None else log_clock
         self.clock = clock
         self.references = references or {}
         self.period = 1.0 / cfg.controller.rate_hz
@@ -162,8 +168,15 @@ class Service:
         log.info("%s: %s", kind, message)
         self.events.append((now, kind, message))
         del self.events[:-20]
+        self._publish(TOPIC_EVENT, event_record(kind, message, detail or None, int(now * 1e9)))
+
+    def _publish(self, topic: str, rec: dict) -> None:
+        """A record to the log and the live view, at the log time of its monotonic t_ns."""
+        t = self.log_clock.wall_ns(rec["t_ns"])
         if self.recorder is not None:
-            self.recorder.event(kind, message, detail or None, t_ns=int(now * 1e9))
+            self.recorder.record(topic, rec, t)
+        if self.live is not None:
+            self.live.record(topic, rec, t)
 
     def _set_mode(self, now: float, mode: str, reason: str) -> None:
         if mode != self.mode:
@@ -196,6 +209,7 @@ class Service:
             "mavlink": self.link.report(),
             "zenoh": self.zlink.counters() if self.zlink is not None else None,
             "recorder": None if self.recorder is None else self.recorder.stats(),
+            "live": None if self.live is None else self.live.stats(),
             "events": [f"{k}: {m}" for _, k, m in self.events[-5:]],
         }
 
@@ -343,13 +357,15 @@ class Service:
             # rate (the same ArduSub bucket by default), where the attitude has two streams at
             # two phases. From its arrival, not its stamp: the tick must follow the reader.
             self.phase_s += self.aligner.update(deadline - pos.t_rx)
-        if self.recorder is not None:
+        if self.recorder is not None or self.live is not None:
             self._record(now, deadline, reset, inputs, out, sent, sent_at, t_computed, att)
         self.seq += 1
         if self.zlink is not None and self.seq % self._status_every == 0:
             self.zlink.set_status(self.status(now))
         if self.recorder is not None and self.seq % KICK_EVERY == 0:
             self.recorder.kick()
+        if self.live is not None:
+            self.live.kick()
 
     def _hold_late_tick(self, lateness: float, inputs_old: bool) -> bool:
         """Whether this engaged tick holds (sends nothing, judges no age) rather than fail safe
@@ -383,16 +399,13 @@ class Service:
     def _record(self, now, deadline, reset, inputs, out, sent, sent_at, t_computed, att) -> None:
         # att: the attitude the tick read at its start, not the link's newest (one may have
         # arrived while it computed: its age would be the log's and not the tick's)
-        rec, tfs = tick_record(seq=self.seq, t_ns=int(now * 1e9), deadline_ns=int(deadline * 1e9),
+        rec = tick_record(seq=self.seq, t_ns=int(now * 1e9), deadline_ns=int(deadline * 1e9),
                                state=self.mode, reason=self.reason, reset=reset, inputs=inputs, out=out,
                                sent=sent, sent_ok=sent_at is not None,
                                timing=timing_record(now, deadline, t_computed, sent_at,
                                                     None if att is None else att.t, self._tick_cpu_s,
                                                     self._tick_sched))
-        if self.seq % TF_EVERY == 0:
-            for tf in tfs:
-                self.recorder.record_tf(*tf)
-        self.recorder.record(TICK_TOPIC, rec, rec["t_ns"])
+        self._publish(TICK_TOPIC, rec)
 
     # -- the loop ----------------------------------------------------------------------------
     def stop(self) -> None:
@@ -486,15 +499,15 @@ class Service:
             except Exception:
                 log.exception("neutral command failed")
         self.state = disengaged_state(self.params, self.state)
-        if self.recorder is not None and self._inputs is not None:
+        if self._inputs is not None:
             # the inputs that made it fail, so the replay can run (and fail on) the same tick
             reset, inputs = self._inputs
-            self.recorder.record(TICK_TOPIC, {
+            self._publish(TICK_TOPIC, {
                 "seq": self.seq, "t_ns": int(now * 1e9), "deadline_ns": int(deadline * 1e9),
                 "state": self.mode, "reason": self.reason, "reset": reset, "inputs": inputs,
                 "timing": timing_record(now, deadline, self.clock(), None, None, self._tick_cpu_s,
                                         self._tick_sched),
-                "error": f"{type(e).__name__}: {e}"}, int(now * 1e9))
+                "error": f"{type(e).__name__}: {e}"})
         self._inputs = None
         self.seq += 1
 

@@ -46,17 +46,14 @@ def _rows(R):
 
 
 def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: str, reset: bool,
-                inputs, out, sent, sent_ok: bool, timing: dict) -> tuple[dict, list]:
-    """(record, transforms): the tick record and the /tf transforms of this tick, each as
-    (t_ns, parent, child, p, q_wxyz) for Recorder.record_tf (the caller may write them for
-    only some ticks: they are for Foxglove's 3D view, not for the analysis or the replay)."""
+                inputs, out, sent, sent_ok: bool, timing: dict) -> dict:
+    """The tick record (what Foxglove's 3D view shows is derived from it: relsvc/foxglove.py)."""
     ref = out.ref
     rec = {"seq": seq, "t_ns": t_ns, "deadline_ns": deadline_ns, "state": state,
            "reason": reason, "reset": reset, "inputs": inputs,
            "reference": {"t_ref": inputs.t_ref, "P_d": raw(ref, "P_d"), "R_d": _rows(raw(ref, "R_d")),
                          "v_d": raw(ref, "v_d")},
            "tau_req": raw(out, "tau_req"), "tau_applied": raw(out, "tau_applied"), "timing": timing}
-    tfs = []
     if out.terms is not None:
         terms, rel = out.terms, out.rel
         rec["error_C"] = {"Cx_e": raw(terms, "Cx_e"), "Cxdot_e": raw(terms, "Cxdot_e"), "P": raw(rel, "P"),
@@ -75,7 +72,5 @@ def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: st
             p_WB, p_WC = raw(est, "p_WB"), raw(obj, "p_WC")
             e.update(p_WB=p_WB, q_WB=quat_of9(r9(raw(est, "R_WB"))), nu=raw(est, "nu"), p_WC=p_WC,
                      q_WC=quat_of9(r9(raw(obj, "R_WC"))), v_WC=raw(obj, "v_WC"), w_WC=raw(obj, "w_WC"))
-            tfs.append((t_ns, "world", "body", p_WB, e["q_WB"]))
-            tfs.append((t_ns, "world", "object", p_WC, e["q_WC"]))
         rec["estimate"] = e
-    return rec, tfs
+    return rec

@@ -256,7 +256,7 @@ def test_truncated_logs_read_up_to_the_last_chunk(offline_log, tmp_path, capsys)
     data = path.read_bytes()
     full = A.load(path)
     seen_partial = False
-    for frac in (0.05, 0.3, 0.55, 0.8, 0.97):
+    for frac in (0.05, 0.3, 0.55, 0.8, 0.9):       # 0.9: the summary holds the schemas again
         cut = tmp_path / f"cut{frac}.mcap"
         cut.write_bytes(data[: int(len(data) * frac)])
         rc, out, err = _run_cli([cut], capsys)

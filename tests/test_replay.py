@@ -192,6 +192,7 @@ def test_record_builder_matches_the_daemons_record(fresh):
     itself), on real step outputs."""
     from relsvc import config as config_mod
     from relsvc.core.step import initial_state, step
+    from relsvc.logclock import LogClock
     from relsvc.params import step_params
     from relsvc.records import decode
     from relsvc.tickrecord import tick_record, timing_record
@@ -199,13 +200,10 @@ def test_record_builder_matches_the_daemons_record(fresh):
 
     class FakeRecorder:
         def __init__(self):
-            self.records, self.tfs = [], []
+            self.records = []
 
         def record(self, topic, data, t_ns):
             self.records.append((topic, data, t_ns))
-
-        def record_tf(self, *a):
-            self.tfs.append(a)
 
     class Att:
         t = 0.93
@@ -224,14 +222,13 @@ def test_record_builder_matches_the_daemons_record(fresh):
         if k not in (5, 99):
             continue
         svc.mode, svc.reason, svc.seq, svc.link, svc.recorder = "engaged", "x", k, Link(), FakeRecorder()
+        svc.live, svc.log_clock = None, LogClock(offset_ns=7)
         svc._tick_cpu_s, svc._tick_sched = 4.2e-4, (1e-5, 2)
         now, deadline, t_comp, sent_at = 1.0, 0.9995, 1.0002, 1.0003
         svc._record(now, deadline, False, inputs, out, (1, 2), sent_at, t_comp, Att())
-        mine, tfs = tick_record(seq=k, t_ns=int(now * 1e9), deadline_ns=int(deadline * 1e9), state="engaged",
-                                reason="x", reset=False, inputs=inputs, out=out, sent=(1, 2), sent_ok=True,
-                                timing=timing_record(now, deadline, t_comp, sent_at, Att.t, 4.2e-4, (1e-5, 2)))
-        (topic, theirs, _), = svc.recorder.records
-        assert topic == A.TICK_TOPIC
+        mine = tick_record(seq=k, t_ns=int(now * 1e9), deadline_ns=int(deadline * 1e9), state="engaged",
+                           reason="x", reset=False, inputs=inputs, out=out, sent=(1, 2), sent_ok=True,
+                           timing=timing_record(now, deadline, t_comp, sent_at, Att.t, 4.2e-4, (1e-5, 2)))
+        (topic, theirs, log_time), = svc.recorder.records
+        assert topic == A.TICK_TOPIC and log_time == int(now * 1e9) + 7    # the log clock's mapping
         assert json.dumps(R._plain(theirs), default=str) == json.dumps(R._plain(mine), default=str)
-        # the daemon may write the transforms for only some ticks (Foxglove needs ~20 Hz)
-        assert R._plain(svc.recorder.tfs) in ([], R._plain(tfs))

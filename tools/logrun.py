@@ -119,7 +119,9 @@ def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int 
     (t_s, kind, overrides), applied while ready (so before `engage_at_s`). Returns
     (RunLog, Path)."""
     from relsvc.analysis import TRUTH_SCHEMA
+    from relsvc.foxglove import FoxgloveView
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.logclock import LogClock
     from relsvc.params import step_params
 
     params = step_params(cfg)
@@ -136,7 +138,8 @@ def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int 
     meta.update(metadata or {})
     rec = Recorder(path, topics={TICK_TOPIC: TICK_SCHEMA, TRUTH_TOPIC: TRUTH_SCHEMA},
                    config=cfg.to_dict(), metadata=meta, queue_size=1 << 30,
-                   chunk_size=chunk_size)
+                   chunk_size=chunk_size, view=FoxgloveView(cfg.reference, cfg.controller.rate_hz),
+                   clock=LogClock(offset_ns=time.time_ns()))   # simulated t = 0: when it is written
     try:
         ev = {}
         for k, kind, msg, detail in svc.events:
@@ -147,19 +150,18 @@ def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int 
             for kind, msg, detail in ev.get(k, ()):
                 rec.event(kind, msg, detail, t_ns=t_ns)
             sent = svc.sent(out.commands, mode)
-            r, tfs = tick_record(seq=k, t_ns=t_ns, deadline_ns=t_ns, state=mode, reason=reason,
+            r = tick_record(seq=k, t_ns=t_ns, deadline_ns=t_ns, state=mode, reason=reason,
                                  reset=reset, inputs=inputs, out=out, sent=sent,
                                  sent_ok=sent is not None,
                                  timing=timing_record(t, t, t + compute, None if sent is None else t + compute,
                                                       sample_t))
-            for tf in tfs:
-                rec.record_tf(*tf)
-            rec.record(TICK_TOPIC, r, t_ns)
+            log_time = rec.clock.wall_ns(t_ns)
+            rec.record(TICK_TOPIC, r, log_time)
             # the truth: RunLog holds the true p_WB, p_WC and R_CB; R_WC is the object's own
             obj = sc.obj.motion(t)
             R_WB = obj.R_WC @ log.R_CB[k]
             rec.record(TRUTH_TOPIC, {"t_ns": t_ns, "p_WB": log.p_WB[k], "q_WB": R_to_quat(R_WB),
-                                     "p_WC": log.p_WC[k], "q_WC": R_to_quat(obj.R_WC)}, t_ns)
+                                     "p_WC": log.p_WC[k], "q_WC": R_to_quat(obj.R_WC)}, log_time)
     finally:
         stats = rec.close()
     if stats["dropped"] or stats["error"]:

@@ -17,10 +17,16 @@ back as the same double, so a replay fed from the log sees the controller's inpu
 Non-finite numbers (not JSON) are written as null and counted; the decoders upstream never let
 one into the controller's inputs.
 
-Frames for Foxglove's 3D panel: `frame_transform()` builds a foxglove.FrameTransform for the
-`/tf` topic (parent "world" = W, NED; children "body" = B, "object" = C, ...). The recorder also
-writes a fixed "enu" -> "world" transform so that the scene can be shown z-up by choosing "enu"
-as the display frame.
+Times (relsvc/logclock.py): every message's log_time and publish_time is wall-clock Unix ns,
+`clock.wall_ns(t_ns)` of the record's monotonic stamp; the records keep that stamp (t_ns). The
+writer writes in queue order and never lets a log time go below the previous one (a record
+queued late by another thread is written at the latest log time; its t_ns keeps the truth), so
+the file is in log_time order and its summary's start and end are the run's. At each flush the
+writer checks the wall clock against the mapping and writes a "clock" event when it was stepped.
+
+What Foxglove shows (relsvc/foxglove.py): with a `view` (for_config makes one), the writer
+derives the transforms, poses and scene of each tick record on its own thread. The first
+message of every log is the fixed "enu" -> "world" transform (the view repeats it).
 
 The log carries a metadata record "relsvc" written before any message: the log schema version,
 the software version and the configuration of the run (JSON). Readers refuse a log without it
@@ -47,21 +53,25 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from relsvc.foxglove import (FRAME_B, FRAME_C, FRAME_ENU, FRAME_TRANSFORM_SCHEMA, FRAME_W,  # noqa: F401
+                             Q_ENU_NED, TOPIC_TF, FoxgloveView,
+                             TOPICS as FOXGLOVE_TOPICS, enu_transform, frame_transform)
+from relsvc.logclock import LogClock
 from relsvc.osthread import NamedThread
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1              # of the records and metadata below; bump on incompatible change
-MIN_SCHEMA_VERSION = 1          # oldest version this reader still reads
+# of the records and metadata below; bump on incompatible change. 2: log_time is wall-clock
+# Unix ns for every message (1: the monotonic clock for most, the wall clock for some), every
+# record's t_ns is monotonic, and the Foxglove topics of relsvc/foxglove.py
+SCHEMA_VERSION = 2
+MIN_SCHEMA_VERSION = 1          # oldest version this reader still reads (records unchanged since)
 METADATA_NAME = "relsvc"
 PROFILE = ""                    # not a ROS profile: JSON channels
 
-# Foxglove frame names for the paper's frames
-FRAME_W, FRAME_B, FRAME_C, FRAME_ENU = "world", "body", "object", "enu"
 
 YIELD_EVERY_S = 1e-4             # the writer releases the GIL at least this often while writing
 
-TOPIC_TF = "/tf"
 TOPIC_EVENT = "/relsvc/event"
 TOPIC_RECORDER = "/relsvc/recorder"
 
@@ -84,26 +94,6 @@ def _vec(n: int | None = None, desc: str = "") -> dict:
         d["description"] = desc
     return d
 
-
-FRAME_TRANSFORM_SCHEMA = {
-    "title": "foxglove.FrameTransform",
-    "description": "A transform between two reference frames in 3D space",
-    "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "title": "time",
-                      "properties": {"sec": {"type": "integer", "minimum": 0},
-                                     "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
-        "parent_frame_id": {"type": "string"},
-        "child_frame_id": {"type": "string"},
-        "translation": {"title": "foxglove.Vector3", "type": "object",
-                        "properties": {k: {"type": "number"} for k in "xyz"},
-                        "required": ["x", "y", "z"]},
-        "rotation": {"title": "foxglove.Quaternion", "type": "object",
-                     "properties": {k: {"type": "number"} for k in "xyzw"},
-                     "required": ["x", "y", "z", "w"]},
-    },
-    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
-}
 
 # The tick record: the service decides its content; the schema names the parts every tick
 # has and leaves the rest open, so adding a field does not need a schema version change.
@@ -134,7 +124,7 @@ EVENT_SCHEMA = {
                    "command received and its outcome, a warning.",
     "type": "object",
     "properties": {
-        "t_ns": {"type": "integer"},
+        "t_ns": {"type": "integer", "description": "monotonic clock [ns]"},
         "kind": {"type": "string"},
         "message": {"type": "string"},
         "detail": {"type": "object"},
@@ -147,7 +137,7 @@ RECORDER_SCHEMA = {
     "description": "The recorder's own counters, written when records were dropped and at close",
     "type": "object",
     "properties": {
-        "t_ns": {"type": "integer"},
+        "t_ns": {"type": "integer", "description": "monotonic clock [ns]"},
         "written": {"type": "integer"},
         "dropped": {"type": "integer"},
         "dropped_by_topic": {"type": "object"},
@@ -165,21 +155,7 @@ BUILTIN_TOPICS = {
     TOPIC_RECORDER: RECORDER_SCHEMA,
 }
 
-# R_enu_ned = [[0,1,0],[1,0,0],[0,0,-1]]: 180 degrees about (1,1,0)/sqrt(2); (w, x, y, z)
-_Q_ENU_NED = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
-
-
-def frame_transform(t_ns: int, parent: str, child: str, p, q_wxyz) -> dict:
-    """foxglove.FrameTransform: the pose of `child` in `parent` (translation = child's origin in
-    parent, rotation = child's orientation in parent; our quaternions are (w, x, y, z)).
-    For W -> B pass p_WB and q_WB (R_WB maps B into W)."""
-    t_ns = int(t_ns)
-    w, x, y, z = (float(v) for v in q_wxyz)
-    px, py, pz = (float(v) for v in p)
-    return {"timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-            "parent_frame_id": parent, "child_frame_id": child,
-            "translation": {"x": px, "y": py, "z": pz},
-            "rotation": {"x": x, "y": y, "z": z, "w": w}}
+_Q_ENU_NED = Q_ENU_NED
 
 
 # -- encoding -----------------------------------------------------------------------------------
@@ -299,20 +275,36 @@ def encode(data: Any) -> tuple[bytes, bool]:
                           default=_default).encode(), True
 
 
+def event_record(kind: str, message: str, detail: dict | None, t_ns: int) -> dict:
+    """The /relsvc/event record: t_ns on the monotonic clock, as the ticks'."""
+    d = {"t_ns": int(t_ns), "kind": kind, "message": message}
+    if detail:
+        d["detail"] = detail
+    return d
+
+
 # -- writer -------------------------------------------------------------------------------------
 
 class Recorder:
     """MCAP writer on its own thread. `topics` maps a topic name to its JSON schema (a dict
     with a "title", used as the schema name); /tf, /relsvc/event and /relsvc/recorder are
-    always there. `config` (a JSON-able dict, e.g. Config.to_dict()) is stored in the log."""
+    always there. `config` (a JSON-able dict, e.g. Config.to_dict()) is stored in the log.
+    `clock` maps the records' monotonic t_ns to log times (default: taken now); `view` (a
+    relsvc.foxglove.FoxgloveView) adds the Foxglove messages derived from each record."""
 
     def __init__(self, path: str | Path, topics: dict[str, dict] | None = None, *,
                  config: dict | None = None, metadata: dict[str, str] | None = None,
                  queue_size: int = 4096, flush_interval_s: float = 1.0,
-                 chunk_size: int = 1 << 20, compression: str = "zstd", fsync: bool = False):
+                 chunk_size: int = 1 << 20, compression: str = "zstd", fsync: bool = False,
+                 clock: LogClock | None = None, view: FoxgloveView | None = None):
         from mcap.writer import CompressionType, Writer
         self.path = Path(path)
+        self.clock = LogClock() if clock is None else clock
+        self._view = view
+        self._last_log_time = 0
         self._topics: dict[str, dict] = dict(BUILTIN_TOPICS)
+        if view is not None:
+            self._topics.update(FOXGLOVE_TOPICS)
         for name, schema in (topics or {}).items():
             self._check_topic(name, schema)
             self._topics[name] = schema
@@ -385,7 +377,8 @@ class Recorder:
         return cls.in_directory(lg.directory if directory is None else directory, prefix=prefix,
                                 topics=topics, config=cfg.to_dict(), metadata=metadata,
                                 queue_size=lg.queue_size, flush_interval_s=lg.flush_interval_s,
-                                chunk_size=lg.chunk_size, compression=lg.compression, fsync=lg.fsync)
+                                chunk_size=lg.chunk_size, compression=lg.compression, fsync=lg.fsync,
+                                view=FoxgloveView(cfg.reference, cfg.controller.rate_hz))
 
     @staticmethod
     def _check_topic(name: str, schema: dict) -> None:
@@ -402,11 +395,11 @@ class Recorder:
     # -- producer side: never blocks --------------------------------------------------------
     def record(self, topic: str, data: Any, log_time_ns: int | None = None) -> bool:
         """Queue `data` for `topic`; False when dropped (queue full, closed or failed). The
-        recorder owns `data` from here on: do not change it afterwards. Time: wall clock ns
-        (what Foxglove shows) unless given."""
+        recorder owns `data` from here on: do not change it afterwards. log_time_ns: wall-clock
+        Unix ns, `clock.wall_ns(t_ns)` of the record's monotonic stamp (default: now)."""
         if topic not in self._topics:
             raise KeyError(f"topic {topic!r} was not declared (known: {', '.join(self._topics)})")
-        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        t = self.clock.now_ns() if log_time_ns is None else int(log_time_ns)
         if not self._closed and self._error is None and len(self._q) < self._maxsize:
             self._q.append((topic, t, data))
             return True
@@ -423,15 +416,14 @@ class Recorder:
         self._kick.set()
 
     def record_tf(self, t_ns: int, parent: str, child: str, p, q_wxyz, log_time_ns: int | None = None) -> bool:
+        """A transform stamped t_ns (wall-clock Unix ns, as Foxglove reads it)."""
         return self.record(TOPIC_TF, frame_transform(t_ns, parent, child, p, q_wxyz),
                            t_ns if log_time_ns is None else log_time_ns)
 
     def event(self, kind: str, message: str = "", detail: dict | None = None, t_ns: int | None = None) -> bool:
-        t = time.time_ns() if t_ns is None else int(t_ns)
-        d = {"t_ns": t, "kind": kind, "message": message}
-        if detail:
-            d["detail"] = detail
-        return self.record(TOPIC_EVENT, d, t)
+        """An event at monotonic t_ns (default: now)."""
+        d = event_record(kind, message, detail, time.monotonic_ns() if t_ns is None else t_ns)
+        return self.record(TOPIC_EVENT, d, self.clock.wall_ns(d["t_ns"]))
 
     def stats(self) -> dict:
         return {"written": self._written, "dropped": self._dropped_total,
@@ -451,6 +443,14 @@ class Recorder:
         return cid
 
     def _write(self, topic: str, t: int, data: Any) -> None:
+        self._add(topic, t, data)
+        if self._view is not None:
+            for topic2, data2 in self._view.messages(topic, t, data):
+                self._add(topic2, t, data2)
+
+    def _add(self, topic: str, t: int, data: Any) -> None:
+        if t < self._last_log_time:
+            t = self._last_log_time         # queued late by another thread: keep the file in order
         try:
             payload, replaced = encode(data)
         except (TypeError, ValueError) as e:        # a bug in the caller: report, keep running
@@ -462,6 +462,7 @@ class Recorder:
             self._nonfinite += 1
         self._writer.add_message(self._channel(topic), log_time=t, publish_time=t, data=payload,
                                  sequence=self._written & 0xFFFFFFFF)
+        self._last_log_time = t
         self._written += 1
 
     def _flush(self) -> None:
@@ -470,10 +471,21 @@ class Recorder:
             os.fsync(self._file.fileno())
 
     def _stats_record(self, final: bool) -> None:
-        d = {"t_ns": time.time_ns(), "written": self._written, "dropped": self._dropped_total,
+        d = {"t_ns": time.monotonic_ns(), "written": self._written, "dropped": self._dropped_total,
              "dropped_by_topic": dict(self._dropped), "nonfinite": self._nonfinite,
              "unencodable": self._unencodable, "queue_high_water": self._high_water, "final": final}
-        self._write(TOPIC_RECORDER, d["t_ns"], d)
+        # at the latest log time: a stamp of now would be ahead of the ticks still queued
+        self._write(TOPIC_RECORDER, self._last_log_time, d)
+
+    def _check_clock(self) -> None:
+        step = self.clock.new_step()
+        if step is not None:
+            log.warning("recorder: the wall clock was stepped by %+.3f s; the log keeps its own "
+                        "time line (log_time = the wall clock at the start + monotonic time)", step * 1e-9)
+            d = event_record("clock", f"wall clock stepped by {step * 1e-9:+.3f} s since the log began; "
+                             "log times keep the mapping taken at the start", {"step_ns": step},
+                             time.monotonic_ns())
+            self._write(TOPIC_EVENT, self._last_log_time, d)
 
     def _run(self) -> None:
         interval = self._flush_interval
@@ -481,8 +493,8 @@ class Recorder:
         reported_drops = 0
         q = self._q
         try:
-            self._write(TOPIC_TF, time.time_ns(), frame_transform(time.time_ns(), FRAME_ENU, FRAME_W,
-                                                                  (0, 0, 0), _Q_ENU_NED))
+            t = self.clock.now_ns()
+            self._write(TOPIC_TF, t, enu_transform(t))
             while not self._stop.is_set():
                 n = len(q)
                 if n > self._high_water:
@@ -505,6 +517,7 @@ class Recorder:
                                     self._dropped_total, dict(self._dropped))
                         reported_drops = self._dropped_total
                         self._stats_record(final=False)
+                    self._check_clock()
                     self._flush()
                     next_flush = max(next_flush + interval, now + 0.5 * interval)
                 elif not q:
