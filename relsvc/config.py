@@ -240,6 +240,19 @@ class ControllerConfig:
     # start (with 1 ms, tick-to-send p99 rose ~0.1 ms on this VM)
     align_telemetry: bool = boolean(True)
     telemetry_lead_ms: float = num(3.0, min=0.0, max=5.0)
+    # the stability guard (relsvc/core/guard.py, docs/guard.md): an axis whose request
+    # oscillates (TDE limit cycle: Mbar too large for the vehicle, Theorem 1) gets its Mbar
+    # lowered by guard_step every guard_settle_s down to guard_floor of the configured value,
+    # then neutral ("scale"); or neutral at once ("neutral"); "off": no guard
+    guard: str = choice("scale", ("scale", "neutral", "off"))
+    # score 1 when the TDE estimate H_hat's part above 5 Hz has this RMS, as a share of the axis'
+    # available wrench, and changes sign at least 2 x guard_min_frequency_hz times a second
+    guard_threshold: float = num(0.2, positive=True, max=10.0)
+    guard_min_frequency_hz: float = num(5.0, positive=True, max=50.0)
+    guard_window_s: float = num(0.5, positive=True, max=5.0)
+    guard_step: float = num(0.6, positive=True, max=0.95)
+    guard_floor: float = num(0.1, positive=True, max=1.0)
+    guard_settle_s: float = num(1.0, positive=True, max=10.0)
 
 
 def _reference_section(cls) -> Callable:
@@ -441,6 +454,13 @@ def from_dict(d: dict) -> Config:
 def _cross_checks(cfg: Config) -> None:
     if cfg.zenoh.mode == "client" and not cfg.zenoh.connect and not cfg.zenoh.multicast_scouting:
         raise ConfigError("zenoh.connect", "client mode needs at least one endpoint (or multicast_scouting = true)")
+    c = cfg.controller
+    if c.guard_window_s < 2.0 / c.rate_hz:
+        raise ConfigError("controller.guard_window_s", f"expected at least two control periods ({2.0 / c.rate_hz} s)")
+    if c.guard_settle_s < c.guard_window_s:
+        raise ConfigError("controller.guard_settle_s",
+                          f"expected at least guard_window_s ({c.guard_window_s} s): the detector needs "
+                          "that long to judge a new Mbar")
     if cfg.failsafe.telemetry_timeout_s < 1.0 / cfg.controller.rate_hz:
         raise ConfigError("failsafe.telemetry_timeout_s",
                           f"expected at least one control period ({1.0 / cfg.controller.rate_hz} s)")

@@ -6,6 +6,7 @@ import numpy as np
 
 from relsvc import thrusters
 from relsvc.core.estimator import EstimatorParams
+from relsvc.core.guard import GuardParams
 from relsvc.core.step import StepParams
 from relsvc.core.tdc import TdcGains
 
@@ -27,7 +28,31 @@ def estimator(cfg) -> EstimatorParams:
     return EstimatorParams(L=float(cfg.controller.L_s))
 
 
+def wrench_limits(alloc) -> tuple:
+    """The largest wrench the allocation can aim at on each axis alone, the smaller of the
+    two directions [N, N m] (0 on an unactuated axis): the guard's unit per axis."""
+    state = alloc.initial_state()
+    out = []
+    for i in range(6):
+        reach = []
+        for sign in (1.0, -1.0):
+            tau = [0.0] * 6
+            tau[i] = sign * 1e6          # far beyond any thruster: saturation keeps the reachable part
+            reach.append(abs(alloc.allocate(state, tau)[1].tau_target[i]))
+        out.append(float(min(reach)))
+    return tuple(out)
+
+
+def guard(cfg, alloc) -> GuardParams:
+    c = cfg.controller
+    return GuardParams(mode=c.guard, wrench_scale=wrench_limits(alloc), threshold=c.guard_threshold,
+                       min_frequency_hz=c.guard_min_frequency_hz, window_s=c.guard_window_s,
+                       scale_step=c.guard_step, floor=c.guard_floor, settle_s=c.guard_settle_s,
+                       period_s=1.0 / c.rate_hz)
+
+
 def step_params(cfg) -> StepParams:
+    alloc = actuation(cfg)
     return StepParams(gains=gains(cfg), moving_object=cfg.controller.variant == "proposed",
-                      reference=cfg.reference.build(), actuation=actuation(cfg),
-                      estimator=estimator(cfg))
+                      reference=cfg.reference.build(), actuation=alloc,
+                      estimator=estimator(cfg), guard=guard(cfg, alloc))

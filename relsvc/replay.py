@@ -36,7 +36,7 @@ from relsvc.core.step import disengaged_state, initial_state, step
 from relsvc.records import decode
 from relsvc.tickrecord import tick_record, timing_record
 
-COMPARED = ("tau_req", "tau_applied", "commands", "reference", "error_C", "estimate")
+COMPARED = ("tau_req", "tau_applied", "commands", "reference", "error_C", "estimate", "guard")
 NOT_OUTPUTS = {"sent", "sent_ok"}       # what the daemon did with the commands, not step's output
 
 
@@ -75,6 +75,17 @@ def diff(logged, replayed) -> float:
 
 class ReplayError(RuntimeError):
     pass
+
+
+def log_config(stored: dict) -> dict:
+    """The configuration a log was flown with, as a dict for config.from_dict. A log written
+    before the stability guard existed has no controller.guard: its daemon ran none, so it
+    replays with the guard off (the default, "scale", could act where that daemon did not)."""
+    d = json.loads(json.dumps(stored))
+    ctrl = d.setdefault("controller", {})
+    if isinstance(ctrl, dict) and "guard" not in ctrl:
+        ctrl["guard"] = "off"
+    return d
 
 
 def _reference_events(events: list) -> list:
@@ -145,7 +156,7 @@ def replay(path, *, data=None) -> dict:
     per-field maxima and whether the log was torn."""
     from relsvc.analysis import load
     d = data if data is not None else load(path)
-    cfg = config_mod.from_dict(d.config)
+    cfg = config_mod.from_dict(log_config(d.config))
     fields = {k: 0.0 for k in COMPARED}
     res = {"ticks": 0, "max_abs_diff": 0.0, "first_mismatch_tick": None}
 
@@ -289,7 +300,7 @@ def main(argv=None, prog: str = "replay") -> int:
         return 2
     try:
         if a.config or a.set:
-            base = config_mod.load(a.config).to_dict() if a.config else d.config
+            base = config_mod.load(a.config).to_dict() if a.config else log_config(d.config)
             cfg = config_mod.from_dict(apply_sets(base, a.set))
             res = what_if(a.log, cfg, data=d)
         else:

@@ -147,6 +147,8 @@ class Service:
         self._inputs = None                         # this tick's StepInputs, once built
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
+        self._guard_actions = 0
+        self._guard_reason: str | None = None
         self.cpu_s = 0.0
         self.wall_s = 0.0
         c = cfg.controller
@@ -158,6 +160,15 @@ class Service:
         self._tick_sched: tuple | None = None
 
     # -- events and status -------------------------------------------------------------------
+    def _guard_event(self, now: float, verdict) -> None:
+        """Every action of the stability guard (relsvc/core/guard.py) is an event; a neutral
+        one is also the reason of the failsafe it causes."""
+        self._guard_actions += 1
+        if verdict.action == "neutral":
+            self._guard_reason = verdict.message
+        self._event(now, "guard", verdict.message, action=verdict.action, axis=verdict.axis,
+                    Mbar_scale=list(verdict.scale))
+
     def _event(self, now: float, kind: str, message: str, **detail) -> None:
         log.info("%s: %s", kind, message)
         self.events.append((now, kind, message))
@@ -197,7 +208,15 @@ class Service:
             "zenoh": self.zlink.counters() if self.zlink is not None else None,
             "recorder": None if self.recorder is None else self.recorder.stats(),
             "events": [f"{k}: {m}" for _, k, m in self.events[-5:]],
+            "guard": self._guard_status(),
         }
+
+    def _guard_status(self) -> dict:
+        g = self.params.guard
+        v = None if self._last_out is None else self._last_out.guard
+        return {"mode": g.mode, "actions": self._guard_actions,
+                "Mbar": None if v is None else [m * s for m, s in zip(self.params.gains.floats[0], v.scale)],
+                "score": None if v is None else [round(x, 3) for x in v.score]}
 
     # -- commands ----------------------------------------------------------------------------
     def _engage_blockers(self, now: float, est) -> list[str]:
@@ -300,6 +319,8 @@ class Service:
         self.state, out = step(self.params, self.state, inputs)
         t_computed = self.clock()
         self._last_out = out
+        if out.guard is not None and out.guard.action is not None:
+            self._guard_event(now, out.guard)
 
         hold = False
         if self.mode == ENGAGED:
@@ -316,6 +337,8 @@ class Service:
             elif out.rel is not None and (dist := math.hypot(*raw(out.rel, "P"))) > fs.max_relative_distance_m:
                 self._set_mode(now, FAILSAFE, f"object {dist:.1f} m away "
                                f"(limit {fs.max_relative_distance_m} m)")
+            elif out.guard is not None and out.guard.neutral:
+                self._set_mode(now, FAILSAFE, self._guard_reason or "stability guard: neutral")
 
         sent_at, sent = None, None
         if self.mode == ENGAGED and out.commands is not None and not hold:

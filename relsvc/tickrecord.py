@@ -8,7 +8,8 @@ and compare it field by field with the logged one.
 A record: seq, t_ns, deadline_ns, state, reason, reset (the controller state was replaced by
 `disengaged_state` before this tick's step), inputs (the StepInputs given to step; encoded by
 the recorder's writer thread with relsvc.records.encode), reference, tau_req, tau_applied,
-timing, and when present error_C (the controller's view), commands, estimate. The vectors
+timing, and when present error_C (the controller's view), commands, estimate, guard (the
+stability guard's scores and Mbar factors, its action on the tick it acted). The vectors
 are the law's own float tuples (views.raw: no numpy array is made for the log), matrices as
 three rows; numpy arrays where a caller gave arrays. The recorder encodes them on its thread.
 """
@@ -65,6 +66,12 @@ def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: st
         c = out.commands
         rec["commands"] = {"manual": c.manual, "rc_pwm": c.rc_pwm, "motor_pwm": c.motor_pwm,
                            "saturated": c.saturated, "sent": sent, "sent_ok": sent_ok}
+    g = out.guard
+    if g is not None:
+        # the stability guard's view: per axis its score and the Mbar factor in force next
+        rec["guard"] = {"score": g.score, "scale": g.scale, "neutral": g.neutral}
+        if g.action is not None:
+            rec["guard"].update(action=g.action, axis=g.axis, message=g.message)
     est = out.estimate
     if est is not None:
         e = {"ready": est.ready,

@@ -9,7 +9,8 @@ mixer and T200s) with exactly the StepParams the daemon would run for `cfg`
 /sim/truth and the events a daemon would log. So `relsvc analyze` and `relsvc replay` read it
 as they read a daemon's log, and tests get real logs without sockets or a clock.
 
-It can also act out what the daemon does around the controller: ticks before `engage_at_s`
+It can also act out what the daemon does around the controller: the stability guard's events
+and its failsafe (neutral, the controller state reset every tick after), ticks before `engage_at_s`
 are in the "ready" state (the controller state is reset by `disengaged_state` before each
 step, nothing is sent: the vehicle gets neutral commands), the engage resets the controller
 state and restarts the reference clock, and `reference_change` swaps the reference while
@@ -82,7 +83,7 @@ class _MiniService:
             self.events.append((k, "command", f"reference #2: {kind}",
                                 {"id": 2, "kind": kind, "params": overrides}))
             self.reference_change = None
-        if self.mode != "engaged" and t >= self.engage_at_s - 1e-9:
+        if self.mode == "ready" and t >= self.engage_at_s - 1e-9:
             # the daemon's engage command: fresh TDE and actuation model, reference clock at 0
             state = disengaged_state(self.params, state)
             self.t_engage = t
@@ -98,6 +99,15 @@ class _MiniService:
         c0 = time.perf_counter()
         state, out = core_step(self.params, state, inputs)
         compute = time.perf_counter() - c0
+        g = out.guard
+        if g is not None and g.action is not None:
+            # the daemon's guard event, and its failsafe on a neutral verdict (Service.tick)
+            self.events.append((k, "guard", g.message, {"action": g.action, "axis": g.axis,
+                                                        "Mbar_scale": list(g.scale)}))
+        if g is not None and g.neutral and self.mode == "engaged":
+            self.events.append((k, "state", f"engaged -> failsafe: {g.message}",
+                                {"old": "engaged", "new": "failsafe", "reason": g.message}))
+            self.mode, self.reason = "failsafe", g.message
         self.ticks.append((inputs, out, self.mode, self.reason, reset, compute, self.sample_t))
         if self.mode != "engaged" and out.commands is not None:
             # nothing is sent while ready: the vehicle's own neutral, not our wrench

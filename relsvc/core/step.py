@@ -13,6 +13,9 @@ from typing import Any
 import numpy as np
 
 from .estimator import initial_state as estimator_initial_state
+from .guard import GuardParams, GuardState, GuardVerdict
+from .guard import disengaged as guard_disengaged
+from .guard import update as guard_update
 from .estimator import update as estimator_update
 from .relative import ObjectMotion, Relative, coupling_f, relative_f
 from .so3 import r9, vec
@@ -40,6 +43,7 @@ class StepParams:
     reference: Any = field(default_factory=Petal)
     actuation: Any = None           # None: ideal, the wrench reaches the body as computed
     estimator: Any = None           # None: inputs carry the truth; else estimator.EstimatorParams
+    guard: GuardParams = field(default_factory=GuardParams)    # mode "off": none runs
 
 
 @fast_init
@@ -48,6 +52,7 @@ class StepState:
     tdc: TdcState = field(default_factory=TdcState)
     actuation: Any = None
     estimator: Any = None           # estimator.EstimatorState when params.estimator is set
+    guard: GuardState | None = None  # None when params.guard.mode is "off"
 
 
 @fast_init
@@ -78,21 +83,41 @@ class StepOutputs:
     ref: RefSample
     commands: Any = None        # actuation commands (None when ideal)
     estimate: Any = None        # estimator.Estimate on the sensing path
+    guard: GuardVerdict | None = None   # the stability guard's view of this tick (None: off)
 
 
 def initial_state(params: StepParams) -> StepState:
     act = None if params.actuation is None else params.actuation.initial_state()
     est = None if params.estimator is None else estimator_initial_state(params.estimator)
-    return StepState(TdcState(), act, est)
+    return StepState(TdcState(), act, est, _guard_initial(params))
+
+
+def _guard_initial(params: StepParams) -> GuardState | None:
+    return None if params.guard.mode == "off" else GuardState()
 
 
 def disengaged_state(params: StepParams, state: StepState) -> StepState:
     """The state for a tick in which our wrench is not what acts on the vehicle (not engaged,
     failsafe): the TDE's delayed values and the actuation model restart from rest, while the
-    estimator keeps tracking. The daemon applies it every such tick and logs that it did, so
-    the replay does the same."""
+    estimator keeps tracking, and the guard keeps its Mbar factors (its detector and a neutral
+    verdict restart). The daemon applies it every such tick and logs that it did, so the
+    replay does the same."""
     act = None if params.actuation is None else params.actuation.initial_state()
-    return StepState(TdcState(), act, state.estimator)
+    g = _guard_initial(params) if state.guard is None else guard_disengaged(state.guard)
+    return StepState(TdcState(), act, state.estimator, g)
+
+
+def _at_rest(params: StepParams, state: StepState, est_state: Any, ref: RefSample, est: Any,
+             verdict: GuardVerdict | None) -> tuple[StepState, StepOutputs]:
+    """A tick that commands nothing (no estimate yet, or the guard's neutral): the zero
+    wrench, the TDE kept unprimed."""
+    zero = np.zeros(6)
+    if params.actuation is None:
+        act_state, commands, applied = None, None, zero
+    else:
+        act_state, commands, applied = params.actuation.allocate(state.actuation, _Z6)
+    return (StepState(TdcState(vec(applied)), act_state, est_state, state.guard),
+            StepOutputs(zero, applied, None, None, ref, commands, est, verdict))
 
 
 def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[StepState, StepOutputs]:
@@ -108,13 +133,7 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
                                           params.gains.floats[0])     # Mbar's floats: no numpy per tick
         if not est.ready:
             # no vehicle or object estimate yet: command nothing and keep the TDE unprimed
-            zero = np.zeros(6)
-            if params.actuation is None:
-                act_state, commands, applied = None, None, zero
-            else:
-                act_state, commands, applied = params.actuation.allocate(state.actuation, _Z6)
-            return (StepState(TdcState(vec(applied)), act_state, est_state),
-                    StepOutputs(zero, applied, None, None, ref, commands, est))
+            return _at_rest(params, state, est_state, ref, est, None)
         p_WB, R_WB, nu, nd, of = est.floats
         if nd is not None and tdc_state.primed:
             # eq. (25) with the estimator's acceleration over the last period instead of the
@@ -124,11 +143,21 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
             tdc_state = TdcState(tdc_state.tau_prev, (nu[0] - L * nd[0], nu[1] - L * nd[1], nu[2] - L * nd[2],
                                                       nu[3] - L * nd[3], nu[4] - L * nd[4], nu[5] - L * nd[5]),
                                  tdc_state.coupling_prev, True)
+    g = state.guard
+    if g is not None and g.neutral:
+        # the guard asked for neutral: the zero wrench until the state is disengaged
+        return _at_rest(params, state, est_state, ref, est, GuardVerdict(_Z6, g.scale, True))
     # the law on plain floats (relative.py, tdc.py); arrays only for the outputs
     moving = params.moving_object
     rel = relative_f(p_WB, R_WB, nu, of, moving)
     coup = coupling_f(rel, nu, of, moving)
-    tau, H_hat, Cmu, Cx_e, Cxdot_e = tdc_law(params.gains, tdc_state, rel, nu, ref.floats, coup)
+    Mbar = params.gains.floats[0]
+    if g is not None and g.actions:
+        # the guard's factors (1.0 on an axis it left alone: Mbar * 1.0 is Mbar exactly)
+        sc = g.scale
+        Mbar = (Mbar[0] * sc[0], Mbar[1] * sc[1], Mbar[2] * sc[2], Mbar[3] * sc[3], Mbar[4] * sc[4],
+                Mbar[5] * sc[5])
+    tau, H_hat, Cmu, Cx_e, Cxdot_e = tdc_law(params.gains, tdc_state, rel, nu, ref.floats, coup, Mbar)
     terms = TdcTerms(tau, H_hat, Cmu, Cx_e, Cxdot_e)
     if params.actuation is None:
         act_state, commands, applied = None, None, tau
@@ -136,5 +165,8 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
         act_state, commands, applied = (
             params.actuation.allocate(state.actuation, tau) if inputs.pilot_gain is None else
             params.actuation.allocate(state.actuation, tau, pilot_gain=inputs.pilot_gain))
-    new_state = StepState(TdcState(vec(applied), nu, coup, True), act_state, est_state)
-    return new_state, StepOutputs(tau, applied, terms, Relative.of(rel), ref, commands, est)
+    verdict = None
+    if g is not None:
+        g, verdict = guard_update(params.guard, g, H_hat, params.gains.floats[0])
+    new_state = StepState(TdcState(vec(applied), nu, coup, True), act_state, est_state, g)
+    return new_state, StepOutputs(tau, applied, terms, Relative.of(rel), ref, commands, est, verdict)

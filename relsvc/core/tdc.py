@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -72,12 +72,15 @@ def rotation_error(R, R_d) -> np.ndarray:
 
 def tdc_law(gains: TdcGains, state: TdcState, rel: RelativeF, nu: Floats,
             ref: Tuple[Floats, Floats, Floats, Floats],
-            coupling_now: Floats) -> Tuple[V6, V6, V6, V6, V6]:
+            coupling_now: Floats, Mbar_now: Optional[V6] = None) -> Tuple[V6, V6, V6, V6, V6]:
     """Eq. (26)-(27) on plain floats: (tau, H_hat, Cmu, Cx_e, Cxdot_e), 6 floats each (TdcTerms
     holds them). `rel` is relative_f's, `nu` the body twist (6), `ref` RefSample.floats,
     `coupling_now` J^-1 Jdot nu + J^-1 zeta_dot at t (moving object) or J0^-1 Jdot0 nu (the
-    compared controller); `rel.Cnu` must be computed the same way."""
+    compared controller); `rel.Cnu` must be computed the same way. `Mbar_now` (6) replaces
+    gains' Mbar in both of its places (the stability guard's lowered values)."""
     Mbar, KD, KP = gains.floats
+    if Mbar_now is not None:
+        Mbar = Mbar_now
     if state.primed:
         # eq. (25): H_C(t-L) = tau(t-L) - Mbar (nu_dot + J^-1 Jdot nu + J^-1 zeta_dot)(t-L),
         # nu_dot(t-L) = (nu - nu(t-L)) / L
