@@ -63,6 +63,7 @@ SIM_STALL_SCHEMA = {
 STALL_REPORT_KEY = "stall_report_s"
 PAUSE_SLACK_S = 3e-3        # a simulator's stall may begin (or end) this much off its report (_misses_in_pauses)
 PAUSE_WAKEUPS = 8           # the loop thread's wake-ups in the tick record around a pause, at most
+SATURATION_WARN = 0.2       # a larger share of engaged ticks saturated on an axis is flagged
 
 
 # -- reading ------------------------------------------------------------------------------------
@@ -410,6 +411,23 @@ def failsafe_episodes(ticks: list) -> list:
     return out
 
 
+def guard_actions(ticks: list) -> dict:
+    """The stability guard's actions in the tick records (relsvc/core/guard.py): how many, on
+    which axes, and each with its time since the log's first tick, the Mbar factors after it
+    and its message."""
+    t_first = ticks[0]["t_ns"] * 1e-9 if ticks else 0.0
+    acts = []
+    for r in ticks:
+        g = r.get("guard")
+        if isinstance(g, dict) and g.get("action"):
+            ax = g.get("axis")
+            acts.append({"since_start_s": r["t_ns"] * 1e-9 - t_first, "action": g["action"],
+                         "axis": AXES[ax] if isinstance(ax, int) and 0 <= ax < 6 else None,
+                         "scale": g.get("scale"), "message": g.get("message")})
+    return {"actions": len(acts), "axes": sorted({a["axis"] for a in acts if a["axis"]}, key=AXES.index),
+            "events": acts}
+
+
 def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dict:
     tim = [r.get("timing") or {} for r in ticks]
     lat, comp = _fcol(tim, "lateness_us"), _fcol(tim, "compute_us")
@@ -610,6 +628,10 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
         s = np.array(sat, bool)
         m["saturated_fraction"] = float(np.mean(s.any(axis=1)))
         m["saturated_by_axis"] = {a: float(v) for a, v in zip(AXES, s.mean(axis=0))}
+        # a loop that saturates an axis this often is not tracking but limit-cycling or
+        # under-actuated (issue 15: 97 % with the guard absent)
+        m["saturation_warning"] = [a for a, v in m["saturated_by_axis"].items() if v > SATURATION_WARN]
+    m["guard"] = guard_actions(ticks)
     # loop figures over every tick the daemon ran
     m["loop"] = _loop_figures(ticks, dt, sim_stalls)
     tim = [r.get("timing") or {} for r in eng]
@@ -685,6 +707,14 @@ def format_report(m: dict) -> str:
     if "saturated_fraction" in m:
         by = "  ".join(f"{a} {100 * v:.1f}" for a, v in m["saturated_by_axis"].items())
         lines.append(f"  saturated ticks: {100 * m['saturated_fraction']:.1f} % (per axis %: {by})")
+        for a in m.get("saturation_warning", ()):
+            lines.append(f"  WARNING: axis {a} saturated in {100 * m['saturated_by_axis'][a]:.1f} % of the engaged "
+                         f"ticks (over {100 * SATURATION_WARN:.0f} %): limit cycle or not enough thrust")
+    g = m.get("guard")
+    if g and g["actions"]:
+        lines.append(f"  stability guard: {g['actions']} actions on {', '.join(g['axes'])}")
+        for e in g["events"]:
+            lines.append(f"    at +{e['since_start_s']:.2f} s: {e['action']}: {e['message']}")
     lp, lt = m["loop"], m["latency_ms"]
     lines.append(f"  loop: {lp['ticks']} ticks at {lp['period_ms']:.1f} ms; jitter p50 {_f(lp['period_jitter_p50_ms'], '.3f')} "
                  f"p99 {_f(lp['period_jitter_p99_ms'], '.3f')} max {_f(lp['period_jitter_max_ms'], '.3f')} ms; "

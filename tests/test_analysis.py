@@ -128,6 +128,10 @@ def test_failsafe_episodes_saturation_and_loop_figures(tmp_path):
     assert m["saturated_by_axis"]["Z"] == pytest.approx(0.5)
     assert m["saturated_by_axis"]["Y"] == 0.0
     assert m["saturated_fraction"] == pytest.approx(0.5)
+    # over 20 % of the engaged ticks on an axis: flagged (Z 50 %; X 25 % too)
+    assert m["saturation_warning"] == ["X", "Z"]
+    assert "WARNING: axis Z saturated in 50.0 % of the engaged ticks" in A.format_report(m)
+    assert m["guard"] == {"actions": 0, "axes": [], "events": []}
     lp = m["loop"]
     assert lp["deadline_misses"] == 3 and lp["seq_gaps"] == 3
     assert lp["overruns"] == 20
@@ -140,6 +144,19 @@ def test_failsafe_episodes_saturation_and_loop_figures(tmp_path):
     from relsvc.cli import format_metrics
     text = format_metrics(m)
     assert "failsafe at +1.00 s (from the log's start) for 0.30 s: telemetry 0.250 s old" in text, text
+
+
+def test_guard_actions_are_reported(tmp_path):
+    ticks = [tick(k) for k in range(50)]
+    for k, ax, action in ((10, 3, "scale"), (30, 3, "neutral")):
+        ticks[k]["guard"] = {"score": [0.0] * 6, "scale": [1.0] * 6, "neutral": action == "neutral",
+                             "action": action, "axis": ax, "message": f"oscillation on roll (K): {action}"}
+    m = A.analyze(write_log(tmp_path / "g.mcap", ticks))
+    g = m["guard"]
+    assert g["actions"] == 2 and g["axes"] == ["K"]
+    assert [e["since_start_s"] for e in g["events"]] == pytest.approx([0.1, 0.3])
+    assert g["events"][1]["action"] == "neutral" and m["saturation_warning"] == []
+    assert "stability guard: 2 actions on K" in A.format_report(m)
 
 
 def _est(p_WB, R_WB, p_WC, v_WC=(0.0, 0.0, 0.0)):
