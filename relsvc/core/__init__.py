@@ -17,7 +17,7 @@ import json
 import os
 import sys
 
-COMPILED = ("so3", "relative", "tdc", "trajectory", "allocation", "estimator", "guard")
+COMPILED = ("so3", "relative", "tdc", "trajectory", "allocation", "estimator")
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
