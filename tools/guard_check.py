@@ -65,6 +65,8 @@ def guarded_run(chain: str, duration_s: float, authority: float = 1.0, mode: str
     dt = sc.control_dt_s
     t = np.arange(len(seen)) * dt
     score = np.array([(0.0,) * 6 if v is None else v.score for v in seen])
+    if mode == "off":
+        score *= params.guard.threshold / GuardParams().threshold     # in the default's units
     acts = [{"t_s": round(float(t[k]), 2), "action": v.action, "message": v.message}
             for k, v in enumerate(seen) if v is not None and v.action is not None]
     late = t >= STARTUP_S
@@ -90,7 +92,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--authority", type=float, default=1.0, help="rotational authority factor (3: 3x the model's)")
     ap.add_argument("--mode", default="scale", choices=("scale", "neutral", "off"),
-                    help="off: no action; the scores are then in units of the default threshold x 1e-9")
+                    help="off: the detector alone, no action")
     ap.add_argument("--plant-lag", type=float, help="the simulated thrusters' lag [s] (default: the model's)")
     a = ap.parse_args(argv)
     print(json.dumps(guarded_run(a.chain, a.duration, a.authority, a.mode, a.plant_lag)))
