@@ -114,15 +114,16 @@ class _MiniService:
 def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int = 1,
                  engage_at_s: float = 0.0, reference_change: tuple | None = None,
                  scenario: runner.Scenario | None = None, metadata: dict | None = None,
-                 chunk_size: int = 1 << 20):
+                 chunk_size: int = 1 << 20, params=None):
     """Fly `cfg` offline and write the log to `path` (a new file). `reference_change` is
-    (t_s, kind, overrides), applied while ready (so before `engage_at_s`). Returns
-    (RunLog, Path)."""
+    (t_s, kind, overrides), applied while ready (so before `engage_at_s`). `params`: other
+    StepParams than the daemon's for `cfg` (e.g. without the estimator, for a scenario whose
+    controller sees the truth). Returns (RunLog, Path)."""
     from relsvc.analysis import TRUTH_SCHEMA
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.params import step_params
 
-    params = step_params(cfg)
+    params = step_params(cfg) if params is None else params
     sc = scenario if scenario is not None else scenario_for(cfg, duration_s, seed)
     svc = _MiniService(cfg, params, engage_at_s, reference_change)
     saved = runner.step
