@@ -327,14 +327,17 @@ class _Stats:
 
 
 def _solve(XtX, Xty):
-    return np.linalg.lstsq(XtX, Xty, rcond=None)[0]
+    try:
+        return np.linalg.solve(XtX, Xty)
+    except np.linalg.LinAlgError:           # collinear regressors: the least-norm solution
+        return np.linalg.lstsq(XtX, Xty, rcond=None)[0]
 
 
 # -- the identification ------------------------------------------------------------------------
 
 def identify(source, *, config: dict | None = None, ratio: float = 0.5, h_s: float = 0.15,
              highpass_s: float = 1.0, block_s: float = 3.0, max_lag_s: float = 0.2,
-             lag_step_s: float = 0.005, max_rel_ci: float = 0.5, skip_s: float = 1.0) -> Identification:
+             lag_step_s: float = 0.01, max_rel_ci: float = 0.5, skip_s: float = 1.0) -> Identification:
     """Identify M_eff per axis and the thrust lag from `source`: a log's path, a
     relsvc.analysis.LogData, or a list of tick records (then `config`, the configuration dict
     the run used, tells the allocation's chain; without it the wrench is tau_applied).
@@ -383,23 +386,27 @@ def identify(source, *, config: dict | None = None, ratio: float = 0.5, h_s: flo
         X = np.vstack([w[p[3]] for w, p in zip(ws, parts)])
         Y = np.vstack([p[1][p[3]] for p in parts])
         Zs = np.vstack([p[2][p[3]] for p in parts])
-        blk = np.minimum(np.arange(len(Y)) * n_blocks // len(Y), n_blocks - 1)
-        p = 6 + _N_COMMON + 1
-        XtX = np.zeros((n_blocks, 6, p, p))
-        Xty = np.zeros((n_blocks, 6, p))
-        yty = np.zeros((n_blocks, 6))
+        A = np.hstack((X, Zs))                  # the inputs, the common nuisance, each axis' own
+        edges = np.linspace(0, len(Y), n_blocks + 1).astype(int)
+        G = np.stack([A[i:j].T @ A[i:j] for i, j in zip(edges[:-1], edges[1:])])
+        GY = np.stack([A[i:j].T @ Y[i:j] for i, j in zip(edges[:-1], edges[1:])])
+        YY = np.stack([np.sum(Y[i:j] ** 2, axis=0) for i, j in zip(edges[:-1], edges[1:])])
+        c = 6 + _N_COMMON
+        XtX = np.empty((n_blocks, 6, c + 1, c + 1))
+        Xty = np.empty((n_blocks, 6, c + 1))
         for i in range(6):
-            A = np.hstack((X, Zs[:, :_N_COMMON], Zs[:, _N_COMMON + i:_N_COMMON + i + 1]))
-            for b in range(n_blocks):
-                sel = blk == b
-                Ab, yb = A[sel], Y[sel, i]
-                XtX[b, i], Xty[b, i], yty[b, i] = Ab.T @ Ab, Ab.T @ yb, yb @ yb
-        return _Stats(XtX, Xty, yty, len(Y))
+            cols = list(range(c)) + [c + i]
+            XtX[:, i] = G[:, cols][:, :, cols]
+            Xty[:, i] = GY[:, cols, i]
+        return _Stats(XtX, Xty, YY, len(Y))
 
     # the inputs the allocation never drives (an unactuated axis) cannot be regressed on
     w0 = wrench(0.0)
     rms = np.sqrt(np.mean(np.vstack([w[p[3]] for w, p in zip(w0, parts)]) ** 2, axis=0))
     driven = rms > np.array([1e-3] * 3 + [1e-4] * 3)
+    if not driven.any():
+        raise IdentifyError("no axis could be identified: the wrench never varied (no excitation; "
+                            "fly a mission or the tune procedure's excitation)")
 
     def fit(st: _Stats, drop: int | None = None):
         """Per axis the coefficients, residual share and R^2 (without block `drop`)."""
