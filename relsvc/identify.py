@@ -404,6 +404,10 @@ def identify(source, *, config: dict | None = None, ratio: float = 0.5, h_s: flo
     w0 = wrench(0.0)
     rms = np.sqrt(np.mean(np.vstack([w[p[3]] for w, p in zip(w0, parts)]) ** 2, axis=0))
     driven = rms > np.array([1e-3] * 3 + [1e-4] * 3)
+    # an axis no pilot input commands (the standard frame's pitch) takes what the others make:
+    # its wrench is a fixed multiple of theirs, so as a regressor it would take their credit
+    unactuated = set(alloc.unactuated_axes) if alloc is not None else set()
+    driven &= np.array([a not in unactuated for a in AXES])
     if not driven.any():
         raise IdentifyError("no axis could be identified: the wrench never varied (no excitation; "
                             "fly a mission or the tune procedure's excitation)")
@@ -448,7 +452,9 @@ def identify(source, *, config: dict | None = None, ratio: float = 0.5, h_s: flo
     for i in range(6):
         rel = float(1.96 * se[i] / gain[i]) if gain[i] > 0 else math.inf
         reason = None
-        if not driven[i]:
+        if AXES[i] in unactuated:
+            reason = "no thruster commands it on this frame"
+        elif not driven[i]:
             reason = f"the allocation never drives it (filtered wrench RMS {rms[i]:.2g})"
         elif gain[i] <= 0:
             reason = f"the acceleration does not follow the wrench (gain {gain[i]:.3g})"

@@ -103,10 +103,11 @@ def test_linear_plant_without_lag(tmp_path):
 
 # -- offline runs of the simulated vehicle -------------------------------------------------------
 
-def _run(tmp_path_factory, name, scale=1.0, Mbar_scale=1.0, duration_s=30.0):
+def _run(tmp_path_factory, name, scale=1.0, Mbar_scale=1.0, duration_s=30.0, frame="vectored_6dof"):
     from logrun import recorded_run, scenario_for
     from sim.vehicle import VehicleParams
     d = config_mod.Config().to_dict()
+    d["vehicle"]["frame"] = frame
     d["controller"]["Mbar"] = [v * Mbar_scale for v in d["controller"]["Mbar"]]
     cfg = config_mod.from_dict(d)
     v = VehicleParams()
@@ -155,6 +156,16 @@ def test_scaled_authority(tmp_path_factory, scale):
     assert r.not_identified == ()
     np.testing.assert_allclose(r.M_eff, M_MODEL * scale, rtol=0.25)
     assert abs(r.thrust_lag_s - 0.08) < 0.03
+
+
+def test_standard_frame_pitch_not_identified(tmp_path_factory):
+    """The standard frame has no pitch thrusters: pitch is reported, not guessed, and the
+    surge force (whose pitch moment is a fixed multiple of it) is still identified."""
+    r = identify(_run(tmp_path_factory, "vectored", frame="vectored"))
+    assert r.not_identified == ("M",) and "no thruster" in r.axes[4].reason
+    assert r.Mbar[4] == config_mod.Config().controller.Mbar[4]
+    keep = [0, 1, 2, 3, 5]
+    np.testing.assert_allclose([r.M_eff[i] for i in keep], M_MODEL[keep], rtol=0.25)
 
 
 # -- the command line ------------------------------------------------------------------------------
