@@ -99,7 +99,7 @@ class Identification:
 
     def toml_fragment(self) -> str:
         """[controller] Mbar, [model] M and [vehicle] thrust_lag_s, to paste into a config."""
-        M = [m if m is not None else None for m in self.M_eff]
+        M = self.M_eff
         lines = ["[controller]", f"Mbar = [{', '.join(_g(v) for v in self.Mbar)}]"]
         if self.not_identified:
             lines[-1] += f"    # {', '.join(self.not_identified)}: kept as configured (not identified)"
