@@ -15,42 +15,65 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from relsvc.osthread import os_thread_name, set_os_thread_name  # noqa: E402
 
 
-def _cmd_run(a) -> int:
-    """The daemon against a real vehicle (or SITL, or `relsvc sim`)."""
-    # threads that libraries start unnamed inherit this name; the loop's own is set at its start
-    set_os_thread_name("relsvc")
-    from relsvc import config as config_mod
+def _open_daemon(cfg, foxglove, kind: str, prog: str):
+    """The daemon as `relsvc run` builds it from a configuration: (service, closer, rt text).
+    Raises LiveUnavailable for a live view asked for without its package."""
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.live import LiveUnavailable, describe, live_for_config
+    from relsvc.io.live import describe, live_for_config
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, install_signal_handlers, realtime_loop, tune_process
-
-    try:
-        cfg = config_mod.load(a.config)
-    except (config_mod.ConfigError, OSError) as e:
-        print(f"relsvc run: {e}", file=sys.stderr)
-        return 2
+    from relsvc.service import TICK_TOPIC, Service, hold_cpu_latency, install_signal_handlers, tune_process
     rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
-    from relsvc.service import hold_cpu_latency
     rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
-    try:
-        live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
-    except LiveUnavailable as e:
-        print(f"relsvc run: {e}", file=sys.stderr)
-        return 2
+    live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, foxglove)
     for line in describe(live) if live is not None else ():
-        print(f"relsvc run: {line}", file=sys.stderr)
+        print(f"{prog}: {line}", file=sys.stderr)
     link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
     zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
     recorder = None
     if cfg.log.enabled:
-        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, metadata={"kind": "run"})
-        print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
+        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, prefix="relsvc" if kind == "run" else f"relsvc-{kind}",
+                                       metadata={"kind": kind})
+        print(f"{prog}: logging to {recorder.path}", file=sys.stderr)
     service = Service(cfg, step_params(cfg), link, zlink, recorder, live=live,
                       log_clock=None if recorder is None else recorder.clock)
     install_signal_handlers(service)
+
+    def close():
+        if live is not None:
+            live.close()
+        zlink.close()
+        link.close()
+        if recorder is not None:
+            recorder.close()
+    return service, close, rt
+
+
+def _load_config(path, prog: str):
+    from relsvc import config as config_mod
+    try:
+        return config_mod.load(path)
+    except (config_mod.ConfigError, OSError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+
+
+def _cmd_run(a) -> int:
+    """The daemon against a real vehicle (or SITL, or `relsvc sim`)."""
+    # threads that libraries start unnamed inherit this name; the loop's own is set at its start
+    set_os_thread_name("relsvc")
+    from relsvc.io.live import LiveUnavailable
+    from relsvc.service import realtime_loop
+
+    cfg = _load_config(a.config, "relsvc run")
+    if cfg is None:
+        return 2
+    try:
+        service, close, rt = _open_daemon(cfg, a.foxglove, "run", "relsvc run")
+    except LiveUnavailable as e:
+        print(f"relsvc run: {e}", file=sys.stderr)
+        return 2
     rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
@@ -58,14 +81,77 @@ def _cmd_run(a) -> int:
         with os_thread_name("relsvc-loop"):     # this thread runs the loop (ps, top -H, latetrace)
             figures = service.run(duration_s=a.duration)
     finally:
-        if live is not None:
-            live.close()
-        zlink.close()
-        link.close()
-        if recorder is not None:
-            recorder.close()
+        close()
     print(json.dumps({"loop": figures}), file=sys.stderr)
     return 0
+
+
+def _cmd_tune(a) -> int:
+    """Remark 5 on the vehicle, through the daemon's own path (relsvc/tune.py, tunehook.py)."""
+    set_os_thread_name("relsvc")
+    from relsvc.io.live import LiveUnavailable
+    from relsvc.service import realtime_loop
+    from relsvc.tunehook import TuneHook
+
+    cfg = _load_config(a.config, "relsvc tune")
+    if cfg is None:
+        return 2
+    try:
+        service, close, rt = _open_daemon(cfg, a.foxglove, "tune", "relsvc tune")
+    except LiveUnavailable as e:
+        print(f"relsvc tune: {e}", file=sys.stderr)
+        return 2
+    hook = TuneHook(cfg)
+    rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
+    print(f"relsvc tune: {cfg.mavlink.connection}, {rt}. The vehicle will keep station where it is "
+          f"relative to the object, with a small excitation, while Mbar rises from "
+          f"{hook.tuner.settings.start_fraction:.0%} of the configured values (at most "
+          f"{hook.tuner.settings.max_s:.0f} s). Arm, select an allowed mode and engage with a query on "
+          f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}}); any failsafe or disengage "
+          f"ends it with neutral commands.", file=sys.stderr, flush=True)
+
+    def on_tick(svc, now):
+        hook(svc, now)
+        if hook.engaged_at is not None and svc.seq % 500 == 0:
+            print(hook.tuner.progress(), file=sys.stderr, flush=True)
+    try:
+        with os_thread_name("relsvc-loop"):
+            service.run(duration_s=a.duration, on_tick=on_tick)
+    finally:
+        close()
+    return _report_tune(hook.tuner, None if service.recorder is None else service.recorder.path, a.json,
+                        "relsvc tune")
+
+
+def _report_tune(tuner, log_path, as_json: bool, prog: str) -> int:
+    """The tune's outcome: the chosen Mbar as TOML, why per axis, and what `identify` finds in
+    its log (the figures the issue of Remark 5 asks to see)."""
+    from relsvc.tune import toml_fragment
+    res = tuner.result()
+    res["log"] = None if log_path is None else str(log_path)
+    ident = None
+    if log_path is not None and not tuner.aborted and tuner.done:
+        from relsvc.identify import IdentifyError, identify
+        try:
+            ident = identify(log_path)
+            res["identify"] = ident.to_json()
+        except IdentifyError as e:
+            res["identify"] = {"error": str(e)}
+    if as_json:
+        print(json.dumps(res))
+    else:
+        if tuner.aborted or not tuner.done:
+            print(f"{prog}: no result: {tuner.aborted or 'not done (stopped before the end)'}", file=sys.stderr)
+        else:
+            for axis, why in res["axes"].items():
+                print(f"# {axis:5s} {why}")
+            print(toml_fragment(tuner.Mbar), end="")
+            if ident is not None:
+                print("# identified from the tune's log (relsvc identify):")
+                print("\n".join("# " + line for line in ident.text().splitlines()))
+        if log_path is not None:
+            print(f"# log: {log_path}")
+    return 0 if tuner.done and not tuner.aborted else 1
 
 
 def _cpu_list(text: str) -> set:
@@ -120,7 +206,8 @@ def _cmd_dry_run(a) -> int:
         m = dry_run(a.duration, config_path=a.config, log_dir=a.log_dir, noise=not a.no_noise,
                     seed=a.seed, realtime=not a.no_realtime, progress=progress,
                     plant_path=a.plant, plant_draw=a.plant_draw, foxglove=a.foxglove,
-                    say=lambda line: print(f"relsvc dry-run: {line}", file=sys.stderr, flush=True))
+                    say=lambda line: print(f"relsvc dry-run: {line}", file=sys.stderr, flush=True),
+                    tune=a.tune)
     except ConfigError as e:
         print(f"relsvc dry-run: {e}", file=sys.stderr)
         return 2
@@ -137,7 +224,13 @@ def _cmd_dry_run(a) -> int:
 def format_metrics(m: dict) -> str:
     from relsvc.analysis import misses_text
     r = m["rmse"]
-    lines = [f"dry run: {m['engaged_s']:.1f} s engaged, errors against the {m['error_source']}; log {m.get('log')}",
+    lines = []
+    if m.get("tune"):
+        t = m["tune"]
+        lines.append("tune: Mbar = [" + ", ".join(f"{v:.4g}" for v in t["Mbar"]) + f"] after {t['elapsed_s']:.0f} s "
+                     f"({len(t['stages'])} stages); log {t['log']}")
+        lines += [f"  {axis:5s} {why}" for axis, why in t["axes"].items()]
+    lines += [f"dry run: {m['engaged_s']:.1f} s engaged, errors against the {m['error_source']}; log {m.get('log')}",
              "RMSE in {C}:  x %.1f mm  y %.1f mm  z %.1f mm   roll %.3f  pitch %.3f  yaw %.3f deg" % (
                  r["x_mm"], r["y_mm"], r["z_mm"], r["roll_deg"], r["pitch_deg"], r["yaw_deg"]),
              f"MAE pos {m['mae_pos_m'] * 1e3:.1f} mm, ori {m['mae_ori_deg']:.3f} deg; MAI {m['mai_pos_N']:.2f} N, "
@@ -174,6 +267,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="TOML file (see config/default.toml)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None, help=FOXGLOVE_HELP)
+    p = sub.add_parser("tune", help="find Mbar on the vehicle (the paper's Remark 5) through the daemon: "
+                       "station keeping with a small excitation, Mbar raised step by step")
+    p.add_argument("--config", required=True, help="TOML file (see config/default.toml)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None, help=FOXGLOVE_HELP)
+    p.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
     p = sub.add_parser("sim", help="the simulated ArduSub vehicle (other options: relsvc sim -- --help)",
                        add_help=False)
     p.add_argument("--zenoh-listen", action="append", help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
@@ -197,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-realtime", action="store_true",
                    help="normal scheduling (default as root: SCHED_FIFO, controller.realtime_priority or 20)")
     p.add_argument("--foxglove", metavar="[HOST:]PORT", default=None, help=FOXGLOVE_HELP)
+    p.add_argument("--tune", action="store_true", help="first find Mbar on the simulated vehicle with "
+                   "`relsvc tune`'s procedure, then fly the mission with it")
     p = sub.add_parser("config", help="configuration tools")
     csub = p.add_subparsers(dest="config_cmd", required=True)
     c = csub.add_parser("check", help="validate a file and print the Theorem 1 check")
@@ -233,7 +334,7 @@ def main(argv=None) -> int:
         return _cmd_sim(a, [r for r in rest if r != "--"])
     if rest:
         ap.error(f"unrecognized arguments: {' '.join(rest)}")
-    return {"run": _cmd_run, "dry-run": _cmd_dry_run, "config": _cmd_config}[a.cmd](a)
+    return {"run": _cmd_run, "tune": _cmd_tune, "dry-run": _cmd_dry_run, "config": _cmd_config}[a.cmd](a)
 
 
 if __name__ == "__main__":

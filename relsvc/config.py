@@ -313,7 +313,7 @@ def _ref_value(key, default, x):
     if isinstance(default, float):
         if not (_is_num(x) and math.isfinite(x)):
             raise ConfigError(key, f"expected a number, got {_fmt(x)}")
-        if key.rsplit(".", 1)[-1] in ("period_s", "radius_m", "amplitude_m") and x <= 0:
+        if key.rsplit(".", 1)[-1] in ("period_s", "radius_m", "amplitude_m", "amplitude_rad") and x <= 0:
             raise ConfigError(key, f"expected a positive number, got {_fmt(x)}")
         return float(x)
     if isinstance(default, tuple) and default and isinstance(default[0], tuple):   # matrix
@@ -328,6 +328,8 @@ def _ref_value(key, default, x):
         if not (isinstance(x, (list, tuple)) and len(x) == len(default)
                 and all(_is_num(e) and math.isfinite(e) for e in x)):
             raise ConfigError(key, f"expected {len(default)} numbers, got {_fmt(x)}")
+        if key.endswith("periods_s") and not all(e > 0 for e in x):
+            raise ConfigError(key, f"expected {len(default)} positive numbers, got {_fmt(x)}")
         return tuple(float(e) for e in x)
     raise ConfigError(key, "unsupported parameter type")    # a new trajectory field type
 
@@ -345,6 +347,7 @@ class ReferenceConfig:
     petal: tuple = ref_params("petal")
     hold: tuple = ref_params("hold")
     circle: tuple = ref_params("circle")
+    excite: tuple = ref_params("excite")
 
     def build(self, kind: str | None = None, overrides: dict | None = None):
         """The trajectory object for `kind` (default: the configured one), with optional

@@ -137,12 +137,45 @@ def dry_run_priority(configured: int) -> int:
 def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None = None,
             noise: bool = True, seed: int = 1, realtime: bool = True, progress=None,
             plant_path=None, plant_draw: str | None = None, foxglove: str | None = None,
-            say=None) -> dict:
+            say=None, tune: bool = False) -> dict:
     """Fly the mission; returns the metrics record (and where the log is). The simulated
     vehicle is `plant_path`'s (sim/plant.py; a family file with `plant_draw` "SEED:INDEX"),
     default the Heavy; the daemon never sees it, but it must have the configured frame.
     `foxglove` ([HOST:]PORT) overrides the configuration's live view; `say(line)` is told
-    where it is."""
+    where it is. With `tune`, the tune procedure (relsvc tune's, relsvc/tunehook.py) flies
+    first against a simulated vehicle of its own, and the mission then flies with its Mbar."""
+    from sim.plant import require_frame, resolve_plant
+    base = config_mod.load(config_path)
+    plant = resolve_plant(plant_path, plant_draw)      # before anything runs: a bad file is one line
+    require_frame(plant, base.vehicle.frame)
+    plant_args = (() if plant_path is None else ("--plant", str(plant_path))) + \
+        (() if plant_draw is None else ("--plant-draw", plant_draw))
+    fly = dict(log_dir=log_dir, noise=noise, seed=seed, realtime=realtime, plant=plant, plant_args=plant_args,
+               foxglove=foxglove, say=say)
+    tuned = None
+    if tune:
+        from relsvc.tunehook import TuneHook
+        hook = TuneHook(base)
+        if say is not None:
+            say(f"tune: Mbar from {hook.tuner.settings.start_fraction:.0%} of the configured values, "
+                f"at most {hook.tuner.settings.max_s:.0f} s")
+        t = _fly(base, None, hook=hook, prefix="dry-run-tune", progress=None, **fly)
+        if hook.tuner.aborted or not hook.tuner.done:
+            raise RuntimeError(f"dry run: the tune procedure stopped: {hook.tuner.aborted or 'not done'}")
+        tuned = {**hook.tuner.result(), "log": t["log"]}
+        if say is not None:
+            say("tune: Mbar = [" + ", ".join(f"{v:.4g}" for v in hook.tuner.Mbar) + "]")
+        base = replace(base, controller=replace(base.controller, Mbar=tuple(hook.tuner.Mbar)))
+    m = _fly(base, duration_s, progress=progress, **fly)
+    m["tune"] = tuned
+    return m
+
+
+def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, realtime: bool, progress,
+         plant, plant_args: tuple, foxglove, say, hook=None, prefix: str = "dry-run") -> dict:
+    """One flight: a simulated vehicle process, the daemon in this one, engaged by the pilot
+    helper, for duration_s engaged (or, with a `hook` on the loop's ticks, until it stops the
+    loop); the metrics of its logs."""
     from relsvc.io.live import describe, live_for_config
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
@@ -151,12 +184,6 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
     from relsvc.service import (TICK_TOPIC, Service, hold_cpu_latency, loop_cpu_plan, normal_scheduling,
                                 realtime_loop, release_cpu_latency, try_realtime, tune_process)
 
-    from sim.plant import require_frame, resolve_plant
-    base = config_mod.load(config_path)
-    plant = resolve_plant(plant_path, plant_draw)      # before anything runs: a bad file is one line
-    require_frame(plant, base.vehicle.frame)
-    plant_args = (() if plant_path is None else ("--plant", str(plant_path))) + \
-        (() if plant_draw is None else ("--plant-draw", plant_draw))
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
     cfg = loopback_config(base, mav_port, zenoh_port, daemon_port)
     prio = dry_run_priority(cfg.controller.realtime_priority) if realtime else 0
@@ -198,7 +225,7 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
                 time.sleep(0.1)
         else:
             raise RuntimeError("dry run: cannot reach the simulator's zenoh endpoint")
-        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, prefix="dry-run",
+        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, prefix=prefix,
                                        directory=log_directory,
                                        metadata={"kind": "dry-run", "seed": seed, "noise": noise,
                                                  "plant": json.dumps(plant.to_dict())})
@@ -207,10 +234,14 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         pilot = Pilot(service, link, cfg, daemon_port)
         pilot.start()
         rt += f", loop thread {realtime_loop(prio)}"         # after the pilot's thread started
-        recorder.event("start", f"dry run: {duration_s:g} s, noise {noise}, seed {seed}, {rt}")
+        what = "the tune procedure" if duration_s is None else f"{duration_s:g} s"
+        recorder.event("start", f"dry run: {what}, noise {noise}, seed {seed}, {rt}")
         cpu = {}
 
         def on_tick(svc, now):
+            if hook is not None:
+                hook(svc, now)
+                return
             if pilot.engaged_at is not None:
                 if "t0" not in cpu:
                     cpu.update(t0=time.monotonic(), c0=time.process_time())

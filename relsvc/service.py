@@ -165,6 +165,8 @@ class Service:
         self._inputs = None                         # this tick's StepInputs, once built
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
+        self.Mbar_override: tuple | None = None     # the tune procedure's Mbar (StepInputs.Mbar)
+        self._pending_references: list = []         # use_reference(), for the next tick
         self._guard_actions = 0
         self._guard_reason: str | None = None
         self.cpu_s = 0.0
@@ -187,11 +189,12 @@ class Service:
         self._event(now, "guard", verdict.message, action=verdict.action, axis=verdict.axis,
                     Mbar_scale=list(verdict.scale))
 
-    def _event(self, now: float, kind: str, message: str, **detail) -> None:
-        log.info("%s: %s", kind, message)
-        self.events.append((now, kind, message))
+    def _event(self, now: float, event_kind: str, message: str, /, **detail) -> None:
+        # positional-only: a detail may itself be called `kind` (a reference command's)
+        log.info("%s: %s", event_kind, message)
+        self.events.append((now, event_kind, message))
         del self.events[:-20]
-        self._publish(TOPIC_EVENT, event_record(kind, message, detail or None, int(now * 1e9)))
+        self._publish(TOPIC_EVENT, event_record(event_kind, message, detail or None, int(now * 1e9)))
 
     def _publish(self, topic: str, rec: dict) -> None:
         """A record to the log and the live view, at the log time of its monotonic t_ns."""
@@ -278,9 +281,17 @@ class Service:
                 self._event(now, "command", f"reference #{cmd.id} refused: disengage first "
                             "(a new reference while engaged would be a step)", id=cmd.id)
                 return
-            self.params = replace(self.params, reference=cmd.reference)
-            self._event(now, "command", f"reference #{cmd.id}: {cmd.kind}", id=cmd.id, kind=cmd.kind,
-                        params=cmd.params)
+            self._use_reference(now, cmd.reference, cmd.kind, cmd.params, f"reference #{cmd.id}", id=cmd.id)
+
+    def use_reference(self, reference, kind: str, params, what: str) -> None:
+        """From the loop's thread: fly `reference` (the configuration's `kind` with `params`)
+        from the next tick on, taken like a reference command at that tick's start."""
+        self._pending_references.append((reference, kind, params, what))
+
+    def _use_reference(self, now: float, reference, kind: str, params, what: str, **detail) -> None:
+        # the event the replay applies from this time on (before this tick's step)
+        self.params = replace(self.params, reference=reference)
+        self._event(now, "command", f"{what}: {kind}", kind=kind, params=params, **detail)
 
     def _disengage(self, now: float, reason: str) -> None:
         self.t_engage = None
@@ -319,6 +330,8 @@ class Service:
         fs = self.cfg.failsafe
         for c in (self.zlink.take_commands() if self.zlink is not None else ()):
             self._handle(now, c)
+        while self._pending_references:
+            self._use_reference(now, *self._pending_references.pop(0))
         gain = self._pilot_gain(now)
         st = self.link.status
         # the pilot (or ArduSub's own failsafe) disarmed or changed mode: hand back at once
@@ -340,7 +353,7 @@ class Service:
                             attitude=self._new("attitude", att),
                             position=self._new("position", pos),
                             poses=self._new("pose", None if self.zlink is None else self.zlink.latest_pose()),
-                            pilot_gain=gain)
+                            pilot_gain=gain, Mbar=self.Mbar_override)
         self._inputs = (reset, inputs)
         self.state, out = step(self.params, self.state, inputs)
         t_computed = self.clock()

@@ -69,7 +69,10 @@ class RunLog:
         return table1_metrics(self.pos_err_m, eul, ang, self.tau_req, dt)
 
 
-def run(scenario: Scenario, params: StepParams) -> RunLog:
+def run(scenario: Scenario, params: StepParams, tuner=None) -> RunLog:
+    """The closed loop for the scenario's duration. With a `tuner` (relsvc.tune.Tuner) each
+    tick flies the tuner's Mbar and the tuner sees its outcome, as in the daemon; the run
+    stops once the tuner is done."""
     sc = scenario
     plant = Plant(sc.vehicle, current_W=sc.current_W_m_s, dt_max=sc.plant_dt_s)
     plant.set_state(sc.vehicle_p0_m, euler_to_R(*sc.vehicle_euler0_rad), np.zeros(6))
@@ -103,12 +106,13 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
             break
         obj = sc.obj.motion(t)
         veh = VehicleState(plant.p_WB, plant.R_WB, plant.nu)
+        Mbar = None if tuner is None else tuple(tuner.Mbar)
         if sensors is None:
-            state, o = step(params, state, StepInputs(t, veh, obj))
+            state, o = step(params, state, StepInputs(t, veh, obj, Mbar=Mbar))
             P, R_CB = o.rel.P, o.rel.R_CB
         else:
             att, pos, poses = sensors.step(t, veh.p_WB, veh.R_WB, veh.nu, obj.p_WC, obj.R_WC)
-            state, o = step(params, state, StepInputs(t, t=t, attitude=att, position=pos, poses=poses))
+            state, o = step(params, state, StepInputs(t, t=t, attitude=att, position=pos, poses=poses, Mbar=Mbar))
             # errors always against the TRUE object and vehicle, never the estimate
             R_CW = obj.R_WC.T
             P, R_CB = R_CW @ (veh.p_WB - obj.p_WC), R_CW @ veh.R_WB
@@ -141,6 +145,12 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
                 acc = [a + b for a, b in zip(acc, w)]
             out["tau_body"].append(np.array(acc) / n_sub)
             sat.append(any(cm.saturated))
+        if tuner is not None:
+            tuner.observe(t, None if o.terms is None else o.terms.Cx_e, None if o.guard is None else o.guard.score)
+            if tuner.done:
+                break
+    if tuner is not None and diverged is not None:
+        tuner.abort(f"the plant diverged at {diverged:.2f} s")
     wall = time.perf_counter() - t0
     a = {k: np.array(v) for k, v in out.items()}
     stats = None
@@ -154,6 +164,30 @@ def run(scenario: Scenario, params: StepParams) -> RunLog:
                   None if chain is None else np.array(sat, dtype=bool))
     log.diverged_s = diverged
     return log
+
+
+def start_pose_in_C(sc: Scenario) -> tuple:
+    """The vehicle's pose relative to the object at the scenario's start: (P in C, R_CB)."""
+    obj = sc.obj.motion(0.0)
+    R_WB = euler_to_R(*sc.vehicle_euler0_rad)
+    return obj.R_WC.T @ (np.asarray(sc.vehicle_p0_m, float) - obj.p_WC), obj.R_WC.T @ R_WB
+
+
+def tune(scenario: Scenario, params: StepParams, settings=None, reference_config=None):
+    """Remark 5 offline, as `relsvc tune` does it on a vehicle (relsvc/tune.py): the scenario's
+    vehicle keeps station where it starts relative to the object, with the `excite`
+    reference's excitation, while the tuner raises Mbar. Returns the done Tuner."""
+    from dataclasses import replace
+    from relsvc import config as config_mod
+    from relsvc.tune import TuneSettings, Tuner
+    settings = TuneSettings() if settings is None else settings
+    refs = config_mod.load(None).reference if reference_config is None else reference_config
+    P0, R0 = start_pose_in_C(scenario)
+    ref = refs.build("excite", {"P_m": [float(v) for v in P0], "R_d": [[float(v) for v in r] for r in R0]})
+    tuner = Tuner(params.gains.floats[0], settings)
+    sc = replace(scenario, duration_s=settings.max_s + settings.approach_s + settings.settle_s + settings.measure_s)
+    run(sc, replace(params, reference=ref), tuner)
+    return tuner
 
 
 def _est_row(t, e, veh, obj, nu_last, dt):

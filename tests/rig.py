@@ -77,9 +77,11 @@ class Rig:
     """SimSide plus the daemon's real links and loop, the loop on a thread of its own."""
 
     def __init__(self, tmp_path=None, *, record: bool = True, sim_cfg: dict | None = None,
-                 cfg_changes=None, loop: bool = True):
+                 cfg_changes=None, loop: bool = True, hook=None):
         cfg, (self.mav_port, self.sim_zenoh_port, self.daemon_zenoh_port) = rig_config(cfg_changes)
         self.cfg = cfg
+        # hook(cfg) -> what the loop also calls after each tick, as `relsvc tune` does
+        self.hook = None if hook is None else hook(cfg)
         self.ticks: list = []               # (now, mode, oldest telemetry rx time) per tick
         self.position_rx: list = []         # (now, arrival of the newest LOCAL_POSITION_NED) per tick
         self.pose_ages: list = []           # the object estimate's pose age per tick (inf: not ready)
@@ -120,6 +122,8 @@ class Rig:
         out = svc._last_out
         est = None if out is None else out.estimate
         self.pose_ages.append(None if est is None else est.pose_age_s if est.ready else math.inf)
+        if self.hook is not None:
+            self.hook(svc, now)
 
     def drive(self, until, timeout: float, what: str = "condition") -> None:
         """Without the loop thread (loop=False): tick on time, every period by the real clock,

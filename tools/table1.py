@@ -14,6 +14,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from relsvc.core.step import StepParams  # noqa: E402
+from relsvc.core.tdc import TdcGains  # noqa: E402
 from sim.runner import Scenario, run  # noqa: E402
 
 PAPER = {
@@ -92,9 +93,11 @@ def controller_params(chain: str, estimator: str | None, cfg=None) -> tuple[Step
 
 
 def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | None = None, *,
-              plant=None, cfg=None) -> dict:
+              plant=None, cfg=None, tune: bool = False) -> dict:
     """Both controllers on `plant` (sim.plant.PlantSpec; None: the default Heavy), the
-    controller's side from `cfg` (a relsvc Config; None: the built-in defaults)."""
+    controller's side from `cfg` (a relsvc Config; None: the built-in defaults). With `tune`,
+    Remark 5's procedure (relsvc/tune.py) first finds Mbar on that plant, keeping station
+    where the mission starts, and both controllers fly the mission with it."""
     if chain not in CHAINS:
         raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
     if estimator is not None and estimator not in ESTIMATORS:
@@ -111,6 +114,14 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
     sc = Scenario.of_plant(world, actuated=chain in ACTUATED_CHAINS, command_mode=command,
                            duration_s=duration_s, control_dt_s=dt, sensing=sensing)
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
+    if tune:
+        from sim.runner import tune as tune_offline
+        tuner = tune_offline(sc, params, reference_config=None if cfg is None else cfg.reference)
+        result["tune"] = tuner.result()
+        if tuner.aborted:
+            raise SystemExit(f"table1: the tune procedure stopped: {tuner.aborted}")
+        g = params.gains
+        params = replace(params, gains=TdcGains(np.array(tuner.Mbar, float), g.KD, g.KP, g.L))
     if params.estimator is not None:
         result["estimator_mode"] = estimator or ("wave" if cfg is None else "config")
     if plant is not None:
@@ -132,6 +143,8 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
             # share of ticks in which the allocation reduced any axis' request
             frac = float(log.saturated.mean())
             result["controllers"][name]["saturated_fraction"] = frac
+            after = log.saturated[log.t[:len(log.saturated)] >= STEADY_FROM_S]
+            result["controllers"][name]["saturated_after_10s"] = float(after.mean()) if len(after) else None
             if name == "proposed":
                 result["saturated_fraction"] = frac
         if name == "proposed":
@@ -182,13 +195,15 @@ def main(argv=None) -> int:
                     "drawn with SEED")
     ap.add_argument("--config", metavar="FILE", help="the controller's side, as `relsvc run --config` builds it "
                     "(default: the built-in defaults)")
+    ap.add_argument("--tune", action="store_true", help="find Mbar on the plant first (Remark 5, relsvc tune's "
+                    "procedure offline), then fly the mission with it")
     a = ap.parse_args(argv)
     from relsvc import config as config_mod
     from sim.plant import resolve_plant
     try:
         cfg = None if a.config is None else config_mod.load(a.config)
         plant = None if a.plant is None and a.plant_draw is None else resolve_plant(a.plant, a.plant_draw)
-        res = run_table(a.chain, a.duration, a.estimator, plant=plant, cfg=cfg)
+        res = run_table(a.chain, a.duration, a.estimator, plant=plant, cfg=cfg, tune=a.tune)
     except config_mod.ConfigError as e:
         print(f"table1: {e}", file=sys.stderr)
         return 2

@@ -70,6 +70,9 @@ class StepInputs:
     # the pilot gain in force on the vehicle (ArduSub's PilotGain, from telemetry): MANUAL_CONTROL
     # is scaled by it; None: the actuation's configured gain
     pilot_gain: float | None = None
+    # the diagonal of Mbar for this tick (the tune procedure's, relsvc/tune.py); None: the
+    # configured gains'. An input, so that the log holds it and the replay repeats it.
+    Mbar: tuple | None = None
 
 
 @fast_init
@@ -84,6 +87,10 @@ class StepOutputs:
     commands: Any = None        # actuation commands (None when ideal)
     estimate: Any = None        # estimator.Estimate on the sensing path
     guard: GuardVerdict | None = None   # the stability guard's view of this tick (None: off)
+
+
+def _six_floats(v) -> tuple:
+    return (float(v[0]), float(v[1]), float(v[2]), float(v[3]), float(v[4]), float(v[5]))
 
 
 def initial_state(params: StepParams) -> StepState:
@@ -151,7 +158,8 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
     moving = params.moving_object
     rel = relative_f(p_WB, R_WB, nu, of, moving)
     coup = coupling_f(rel, nu, of, moving)
-    Mbar = params.gains.floats[0]
+    Mbar = params.gains.floats[0] if inputs.Mbar is None else _six_floats(inputs.Mbar)
+    Mbar_base = Mbar
     if g is not None and g.actions:
         # the guard's factors (1.0 on an axis it left alone: Mbar * 1.0 is Mbar exactly)
         sc = g.scale
@@ -167,6 +175,6 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
             params.actuation.allocate(state.actuation, tau, pilot_gain=inputs.pilot_gain))
     verdict = None
     if g is not None:
-        g, verdict = guard_update(params.guard, g, H_hat, params.gains.floats[0])
+        g, verdict = guard_update(params.guard, g, H_hat, Mbar_base)
     new_state = StepState(TdcState(vec(applied), nu, coup, True), act_state, est_state, g)
     return new_state, StepOutputs(tau, applied, terms, Relative.of(rel), ref, commands, est, verdict)

@@ -55,6 +55,53 @@ class Hold:
 
 
 @dataclass(frozen=True)
+class Excite:
+    """Station keeping with a small excitation on every axis (the tune procedure's reference,
+    Remark 5): Hold's offset and attitude in {C}, plus a sinusoid of its own period on each
+    position axis (amplitude_m) and on each ZYX Euler angle of R_d (amplitude_rad), so that
+    a few seconds of tracking show how well each axis follows a changing acceleration.
+
+    R_d = R_0 Rz(psi) Ry(theta) Rx(phi); in {C} its angular velocity is
+    w = R_0 (psi' e_z + theta' Rz e_y + phi' Rz Ry e_x), differentiated term by term."""
+    P_m: tuple = (0.0, -2.0, -1.0)
+    R_d: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    amplitude_m: float = 0.1
+    amplitude_rad: float = 0.05
+    periods_s: tuple = (3.0, 3.0, 3.0, 2.0, 2.0, 2.0)   # x, y, z, roll, pitch, yaw
+
+    def sample(self, t: float) -> RefSample:
+        P, v, a = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        ang = [0.0] * 3
+        dang = [0.0] * 3
+        ddang = [0.0] * 3
+        for i in range(6):
+            om = 2.0 * math.pi / float(self.periods_s[i])
+            amp = self.amplitude_m if i < 3 else self.amplitude_rad
+            s, c = math.sin(om * t), math.cos(om * t)
+            if i < 3:
+                P[i] = float(self.P_m[i]) + amp * s
+                v[i] = amp * om * c
+                a[i] = -amp * om * om * s
+            else:
+                ang[i - 3], dang[i - 3], ddang[i - 3] = amp * s, amp * om * c, -amp * om * om * s
+        phi, th, psi = ang
+        dphi, dth, dpsi = dang
+        ddphi, ddth, ddpsi = ddang
+        R0 = np.array(self.R_d, float)
+        Rz = np.array([[math.cos(psi), -math.sin(psi), 0.0], [math.sin(psi), math.cos(psi), 0.0], [0.0, 0.0, 1.0]])
+        Ry = np.array([[math.cos(th), 0.0, math.sin(th)], [0.0, 1.0, 0.0], [-math.sin(th), 0.0, math.cos(th)]])
+        Rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(phi), -math.sin(phi)], [0.0, math.sin(phi), math.cos(phi)]])
+        ez = np.array([0.0, 0.0, 1.0])
+        ey_z = Rz[:, 1]                     # Rz e_y
+        ex_zy = (Rz @ Ry)[:, 0]             # Rz Ry e_x
+        w_zy = dpsi * ez + dth * ey_z       # the angular velocity of Rz Ry
+        w = dpsi * ez + dth * ey_z + dphi * ex_zy
+        dw = (ddpsi * ez + ddth * ey_z + dth * np.cross(dpsi * ez, ey_z)
+              + ddphi * ex_zy + dphi * np.cross(w_zy, ex_zy))
+        return RefSample(np.array(P), np.array(v), np.array(a), R0 @ Rz @ Ry @ Rx, R0 @ w, R0 @ dw)
+
+
+@dataclass(frozen=True)
 class Circle:
     """A circle of given radius around the object's z axis at height z, facing the object:
     the desired body x axis points at C's z axis, so the vehicle yaws with the circle."""
@@ -80,4 +127,4 @@ class Circle:
         return RefSample(P, v, acc, R_d, np.array([0.0, 0.0, om]), _Z3)
 
 
-REFERENCES = {"petal": Petal, "hold": Hold, "circle": Circle}
+REFERENCES = {"petal": Petal, "hold": Hold, "circle": Circle, "excite": Excite}

@@ -1,0 +1,180 @@
+"""The tune procedure (relsvc/tune.py): its excitation reference against finite differences,
+its decisions on scripted observations, offline on a vehicle with three times the model's
+rotational authority, and through the daemon's loop on loopback (replayed bit for bit)."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from relsvc.core.trajectory import Excite
+from relsvc.tune import TuneSettings, Tuner, toml_fragment
+
+PAPER_MBAR = (10.0, 10.0, 10.0, 0.3, 0.3, 0.3)
+
+
+# -- the excitation ----------------------------------------------------------------------------
+def test_excite_derivatives_match_finite_differences():
+    R0 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    ref = Excite(P_m=(0.5, -3.0, -1.0), R_d=tuple(map(tuple, R0)), amplitude_m=0.2, amplitude_rad=0.3,
+                 periods_s=(3.0, 4.0, 5.0, 2.0, 2.5, 3.5))
+    s0 = ref.sample(0.0)
+    np.testing.assert_allclose(s0.P_d, [0.5, -3.0, -1.0], atol=1e-15)
+    np.testing.assert_allclose(s0.R_d, R0, atol=1e-15)
+    h = 1e-5
+    for t in (0.3, 1.7, 4.2):
+        a, b, c = ref.sample(t - h), ref.sample(t), ref.sample(t + h)
+        np.testing.assert_allclose((c.P_d - a.P_d) / (2 * h), b.v_d, atol=1e-8)
+        np.testing.assert_allclose((c.v_d - a.v_d) / (2 * h), b.a_d, atol=1e-7)
+        # R_d' = [w]x R_d: w in {C}
+        W = (c.R_d - a.R_d) / (2 * h) @ b.R_d.T
+        np.testing.assert_allclose(0.5 * (W - W.T), W, atol=1e-8)
+        np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], b.w_d, atol=1e-8)
+        np.testing.assert_allclose((c.w_d - a.w_d) / (2 * h), b.dw_d, atol=1e-7)
+        np.testing.assert_allclose(b.R_d.T @ b.R_d, np.eye(3), atol=1e-12)
+
+
+def test_the_excite_reference_is_configured_and_checked():
+    from relsvc import config as C
+    cfg = C.load(None)
+    ref = cfg.reference.build("excite", {"P_m": [0, -4, -1]})
+    assert isinstance(ref, Excite) and ref.P_m == (0.0, -4.0, -1.0)
+    with pytest.raises(C.ConfigError, match="reference.excite.periods_s"):
+        cfg.reference.build("excite", {"periods_s": [3, 3, 3, 2, 2, 0]})
+    with pytest.raises(C.ConfigError, match="reference.excite.amplitude_rad"):
+        cfg.reference.build("excite", {"amplitude_rad": -0.1})
+
+
+# -- the decisions -----------------------------------------------------------------------------
+FAST = TuneSettings(approach_s=0.0, settle_s=0.0, measure_s=1.0, max_s=1000.0)
+
+
+def fly(tuner, error_of, score_of=lambda M: (0.0,) * 6, dt=0.01, until=1000.0):
+    """Feed the tuner a scripted vehicle: the error and the guard's score as functions of the
+    Mbar in force."""
+    t = 0.0
+    while not tuner.done and t < until:
+        M = tuple(tuner.Mbar)
+        tuner.observe(t, error_of(M), score_of(M))
+        t += dt
+    return tuner
+
+
+def test_rises_while_tracking_improves_and_stops_at_the_ceiling():
+    tn = fly(Tuner(PAPER_MBAR, FAST), lambda M: tuple(0.01 / m for m in M))
+    assert tn.done and not tn.aborted
+    np.testing.assert_allclose(tn.Mbar, [3 * v for v in PAPER_MBAR])
+    assert all("ceiling" in w for w in tn.why)
+    first = tn.history[0][0]
+    np.testing.assert_allclose(first, [0.1 * v for v in PAPER_MBAR])       # started at 10 %
+
+
+def test_the_first_sign_of_oscillation_backs_off_that_axis_at_once():
+    # roll oscillates from Mbar 0.2 on (a vehicle whose limit the configuration overestimates)
+    def score(M):
+        return (0.0, 0.0, 0.0, 0.9 if M[3] >= 0.2 else 0.1, 0.0, 0.0)
+    tn = Tuner(PAPER_MBAR, FAST)
+    t, seen = 0.0, None
+    while not tn.done:
+        M = tuple(tn.Mbar)
+        tn.observe(t, tuple(0.01 / m for m in M), score(M))
+        if seen is None and M[3] >= 0.2:
+            seen = M[3]
+            assert tn.Mbar[3] == pytest.approx(0.5 * seen)          # in the same tick
+        t += 0.01
+    assert tn.Mbar[3] == pytest.approx(0.5 * seen) and "oscillation" in tn.why[3]
+    assert tn.Mbar[0] == pytest.approx(30.0)                        # the others went on
+
+
+def test_a_worse_stage_is_measured_again_before_an_axis_stops():
+    # yaw's error is best at Mbar 0.1 and grows beyond it; x has one noisy bad stage only
+    bad_once = {"done": False}
+
+    def err(M):
+        e = [0.01 / m for m in M]
+        e[5] = 0.001 / M[5] if M[5] <= 0.1 else 0.01 * (1.0 + 40.0 * (M[5] - 0.1))
+        if 2.0 <= M[0] < 2.5 and not bad_once["done"]:
+            e[0] *= 3.0
+            bad_once["done"] = True
+        return tuple(e)
+    tn = fly(Tuner(PAPER_MBAR, FAST), err)
+    assert tn.Mbar[5] == pytest.approx(0.1, rel=0.26) and "worse" in tn.why[5]
+    assert tn.Mbar[0] == pytest.approx(30.0)                        # one bad stage did not stop it
+
+
+def test_time_up_keeps_the_best_and_abort_gives_no_result():
+    s = replace(FAST, max_s=3.5)
+    tn = fly(Tuner(PAPER_MBAR, s), lambda M: tuple(0.01 / m for m in M))
+    assert tn.done and all("time up" in w or "ceiling" in w for w in tn.why)
+    assert tn.result()["aborted"] is None
+    tn = Tuner(PAPER_MBAR, FAST)
+    tn.abort("failsafe: telemetry 0.3 s old")
+    assert tn.done and tn.result()["aborted"].startswith("failsafe")
+    assert toml_fragment([1, 2, 3, 0.1, 0.2, 0.3]) == "[controller]\nMbar = [1, 2, 3, 0.1, 0.2, 0.3]\n"
+    with pytest.raises(ValueError, match="raise_factor"):
+        TuneSettings(raise_factor=1.0)
+
+
+# -- offline on a vehicle the configuration does not describe -----------------------------------
+def test_offline_tune_flies_a_vehicle_with_three_times_the_rotational_authority():
+    """The configuration's rotational Mbar (0.3) is over three times what this vehicle's
+    M_eff (0.28 / 3) asks for: without the guard the configured gains oscillate (the issue:
+    a 12 Hz limit cycle, saturated thrusters). Tuned first, the mission flies within 3x the
+    nominal vehicle's error, under 5 % of ticks saturated after 10 s, full chain."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    import table1
+    from relsvc import config as C
+    from relsvc.core.tdc import TdcGains
+    from sim.plant import PlantSpec
+    from sim.runner import Scenario, run, tune
+    from sim.sensors import SensingConfig
+    cfg = C.loads('[controller]\nguard = "off"\n')
+    params, dt = table1.controller_params("full", None, cfg)
+
+    def scenario(plant, duration_s):
+        return Scenario.of_plant(plant, actuated=True, duration_s=duration_s, control_dt_s=dt,
+                                 sensing=SensingConfig())
+    vehicle = replace(PlantSpec(), authority=(1.0, 1.0, 1.0, 3.0, 3.0, 3.0))
+
+    def rmse(log):
+        return table1.rmse_from(log, table1.STEADY_FROM_S)
+    nominal = rmse(run(scenario(PlantSpec(), 25.0), params))
+    bad = rmse(run(scenario(vehicle, 15.0), params))
+    tuner = tune(scenario(vehicle, 25.0), params)
+    assert tuner.done and tuner.aborted is None and all(m < 0.3 for m in tuner.Mbar[3:]), tuner.result()
+    g = params.gains
+    log = run(scenario(vehicle, 25.0), replace(params, gains=TdcGains(np.array(tuner.Mbar), g.KD, g.KP, g.L)))
+    got = rmse(log)
+    assert log.diverged_s is None
+    for axis, v in got.items():
+        assert v <= 3 * nominal[axis], (axis, got, nominal)
+    assert max(bad[a] / nominal[a] for a in ("roll_deg", "pitch_deg", "yaw_deg")) > 3, bad
+    assert log.saturated[log.t >= table1.STEADY_FROM_S].mean() < 0.05
+
+
+# -- through the daemon ------------------------------------------------------------------------
+def test_the_tune_procedure_flies_through_the_daemon_and_replays(tmp_path):
+    """The daemon's loop on loopback with the hook as `relsvc tune` runs it (short stages):
+    it keeps station with the excitation, raises Mbar, ends done, disengaged with a neutral
+    command, and its log replays bit for bit (every tick's Mbar is an input)."""
+    from relsvc.replay import replay
+    from relsvc.service import NEUTRAL_MANUAL
+    from relsvc.tunehook import TuneHook
+    from tests.rig import Rig, wait_for
+    short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, max_s=8.0)
+    r = Rig(tmp_path, hook=lambda cfg: TuneHook(cfg, short))
+    try:
+        hook = r.hook
+        r.arm_and_engage()
+        wait_for(lambda: hook.tuner.done, 120.0, "the tune procedure done")
+        assert not hook.tuner.aborted, hook.tuner.aborted
+        assert hook.tuner.stage >= 2
+        assert hook.tuner.Mbar != [0.1 * v for v in r.cfg.controller.Mbar]
+        wait_for(lambda: r.svc.mode == "ready", 30.0, "disengaged")
+        assert r.link.last_command.values == NEUTRAL_MANUAL
+    finally:
+        r.close()
+    res = replay(r.log_path)
+    assert res["ticks"] > 100 and res["max_abs_diff"] == 0.0 and res["first_mismatch_tick"] is None, res
