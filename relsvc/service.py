@@ -14,8 +14,9 @@ States
 - engaged:  on an engage command only, and only while armed, in an allowed mode (MANUAL by
             default), with fresh telemetry and a fresh object estimate. Commands are sent.
 - failsafe: engaged, but telemetry older than its timeout (0.2 s), the object estimate older
-            than its timeout (1 s) or the object farther than the limit: neutral commands are
-            sent. It stays there until a disengage (-> ready) or a new engage.
+            than its timeout (1 s), poses that contradict it (a conflict or a lost lock, see
+            the estimator's pose gate) or the object farther than the limit: neutral commands
+            are sent. It stays there until a disengage (-> ready) or a new engage.
 A pilot disarming or changing mode disengages at once (engaged or failsafe -> ready) and stops
 sending; nothing re-engages without a new command. On shutdown: neutral commands, closed log.
 
@@ -257,6 +258,8 @@ class Service:
             why.append(f"telemetry {age:.2f} s old (timeout {fs.telemetry_timeout_s} s)")
         if est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
             why.append("no fresh object estimate")
+        elif est.pose_fault:
+            why.append(est.pose_fault)
         if self.link.input_ignored:
             why.append(self.link.input_ignored)
         return why
@@ -360,6 +363,8 @@ class Service:
             elif obj_old:
                 age = math.inf if est is None else est.pose_age_s
                 self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
+            elif est.pose_fault:
+                self._set_mode(now, FAILSAFE, est.pose_fault)
             elif out.rel is not None and (dist := math.hypot(*raw(out.rel, "P"))) > fs.max_relative_distance_m:
                 self._set_mode(now, FAILSAFE, f"object {dist:.1f} m away "
                                f"(limit {fs.max_relative_distance_m} m)")

@@ -136,7 +136,7 @@ Pred = Tuple[V3, V3, V3, M9, V3, V3, float, float]   # p, v, a, R, w, dw, sigma_
 Out = Tuple[float, V3, V3, M9, V3]            # the output stage: (t, p, v, R, w)
 
 STREAMS = ("attitude", "position", "pose")
-REASONS = ("malformed", "nonfinite", "not_rotation", "future", "stale", "out_of_order")
+REASONS = ("malformed", "nonfinite", "not_rotation", "future", "stale", "out_of_order", "outlier")
 _NR: Final = len(REASONS)
 _DEG: Final = math.pi / 180.0
 # (not Final: mypyc leaves a Final fixed-length tuple of floats unset, "value for final name
@@ -199,6 +199,27 @@ class EstimatorParams:
     coast_accel_after_s: float = 0.15   # beyond this without a pose the acceleration decays
     coast_accel_tau_s: float = 0.3
     history_s: float = 0.6
+    # the pose gate (_gate): a pose whose innovation against the object model's prediction has
+    # d2 = |e_p|^2 / S_p + |e_R|^2 / S_R beyond pose_gate (chi-square, 6 degrees of freedom:
+    # 1e-6 of consistent poses lie beyond 36) is an outlier, counted and not fused. S adds to
+    # the model's predicted variance and the pose noise what neither models: the vehicle's
+    # attitude error times the range and the latency's residue (pose_gate_floor_m /
+    # pose_gate_floor_deg, 1 sigma). 0: no gate.
+    pose_gate: float = 36.0
+    pose_gate_floor_m: float = 0.05
+    pose_gate_floor_deg: float = 2.0
+    # outliers spanning pose_conflict_s while the locked stream still arrives (gaps shorter
+    # than pose_conflict_gap_s): a conflict (`pose_fault`); outliers and no inlier for
+    # pose_lock_lost_s: the lock is lost (`pose_fault`)
+    pose_conflict_s: float = 1.0
+    pose_conflict_gap_s: float = 0.5
+    pose_lock_lost_s: float = 0.5
+    # re-acquisition after a real jump of the object: pose_reacquire_n consecutive outliers,
+    # each within pose_reacquire_step_m of the previous one (one object, not two streams),
+    # and no inlier for pose_reacquire_s: the model restarts on the newest of them
+    pose_reacquire_n: int = 10
+    pose_reacquire_step_m: float = 0.3
+    pose_reacquire_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.vehicle_model not in ("kf", "raw"):
@@ -213,7 +234,9 @@ class EstimatorParams:
                   "ang_jerk_rad_s3", "snap_m_s4", "wave_period_s", "wave_rate_m_s", "wave_ang_rate_rad_s",
                   "drift_acc_m_s2", "drift_ang_rad_s2", "wave_track_tau_s", "ang_snap_rad_s4", "poly_window_s", "max_pose_age_s", "max_telemetry_age_s",
                   "stale_after_s", "max_coast_s", "history_s", "quat_norm_tolerance",
-                  "coast_accel_after_s", "coast_accel_tau_s"):
+                  "coast_accel_after_s", "coast_accel_tau_s", "pose_gate_floor_m", "pose_gate_floor_deg",
+                  "pose_conflict_s", "pose_conflict_gap_s", "pose_lock_lost_s", "pose_reacquire_step_m",
+                  "pose_reacquire_s"):
             if k == "output_tau_s":
                 continue
             v = getattr(self, k)
@@ -226,6 +249,14 @@ class EstimatorParams:
             mi = tuple(self.model_inertia)
             if len(mi) != 6 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in mi):
                 raise ValueError(f"estimator.model_inertia must be 6 finite numbers > 0, got {mi!r}")
+        if not (isinstance(self.pose_gate, (int, float)) and math.isfinite(self.pose_gate) and self.pose_gate >= 0.0):
+            raise ValueError(f"estimator.pose_gate must be a finite number >= 0 (0: no gate), got {self.pose_gate!r}")
+        if not (isinstance(self.pose_reacquire_n, int) and self.pose_reacquire_n >= 1):
+            raise ValueError(f"estimator.pose_reacquire_n must be an integer >= 1, got {self.pose_reacquire_n!r}")
+        if self.pose_reacquire_s <= self.pose_lock_lost_s:
+            # the lost lock must be reported (a failsafe) before the model jumps to a new track
+            raise ValueError(f"estimator.pose_reacquire_s ({self.pose_reacquire_s}) must be > "
+                             f"pose_lock_lost_s ({self.pose_lock_lost_s})")
         if self.poly_order not in (1, 2):
             raise ValueError(f"estimator.poly_order must be 1 or 2, got {self.poly_order!r}")
         if self.history_s < self.max_pose_age_s:
@@ -306,6 +337,20 @@ class ObjectRaw(NamedTuple):
     dw: V3
 
 
+class PoseLock(NamedTuple):
+    """What the pose gate remembers about the poses it refused (the lock is the object model
+    itself: it follows the stream it was initialised on)."""
+    outliers: int            # refused by the gate, in all
+    reacquired: int          # times the model restarted on a new track
+    run: int                 # consecutive mutually consistent outliers since the last inlier
+    t_out: float             # stamp of the newest outlier
+    p_out: V3                # and its position in the tracking frame
+    t_c0: float              # first outlier of the current episode (gaps < pose_conflict_gap_s)
+
+
+_NO_LOCK: PoseLock = PoseLock(0, 0, 0, -math.inf, (0.0, 0.0, 0.0), -math.inf)
+
+
 class EstimatorState(NamedTuple):
     t: float                 # last update instant
     veh: Optional[VehicleFilter]
@@ -317,6 +362,7 @@ class EstimatorState(NamedTuple):
     raw_att: Optional[AttSample]   # newest accepted samples (raw vehicle model)
     raw_pos: Optional[PosSample]
     out: Optional[Out] = None      # (t, p, v, R, w): the output stage's pose and its rates
+    lock: PoseLock = _NO_LOCK      # the pose gate's memory
 
 
 def initial_state(params: EstimatorParams | None = None) -> EstimatorState:
@@ -332,6 +378,11 @@ def rejections(state: EstimatorState) -> dict[str, int]:
 
 def accepted(state: EstimatorState) -> dict[str, int]:
     return dict(zip(STREAMS, state.accepted))
+
+
+def pose_gate_counts(state: EstimatorState) -> dict[str, int]:
+    """The pose gate's counters: outliers refused, re-acquisitions."""
+    return {"outliers": state.lock.outliers, "reacquired": state.lock.reacquired}
 
 
 # ------------------------------------------------------------------------------------------
@@ -1266,6 +1317,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
             off = _Z3
 
     # ---- object ---------------------------------------------------------------------------
+    lock = state.lock
     for s in (sorted(poses, key=_stamp) if len(poses) > 1 else poses):
         r, f = _parse_pose(s, t, t_pose, prm)
         if r >= 0 or f is None:
@@ -1288,6 +1340,18 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
             o_ = off if v_ready else _Z3
             pw = (p_m[0] - o_[0], p_m[1] - o_[1], p_m[2] - o_[2])
             Rw = R_m
+        if obj is not None and prm.pose_gate > 0.0 and prm.object_model != "raw" \
+                and not _gate(prm, obj, t_m, pw, Rw):
+            lock = _outlier(lock, t_m, pw, prm)
+            counts = _bump(counts, 2 * _NR + _NR - 1)
+            if not (lock.run >= prm.pose_reacquire_n and t_m - t_pose >= prm.pose_reacquire_s):
+                continue
+            # a new track, consistent with itself, and none of the old one for that long: the
+            # object really moved (or the locked stream is gone): start over on it
+            obj = None
+            lock = PoseLock(lock.outliers, lock.reacquired + 1, 0, -math.inf, _Z3, -math.inf)
+        elif lock.run:
+            lock = PoseLock(lock.outliers, lock.reacquired, 0, lock.t_out, lock.p_out, lock.t_c0)
         if prm.object_model == "kf":
             # (the state's object is the model's own NamedTuple: the casts are what it is)
             obj = _kf_new(t_m, pw, Rw, prm) if obj is None else _kf_update(cast(ObjectKF, obj), t_m, pw, Rw, prm)
@@ -1305,7 +1369,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
 
     age = t - t_pose
     if not (v_ready and obj is not None):
-        new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
+        new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out, lock)
         # the vehicle alone may be ready (no pose yet): say what is known
         if v_ready:
             return new_state, Estimate(False, (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2]), RW, nu,
@@ -1314,31 +1378,68 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
                                         None if veh is None else veh.H)
         return new_state, Estimate(False, None, None, None, None, None, age, True, age > prm.max_coast_s,
                                     math.inf, math.inf, None)
-    if prm.object_model == "kf":
-        p, v, a, R, w, dw, sp, sr = _kf_predict(cast(ObjectKF, obj), t, prm)
-    elif prm.object_model == "kf4":
-        p, v, a, R, w, dw, sp, sr = _kfn_predict(cast(ObjectKFn, obj), t, prm)
-    elif prm.object_model == "wave":
-        p, v, a, R, w, dw, sp, sr = _wave_predict(cast(ObjectWave, obj), t, prm)
-    elif prm.object_model == "poly":
-        p, v, a, R, w, dw, sp, sr = _poly_predict(cast(ObjectPoly, obj), t, prm)
-    else:
-        ro = cast(ObjectRaw, obj)
-        p, v, a, R, w, dw = ro.p, ro.v, ro.a, ro.R, ro.w, ro.dw
-        sp = prm.pose_position_noise_m
-        sr = prm.pose_angle_noise_deg * _DEG
+    p, v, a, R, w, dw, sp, sr = _predict(prm, obj, t)
     out = state.out
     if prm.object_model != "raw" and (prm.output_tau_s > 0.0 or (prm.output_tau_pos_s or 0.0) > 0.0):
         tp = prm.output_tau_s if prm.output_tau_pos_s is None else prm.output_tau_pos_s
         out = _follow(state.out, t, p, v, R, w, prm.output_tau_s, tp)
         _, p, v, R, w = out
-    new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, out)
+    new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, out, lock)
     pC, pB = (p[0] + off[0], p[1] + off[1], p[2] + off[2]), (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])
     of = ObjectF(pC, R, v, a, w, dw)
     ndo = veh.nu_dot if veh is not None else None
     return new_state, Estimate(True, pB, RW, nu, ndo, of.motion(), age, age > prm.stale_after_s,
                                 age > prm.max_coast_s, sp, sr, veh.H if veh is not None else None,
-                                (pB, RW, nu, ndo, of))
+                                (pB, RW, nu, ndo, of), _pose_fault(prm, lock, t, t_pose))
+
+
+def _predict(prm: EstimatorParams, obj: ObjectModel, t: float) -> Pred:
+    """The object model's prediction at t with its 1-sigma uncertainties."""
+    if prm.object_model == "kf":
+        return _kf_predict(cast(ObjectKF, obj), t, prm)
+    if prm.object_model == "kf4":
+        return _kfn_predict(cast(ObjectKFn, obj), t, prm)
+    if prm.object_model == "wave":
+        return _wave_predict(cast(ObjectWave, obj), t, prm)
+    if prm.object_model == "poly":
+        return _poly_predict(cast(ObjectPoly, obj), t, prm)
+    ro = cast(ObjectRaw, obj)
+    return ro.p, ro.v, ro.a, ro.R, ro.w, ro.dw, prm.pose_position_noise_m, prm.pose_angle_noise_deg * _DEG
+
+
+def _gate(prm: EstimatorParams, obj: ObjectModel, t_m: float, p_m: V3, R_m: M9) -> bool:
+    """The innovation test: can the object model explain this pose (in the tracking frame)?"""
+    p, _, _, R, _, _, sp, sr = _predict(prm, obj, t_m)
+    fp, fr = prm.pose_gate_floor_m, prm.pose_gate_floor_deg * _DEG
+    Sp = sp * sp + prm.pose_position_noise_m ** 2 + fp * fp
+    Sr = sr * sr + (prm.pose_angle_noise_deg * _DEG) ** 2 + fr * fr
+    ex, ey, ez = p_m[0] - p[0], p_m[1] - p[1], p_m[2] - p[2]
+    d = log9(mmt(R_m, R))
+    d2 = (ex * ex + ey * ey + ez * ez) / Sp + (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) / Sr
+    return d2 <= prm.pose_gate         # (a NaN fails it)
+
+
+def _outlier(lock: PoseLock, t_m: float, p: V3, prm: EstimatorParams) -> PoseLock:
+    """The lock's memory after an outlier at t_m (position p in the tracking frame)."""
+    q = lock.p_out
+    step = math.sqrt((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2)
+    run = lock.run + 1 if lock.run > 0 and step <= prm.pose_reacquire_step_m else 1
+    t_c0 = lock.t_c0 if t_m - lock.t_out <= prm.pose_conflict_gap_s else t_m
+    return PoseLock(lock.outliers + 1, lock.reacquired, run, t_m, p, t_c0)
+
+
+def _pose_fault(prm: EstimatorParams, lock: PoseLock, t: float, t_pose: float) -> str:
+    """Why the object estimate cannot be trusted although it is fresh ("" when it can): poses
+    the model cannot explain keep coming beside the locked stream, or instead of it."""
+    if lock.t_out > t_pose and t - t_pose > prm.pose_lock_lost_s:
+        return (f"object lock lost: {t - t_pose:.2f} s without a pose consistent with the track, "
+                f"{lock.run} outliers in a row")
+    if (t - lock.t_out <= prm.pose_conflict_gap_s and lock.t_out - lock.t_c0 >= prm.pose_conflict_s
+            and t_pose > lock.t_c0):
+        return (f"object pose conflict: poses beside the locked stream that the object model cannot "
+                f"explain for {lock.t_out - lock.t_c0:.2f} s ({lock.outliers} outliers): another "
+                "publisher, frame id or key?")
+    return ""
 
 
 def _follow(out: Out | None, t: float, p_f: V3, v_f: V3, R_f: M9, w_f: V3, tau: float, tau_p: float) -> Out:

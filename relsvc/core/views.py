@@ -210,5 +210,8 @@ class Estimate:
     # the ready estimate in plain floats, as the law computes with it (step.py): (p_WB, R_WB
     # row-major 9, nu, nu_dot or None, relative.ObjectF); None when not ready
     floats: tuple | None = None
+    # why the object estimate cannot be trusted although fresh (estimator._pose_fault): poses
+    # that disagree with it persistently, or the lock on its stream lost; "" when none
+    pose_fault: str = ""
 
 
