@@ -152,7 +152,7 @@ class Service:
         self.seq = 0
         self.figures = LoopFigures()
         self.events: list = []                      # (t, kind, message) kept for the status
-        self._seen = {"attitude": None, "position": None, "pose": None}
+        self._seen = {"attitude": None, "position": None}
         self._stop = threading.Event()
         self._last_out = None
         self._sent_count = 0
@@ -342,7 +342,7 @@ class Service:
         inputs = StepInputs(t_ref=0.0 if self.t_engage is None else now - self.t_engage, t=now,
                             attitude=self._new("attitude", att),
                             position=self._new("position", pos),
-                            poses=self._new("pose", None if self.zlink is None else self.zlink.latest_pose()),
+                            poses=() if self.zlink is None else self.zlink.take_poses(),
                             pilot_gain=gain)
         self._inputs = (reset, inputs)
         self.state, out = step(self.params, self.state, inputs)

@@ -288,3 +288,26 @@ def test_key_expressions():
     assert rmw_zenoh_key("/diver/pose") == \
         "0/diver/pose/geometry_msgs::msg::dds_::PoseStamped_/" + POSE_STAMPED_HASH
     assert rmw_zenoh_key("/diver/pose", "*", "*") == "*/diver/pose/geometry_msgs::msg::dds_::PoseStamped_/*"
+
+
+def test_streams_keep_their_own_order_and_the_loop_takes_every_pose():
+    # another key or another frame id is another stream: a newer stamp on one does not make
+    # the other's samples out of order (the estimator's gate decides whom to follow)
+    from relsvc.io.zenoh import PENDING
+    dec, clk = decoder()
+    a = dec.on_payload(encode_pose_json(WALL0 - 50_000_000, "body", [1, 0, 0], [1, 0, 0, 0]), key="k1")
+    clk.mono += 0.001
+    b = dec.on_payload(encode_pose_json(WALL0 - 90_000_000, "body", [2, 0, 0], [1, 0, 0, 0]), key="k2")
+    c = dec.on_payload(encode_pose_stamped(WALL0 - 80_000_000, "base_link_frd", [3, 0, 0], [1, 0, 0, 0]),
+                       key="k1")
+    d = dec.on_payload(encode_pose_json(WALL0 - 60_000_000, "body", [4, 0, 0], [1, 0, 0, 0]), key="k1")
+    assert None not in (a, b, c) and d is None
+    assert dec.counters()["rejected"] == {"out_of_order": 1} and dec.counters()["streams"] == 3
+    assert dec.take() == (a, b, c) and dec.take() == ()
+    assert dec.latest() is a                            # the newest measurement of any stream
+    for k in range(PENDING + 3):                        # a loop that does not take: bounded, counted
+        clk.mono += 0.001
+        assert dec.on_payload(encode_pose_json(WALL0 + k, "body", [k, 0, 0], [1, 0, 0, 0]), key="k1")
+    got = dec.take()
+    assert len(got) == PENDING and got[-1].p[0] == PENDING + 2
+    assert dec.counters()["pending_dropped"] == 3

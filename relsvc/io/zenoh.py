@@ -2,7 +2,7 @@
 
 Decode only, no control math, and nothing slow on zenoh's threads: the pose subscriber's
 callback decodes and stores the newest sample; the command queryable's callback checks and
-enqueues the command and replies; the control loop takes both when it wants (`latest_pose()`,
+enqueues the command and replies; the control loop takes both when it wants (`take_poses()`,
 `take_commands()`). A payload that cannot be used is counted under the reason it failed and
 dropped; nothing a peer sends can raise into zenoh's threads or the loop.
 
@@ -26,11 +26,18 @@ synchronised with ours (same computer, or NTP/chrony on the tether); a stamp mor
 `max_future_s` ahead is rejected as "future", one older than `max_age_s` as "stale", and one
 slightly ahead (skew within the tolerance) is taken as measured on arrival (t = t_rx). With
 `stamp = "receive"` the arrival time is the measurement time (senders without a synced clock).
-A sample whose stamp is not newer than the newest accepted one's, or whose t would not grow, is
-rejected as "out_of_order".
+A sample whose stamp is not newer than the newest accepted one's of its stream, or whose t would
+not grow, is rejected as "out_of_order".
+
+Streams. A stream is a key expression and a frame id (a JSON pose's frame): two publishers that
+differ in either never reject each other's samples as out of order, and the loop takes every
+sample accepted since its last tick (`take_poses()`), whichever stream it is on, so one stream
+cannot hide another by publishing just after it. Which stream the object estimate follows is
+the estimator's decision (its pose gate, relsvc/core/estimator.py).
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
 import queue
@@ -50,6 +57,8 @@ import zenoh
 
 MAX_PAYLOAD = 4096              # a pose is < 200 bytes; bigger is not a pose, don't parse it
 MAX_FRAME_ID = 255
+MAX_STREAMS = 64                # per-stream order kept for this many (key, frame id) pairs
+PENDING = 16                    # accepted poses kept for the loop between two ticks
 POSE_STAMPED_TYPE = "geometry_msgs::msg::dds_::PoseStamped_"
 # RIHS01 type hash of geometry_msgs/msg/PoseStamped (rosidl type description, SHA-256)
 POSE_STAMPED_HASH = "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
@@ -247,13 +256,16 @@ class PoseDecoder:
         self._wall_ns = wall_ns
         self._lock = threading.Lock()
         self._latest: PoseSample | None = None
-        self._latest_stamp = None
+        self._last: dict[str, tuple[float, int]] = {}   # stream -> (t, stamp) of its newest
+        self._pending: collections.deque = collections.deque(maxlen=PENDING)
+        self._pending_dropped = 0
         self._accepted = 0
         self._by_format = {"json": 0, "cdr": 0}
         self._rejected = {r: 0 for r in REASONS}
         self._last_reject: str | None = None
 
-    def on_payload(self, buf: bytes, encoding: str | None = None) -> PoseSample | None:
+    def on_payload(self, buf: bytes, encoding: str | None = None, key: str = "") -> PoseSample | None:
+        """`key`: the key expression the sample came on (with the frame id, its stream)."""
         t_rx = self._mono()
         wall_rx = self._wall_ns()
         try:
@@ -265,15 +277,24 @@ class PoseDecoder:
         except Exception as e:          # a decoder bug must not reach zenoh's thread
             self._count("internal", f"{type(e).__name__}: {e}")
             return None
+        stream = f"{key}#{msg.frame if msg.frame_id is None else msg.frame_id}"
         with self._lock:
-            # newest by the sender's stamp; and t must grow too (an estimator divides by it)
-            if self._latest is not None and (sample.t <= self._latest.t or (
-                    self.cfg.stamp == "sender" and msg.stamp_ns <= self._latest_stamp)):
+            # newest of its stream by the sender's stamp; and t must grow too (an estimator
+            # divides by it)
+            last = self._last.get(stream)
+            if last is not None and (sample.t <= last[0] or (
+                    self.cfg.stamp == "sender" and msg.stamp_ns <= last[1])):
                 self._rejected["out_of_order"] += 1
-                self._last_reject = "out_of_order: not newer than the newest accepted sample"
+                self._last_reject = "out_of_order: not newer than the newest accepted sample of its stream"
                 return None
-            self._latest = sample
-            self._latest_stamp = msg.stamp_ns
+            if last is None and len(self._last) >= MAX_STREAMS:
+                del self._last[next(iter(self._last))]      # the longest-known stream
+            self._last[stream] = (sample.t, msg.stamp_ns)
+            if self._latest is None or sample.t > self._latest.t:
+                self._latest = sample
+            if len(self._pending) == PENDING:
+                self._pending_dropped += 1
+            self._pending.append(sample)
             self._accepted += 1
             self._by_format[msg.fmt] += 1
         return sample
@@ -305,11 +326,23 @@ class PoseDecoder:
         return PoseSample(t=t, t_rx=t_rx, frame=m.frame, p=np.array(m.p), q=q)
 
     def latest(self) -> PoseSample | None:
+        """The newest accepted sample of any stream."""
         return self._latest             # one reference read: atomic
+
+    def take(self) -> tuple[PoseSample, ...]:
+        """Every sample accepted since the last call, oldest arrival first (never blocks long:
+        the zenoh callback holds the lock only to append)."""
+        if not self._pending:           # the usual tick: nothing new, no lock
+            return ()
+        with self._lock:
+            out = tuple(self._pending)
+            self._pending.clear()
+        return out
 
     def counters(self) -> dict:
         with self._lock:
             return {"accepted": self._accepted, "by_format": dict(self._by_format),
+                    "streams": len(self._last), "pending_dropped": self._pending_dropped,
                     "rejected": {k: v for k, v in self._rejected.items() if v},
                     "rejected_total": sum(self._rejected.values()),
                     "last_reject": self._last_reject}
@@ -439,13 +472,17 @@ class ZenohLink:
         try:
             buf = sample.payload.to_bytes()
             enc = str(sample.encoding)
+            key = str(sample.key_expr)
         except Exception as e:
             self.poses._count("internal", f"{type(e).__name__}: {e}")
             return
-        self.poses.on_payload(buf, enc)
+        self.poses.on_payload(buf, enc, key)
 
     def latest_pose(self) -> PoseSample | None:
         return self.poses.latest()
+
+    def take_poses(self) -> tuple[PoseSample, ...]:
+        return self.poses.take()
 
     # status out
     def set_status(self, status: dict) -> None:
