@@ -38,10 +38,11 @@ def free_port() -> int:
 def loopback_config(cfg, mav_port: int, zenoh_port: int, daemon_zenoh_port: int):
     """The configuration with its links pointed at the simulator on loopback. The daemon also
     listens on its own zenoh port: a peer does not route for others, so whoever sends it
-    commands (the dry run's pilot, a user's `z_get`) connects there."""
+    commands (the dry run's pilot, a user's `z_get`) connects there. A dry run is a local peer on
+    plain TCP: the vehicle's zenoh file (its TLS and access control) is left out."""
     return replace(cfg,
                    mavlink=replace(cfg.mavlink, connection=f"tcp:127.0.0.1:{mav_port}"),
-                   zenoh=replace(cfg.zenoh, mode="peer", listen=(f"tcp/127.0.0.1:{daemon_zenoh_port}",),
+                   zenoh=replace(cfg.zenoh, config_file="", mode="peer", listen=(f"tcp/127.0.0.1:{daemon_zenoh_port}",),
                                  connect=(f"tcp/127.0.0.1:{zenoh_port}",), multicast_scouting=False))
 
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import collections
 import json
+import logging
 import math
 import queue
 import struct
@@ -55,6 +56,7 @@ from relsvc.osthread import NamedThread
 
 import zenoh
 
+log = logging.getLogger("relsvc.zenoh")
 MAX_PAYLOAD = 4096              # a pose is < 200 bytes; bigger is not a pose, don't parse it
 MAX_FRAME_ID = 255
 MAX_STREAMS = 64                # per-stream order kept for this many (key, frame id) pairs
@@ -370,12 +372,63 @@ class ZenohError(RuntimeError):
 
 
 def session_config(cfg: ZenohConfig) -> "zenoh.Config":
-    c = zenoh.Config()
+    """zenoh's configuration: `config_file` (if any) with relsvc's keys applied over it. Without
+    a file the endpoints are relsvc's alone (none: zenoh's default peer would listen on every
+    interface)."""
+    if cfg.config_file:
+        try:
+            c = zenoh.Config.from_file(cfg.config_file)
+        except Exception as e:
+            raise ZenohError(f"zenoh.config_file: cannot use {cfg.config_file!r}: "
+                             f"{str(e).splitlines()[0][:300]}") from None
+    else:
+        c = zenoh.Config()
     c.insert_json5("mode", json.dumps(cfg.mode))
-    c.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-    c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    for key, eps in (("connect/endpoints", cfg.connect), ("listen/endpoints", cfg.listen)):
+        if eps or not cfg.config_file:
+            c.insert_json5(key, json.dumps(list(eps)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
     return c
+
+
+_LOOPBACK = ("127.", "localhost", "[::1]", "::1")
+
+
+def _endpoints(c: "zenoh.Config", key: str, mode: str) -> list[str]:
+    """A config's endpoints (a list, or zenoh's per-mode table {peer: [...], ...})."""
+    try:
+        v = json.loads(c.get_json(key))
+    except Exception:
+        return []
+    if isinstance(v, dict):
+        v = v.get(mode, [])
+    return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
+
+
+def _get(c: "zenoh.Config", key: str):
+    try:
+        return json.loads(c.get_json(key))
+    except Exception:
+        return None
+
+
+def exposure_warning(c: "zenoh.Config", mode: str) -> str | None:
+    """One line when the session listens beyond loopback and a peer needs no credentials to be
+    heard there: not mutual TLS on that endpoint, no user-password authentication."""
+    authenticated_by_password = bool(_get(c, "transport/auth/usrpwd/dictionary_file"))
+    mtls = _get(c, "transport/link/tls/enable_mtls") is True
+    open_eps = []
+    for ep in _endpoints(c, "listen/endpoints", mode):
+        proto, _, addr = ep.partition("/")
+        if addr.startswith(_LOOPBACK):
+            continue
+        if authenticated_by_password or (mtls and proto in ("tls", "quic")):
+            continue
+        open_eps.append(ep)
+    if not open_eps:
+        return None
+    return (f"zenoh listens on {', '.join(open_eps)} without authentication: anyone on that network "
+            "can command the vehicle and publish poses (set [zenoh] config_file, see config/zenoh/)")
 
 
 _log_init = False
@@ -386,8 +439,12 @@ def open_session(cfg: ZenohConfig) -> "zenoh.Session":
     if not _log_init:
         zenoh.init_log_from_env_or("error")
         _log_init = True
+    c = session_config(cfg)
+    warning = exposure_warning(c, cfg.mode)
+    if warning:
+        log.warning(warning)
     try:
-        return zenoh.open(session_config(cfg))
+        return zenoh.open(c)
     except Exception as e:
         raise ZenohError(f"zenoh: cannot open a {cfg.mode} session (listen {list(cfg.listen)}, "
                          f"connect {list(cfg.connect)}): {e}") from None
