@@ -194,6 +194,11 @@ class MavlinkConfig:
     target_system: int = integer(1, min=1, max=255)
     target_component: int = integer(1, min=0, max=255)
     command: str = choice("manual_control", ("manual_control", "rc_override"))
+    # MAVLink 2 signing (relsvc/mavlink_signing.py): the file with the 32-byte key ArduSub is set up
+    # with (32 raw bytes or 64 hex digits); the link then signs what it sends and ignores what
+    # arrives without a valid signature. "": unsigned. Read at start, relative to the working
+    # directory.
+    signing_key_file: str = string("", nonempty=False)
     # ATTITUDE carries the same estimate as ATTITUDE_QUATERNION (the link keeps the newer):
     # at the GCS rate it costs little; the loop's attitude comes from the quaternion at 100 Hz
     attitude_hz: float = num(10.0, positive=True, max=_MAX_MSG_HZ)

@@ -76,6 +76,7 @@ os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil im
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from relsvc.core.so3 import R_to_euler, R_to_quat, euler_to_R, quat_to_R  # noqa: E402
+from relsvc import mavlink_signing as signing  # noqa: E402
 from relsvc.osthread import ThreadSchedStat  # noqa: E402
 
 from . import thrusters as thr  # noqa: E402
@@ -154,6 +155,10 @@ class SimConfig:
     obj: DriftingObject = field(default_factory=DriftingObject)
     # the vehicle in the water (sim/plant.py): frame (SITL --model), body, thrusters, authority, current
     plant: PlantSpec = field(default_factory=PlantSpec)
+    # MAVLink 2 signing set up with this 32-byte key (relsvc/mavlink_signing.py): as ArduPilot does
+    # then, every message it sends is signed and every one it receives without a valid
+    # signature is ignored (RADIO_STATUS excepted), counted in stats["bad_signature"]. None: off
+    signing_key: bytes | None = None
 
     @property
     def frame(self) -> str:
@@ -173,6 +178,8 @@ class SimConfig:
             raise ValueError(f"fs_pilot_timeout_s: FS_PILOT_TIMEOUT range is 0.1..3.0, got {self.fs_pilot_timeout_s!r}")
         if isinstance(self.listen, str):
             object.__setattr__(self, "listen", (self.listen,))
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError(f"signing_key: expected 32 bytes, got {len(self.signing_key)}")
 
 
 # -- clients (one per TCP connection or UDP peer) -------------------------------------------------
@@ -183,8 +190,9 @@ class _Client:
     def __init__(self, sim: "SimArduSub", sock: socket.socket, addr, stream: bool, name: str):
         self.sim, self.sock, self.addr, self.stream, self.name = sim, sock, addr, stream, name
         self.enc = mavlink2.MAVLink(None, srcSystem=sim.cfg.sysid, srcComponent=sim.cfg.compid)
-        self.dec = mavlink2.MAVLink(None)
-        self.dec.robust_parsing = True
+        if sim.cfg.signing_key is not None:
+            signing.sign(self.enc, sim.cfg.signing_key, outgoing=True)
+        self.new_decoder()
         self.tail = b""
         self.out: list = []
         self.stream_hz = dict(DEFAULT_STREAM_HZ)
@@ -192,6 +200,12 @@ class _Client:
         self.bucket_due: dict = {}      # interval [ms] -> when its bucket is due (see _telemetry)
         self.dropped = 0
         self.closed = False
+
+    def new_decoder(self) -> None:
+        self.dec = mavlink2.MAVLink(None)
+        self.dec.robust_parsing = True
+        if self.sim.cfg.signing_key is not None:
+            signing.sign(self.dec, self.sim.cfg.signing_key, outgoing=False, allow=self.sim._unsigned)
 
     def period_of(self, msg_id: int) -> float | None:
         iv = self.interval_s.get(msg_id)
@@ -269,7 +283,7 @@ class SimArduSub:
         self.custom_mode = SUB_MODES["MANUAL"]
         self.statustexts: list = []     # (t, severity, text): everything it said
         self.stats = {"overruns": 0, "steps": 0, "rx_msgs": 0, "rx_bad": 0, "pilot_accepted": 0,
-                      "pilot_ignored": 0, "max_step_us": 0.0}
+                      "pilot_ignored": 0, "max_step_us": 0.0, "bad_signature": 0}
         self._build_vehicle()
         self._open()
 
@@ -548,16 +562,14 @@ class SimArduSub:
             self._parse(cl, data, now)
             if cl.dec.buf_len():            # one datagram = whole frames: drop a cut one
                 self.stats["rx_bad"] += 1
-                cl.dec = mavlink2.MAVLink(None)
-                cl.dec.robust_parsing = True
+                cl.new_decoder()
 
     def _parse(self, cl: _Client, data: bytes, now: float):
         try:
             msgs = cl.dec.parse_buffer(data) or []
         except Exception:
             self.stats["rx_bad"] += 1
-            cl.dec = mavlink2.MAVLink(None)
-            cl.dec.robust_parsing = True
+            cl.new_decoder()
             return
         for m in msgs:
             if m.get_type() in ("BAD_DATA", "UNKNOWN"):
@@ -641,6 +653,14 @@ class SimArduSub:
                 cl.send(M.MAVLink_param_value_message(n.encode(), float(v), typ, len(table), i))
                 return
         # an unknown name gets no answer, as ArduPilot does
+
+    def _unsigned(self, msg_id: int) -> bool:
+        """ArduPilot with a signing key (GCS_Signing.cpp, accept_unsigned_callback): of the
+        messages without a valid signature only RADIO_STATUS passes."""
+        ok = msg_id == mavlink2.MAVLINK_MSG_ID_RADIO_STATUS
+        if not ok:
+            self.stats["bad_signature"] += 1
+        return ok
 
     def _pilot_input(self, accepted: bool):
         self.stats["pilot_accepted" if accepted else "pilot_ignored"] += 1
@@ -980,6 +1000,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "offline runner's initial conditions at engage (not ArduSub behaviour)")
     ap.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     ap.add_argument("--loop-hz", type=float, default=d.loop_hz)
+    ap.add_argument("--signing-key-file", metavar="FILE",
+                    help="require MAVLink 2 signing with this 32-byte key (32 raw bytes or 64 hex digits): "
+                         "sign everything sent, ignore unsigned or wrongly signed input, as ArduSub does")
     return ap
 
 
@@ -1002,7 +1025,8 @@ def config_from_args(args) -> SimConfig:
                      noise=args.noise, seed=args.seed, hold_until_thrust=args.hold_until_thrust,
                      freeze_until_thrust=args.freeze_until_thrust,
                      pose_hz=args.pose_hz, pose_frame=args.pose_frame,
-                     loop_hz=args.loop_hz)
+                     loop_hz=args.loop_hz,
+                     signing_key=signing.read_key(args.signing_key_file) if args.signing_key_file else None)
 
 
 def main(argv=None, pose_sink=None, truth_sink=None, stall_sink=None) -> int:
@@ -1020,6 +1044,7 @@ def main(argv=None, pose_sink=None, truth_sink=None, stall_sink=None) -> int:
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     print(f"relsvc sim: ArduSub ({cfg.frame}) sysid {cfg.sysid}, GCS sysid {cfg.gcs_sysid}, on "
           f"{', '.join(cfg.listen)}; object pose {'published' if pose_sink else 'not published'}"
+          + ("; MAVLink signing required" if cfg.signing_key is not None else "")
           + (f"; plant {args.plant}: {cfg.plant.summary()}" if args.plant else ""),
           file=sys.stderr, flush=True)
     try:
@@ -1030,7 +1055,9 @@ def main(argv=None, pose_sink=None, truth_sink=None, stall_sink=None) -> int:
         sim.close()
     st = sim.stats
     print(f"relsvc sim: stopped after {st['steps']} steps, {st['overruns']} overruns, "
-          f"pilot input accepted {st['pilot_accepted']} / ignored {st['pilot_ignored']}", file=sys.stderr)
+          f"pilot input accepted {st['pilot_accepted']} / ignored {st['pilot_ignored']}"
+          + (f", {st['bad_signature']} messages without a valid signature ignored"
+             if cfg.signing_key is not None else ""), file=sys.stderr)
     return 0
 
 

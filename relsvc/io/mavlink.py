@@ -54,6 +54,9 @@ from dataclasses import dataclass
 os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil import after this one
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
+from relsvc.config import ConfigError  # noqa: E402
+from relsvc import mavlink_signing as signing  # noqa: E402
+
 from relsvc.core.samples import AttitudeSample, PositionSample, attitude_from_euler  # noqa: E402
 from relsvc.osthread import NamedThread  # noqa: E402
 
@@ -491,11 +494,21 @@ class LinkSettings:
     ignored_input_window_s: float = 1.5
     servo_neutral_tol_us: int = 5
     active_command_us: float = 20.0     # expected RC deviation that counts as "deflected"
+    # MAVLink 2 signing (relsvc/mavlink_signing.py): sign what is sent, ignore what arrives unsigned
+    signing_key: bytes | None = None
 
     @classmethod
     def from_config(cls, cfg, **overrides) -> "LinkSettings":
+        """From a config.MavlinkConfig; its signing_key_file is read here (ConfigError naming
+        the key when it cannot be used)."""
         names = {f for f in cls.__dataclass_fields__}
         kw = {n: getattr(cfg, n) for n in names if hasattr(cfg, n)}
+        path = getattr(cfg, "signing_key_file", "")
+        if path and "signing_key" not in overrides:
+            try:
+                kw["signing_key"] = signing.read_key(path)
+            except ValueError as e:
+                raise ConfigError("mavlink.signing_key_file", str(e)) from None
         kw.update(overrides)
         return cls(**kw)
 
@@ -588,8 +601,8 @@ def parse_frames(dec, data: bytes) -> list:
     unpacked here (other ids by `dec.decode`, pymavlink's own per-frame decoder); from the
     first thing that is not such a frame on (a partial frame, garbage, MAVLink 1, incompat
     flags, a bad CRC) parse_buffer reads the rest, exactly as it reads any stream."""
-    if dec.buf_len() or _mcrf4xx is None:
-        return dec.parse_buffer(data) or []
+    if dec.buf_len() or _mcrf4xx is None or dec.signing.secret_key is not None:
+        return dec.parse_buffer(data) or []     # (signed: pymavlink checks every signature)
     out = []
     i, n = 0, len(data)
     while n - i >= 12 and data[i] == 0xFD and data[i + 2] == 0:
@@ -642,8 +655,9 @@ class MavlinkLink:
         s = settings
         # the encoder is shared by the loop thread and the I/O thread, under _tx_lock
         self._enc = mavlink2.MAVLink(None, srcSystem=s.source_system, srcComponent=s.source_component)
-        self._dec = mavlink2.MAVLink(None)
-        self._dec.robust_parsing = True
+        if s.signing_key is not None:
+            signing.sign(self._enc, s.signing_key, outgoing=True)
+        self._dec = self._new_decoder()
         self._tx_lock = threading.Lock()
         self._cnt_lock = threading.Lock()
         self._transport: _Transport | None = None
@@ -700,6 +714,20 @@ class MavlinkLink:
         self._param_tries: dict = dict.fromkeys(CHECKED_PARAMS, 0)
         self._param_next = 0.0
         self.sender_problem: str | None = None          # known before arming, from the parameters
+
+    def _new_decoder(self):
+        dec = mavlink2.MAVLink(None)
+        dec.robust_parsing = True
+        if self.settings.signing_key is not None:
+            signing.sign(dec, self.settings.signing_key, outgoing=False, allow=self._unsigned)
+        return dec
+
+    def _unsigned(self, msg_id: int) -> bool:
+        """A message without a valid signature on a signed link: ignored, counted, said once."""
+        self._count(self.rejected, "bad_signature")
+        self._say("bad_signature", "MAVLink messages without a valid signature are ignored "
+                  "(is ArduSub set up with the key in mavlink.signing_key_file?)")
+        return False
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> "MavlinkLink":
@@ -1004,8 +1032,7 @@ class MavlinkLink:
         except Exception as e:          # robust_parsing returns bad_data; anything else is counted too
             self._count(self.rejected, "decode_error")
             self._say("decode_error", f"MAVLink decoder error: {e}")
-            self._dec = mavlink2.MAVLink(None)
-            self._dec.robust_parsing = True
+            self._dec = self._new_decoder()
             return
         for m in msgs:
             try:
@@ -1020,8 +1047,7 @@ class MavlinkLink:
             with self._cnt_lock:
                 self.garbage_bytes += left
                 self.rejected["truncated_frame"] = self.rejected.get("truncated_frame", 0) + 1
-            self._dec = mavlink2.MAVLink(None)
-            self._dec.robust_parsing = True
+            self._dec = self._new_decoder()
 
     def _handle(self, m, t_rx: float) -> None:
         typ = m.get_type()
