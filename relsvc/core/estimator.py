@@ -103,6 +103,12 @@ whose attitude is integrated from the rate it is also handed (_follow; noise-fre
 18.2 / 17.1 / 24.2 mm). Gaps: the accelerations are let go after
 coast_accel_after_s (Singer-like coasting), the prediction stops advancing after max_coast_s
 (`pose_lost`), `pose_stale` after stale_after_s.
+
+Poses that lie (docs/pose_gate.md): every pose is tested against the object model's prediction
+with the model's own uncertainty (_gate); one it cannot explain is an outlier, counted and not
+fused, so the model stays with the stream it started on. Outliers beside that stream for
+pose_conflict_s, or instead of it for pose_lock_lost_s, are `Estimate.pose_fault`; a new track
+that is consistent with itself and alone for pose_reacquire_s is re-acquired.
 """
 from __future__ import annotations
 
