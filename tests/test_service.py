@@ -82,6 +82,10 @@ def test_a_late_tick_after_a_stall_of_the_daemon_holds_once_then_the_next_tick_j
         r.svc.tick(t + 0.35, t + 0.01)                 # 340 ms late, telemetry ~350 ms old
         assert r.svc.mode == "engaged" and r.svc._held_late == 1, r.svc.reason
         held_sent = r.link.sent.get("MANUAL_CONTROL", 0)
+        # no tick before the clock reaches the late tick's: the loop's time never goes back
+        # (the estimator's vehicle history would hold a tick from the future)
+        while time.monotonic() <= t + 0.35:
+            time.sleep(0.005)
         r.drive(lambda: time.monotonic() > t + 0.36 and fresh(), 10.0, "telemetry fresh after the stall")
         assert r.svc.mode == "engaged", r.svc.reason   # the next tick judged fresh inputs
         assert r.link.sent.get("MANUAL_CONTROL", 0) > held_sent
