@@ -38,6 +38,7 @@ from dataclasses import replace
 
 from relsvc.align import TelemetryAligner
 from relsvc.logclock import LogClock
+from relsvc.core.estimator import pose_gate_counts
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
 from relsvc.core.views import raw
 from relsvc.osthread import ThreadSchedStat
@@ -224,6 +225,10 @@ class Service:
             "ages_s": {"attitude": None if att is None else now - att.t_rx,
                        "position": None if pos is None else now - pos.t_rx,
                        "object": None if est is None or not math.isfinite(est.pose_age_s) else est.pose_age_s},
+            # the estimator's pose gate (docs/pose_gate.md): outliers refused, re-acquisitions, fault
+            "pose_gate": None if self.state.estimator is None else
+            {**pose_gate_counts(self.state.estimator),
+             "fault": None if est is None or not est.pose_fault else est.pose_fault},
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
             "held_late_ticks": self._held_late,

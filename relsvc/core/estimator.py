@@ -214,6 +214,10 @@ class EstimatorParams:
     pose_gate: float = 36.0
     pose_gate_floor_m: float = 0.05
     pose_gate_floor_deg: float = 2.0
+    # and a body-frame pose's stamp against the vehicle's time base (ArduSub's boot clock, the
+    # recognition module's wall clock): placed with the vehicle's state at a wrong instant, a
+    # pose moves by the vehicle's motion over the error, (|v| + |w| range, |w|) x this, 1 sigma
+    pose_gate_timing_s: float = 0.1
     # outliers spanning pose_conflict_s while the locked stream still arrives (gaps shorter
     # than pose_conflict_gap_s): a conflict (`pose_fault`); outliers and no inlier for
     # pose_lock_lost_s: the lock is lost (`pose_fault`)
@@ -240,7 +244,7 @@ class EstimatorParams:
                   "ang_jerk_rad_s3", "snap_m_s4", "wave_period_s", "wave_rate_m_s", "wave_ang_rate_rad_s",
                   "drift_acc_m_s2", "drift_ang_rad_s2", "wave_track_tau_s", "ang_snap_rad_s4", "poly_window_s", "max_pose_age_s", "max_telemetry_age_s",
                   "stale_after_s", "max_coast_s", "history_s", "quat_norm_tolerance",
-                  "coast_accel_after_s", "coast_accel_tau_s", "pose_gate_floor_m", "pose_gate_floor_deg",
+                  "coast_accel_after_s", "coast_accel_tau_s", "pose_gate_floor_m", "pose_gate_floor_deg", "pose_gate_timing_s",
                   "pose_conflict_s", "pose_conflict_gap_s", "pose_lock_lost_s", "pose_reacquire_step_m",
                   "pose_reacquire_s"):
             if k == "output_tau_s":
@@ -1333,11 +1337,16 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
             continue                  # no vehicle pose yet to place it in W: not a bad sample
         acc = _bump(acc, 2)
         t_m, frame, p_m, R_m = f
+        slack_p, slack_r = 0.0, 0.0       # the gate's allowance for the stamp's timing
         if frame == "body":
             if prm.object_model == "raw" or veh is None:
                 pv, Rv = pW, RW       # raw: as if the late sample were measured now
             else:
-                pv, Rv, _ = _hist_at(hist, t_m, (t, pW, RW, nu))
+                pv, Rv, nv = _hist_at(hist, t_m, (t, pW, RW, nu))
+                w_ = math.sqrt(nv[3] * nv[3] + nv[4] * nv[4] + nv[5] * nv[5])
+                v_ = (math.sqrt(nv[0] * nv[0] + nv[1] * nv[1] + nv[2] * nv[2])
+                      + w_ * math.sqrt(p_m[0] * p_m[0] + p_m[1] * p_m[1] + p_m[2] * p_m[2]))
+                slack_p, slack_r = (v_ * prm.pose_gate_timing_s) ** 2, (w_ * prm.pose_gate_timing_s) ** 2
             Rp = mv(Rv, p_m)
             pw = (pv[0] + Rp[0], pv[1] + Rp[1], pv[2] + Rp[2])
             Rw = mm(Rv, R_m)
@@ -1347,7 +1356,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
             pw = (p_m[0] - o_[0], p_m[1] - o_[1], p_m[2] - o_[2])
             Rw = R_m
         if obj is not None and prm.pose_gate > 0.0 and prm.object_model != "raw" \
-                and not _gate(prm, obj, t_m, pw, Rw):
+                and not _gate(prm, obj, t_m, pw, Rw, slack_p, slack_r):
             lock = _outlier(lock, t_m, pw, prm)
             counts = _bump(counts, 2 * _NR + _NR - 1)
             if not (lock.run >= prm.pose_reacquire_n and t_m - t_pose >= prm.pose_reacquire_s):
@@ -1413,12 +1422,14 @@ def _predict(prm: EstimatorParams, obj: ObjectModel, t: float) -> Pred:
     return ro.p, ro.v, ro.a, ro.R, ro.w, ro.dw, prm.pose_position_noise_m, prm.pose_angle_noise_deg * _DEG
 
 
-def _gate(prm: EstimatorParams, obj: ObjectModel, t_m: float, p_m: V3, R_m: M9) -> bool:
-    """The innovation test: can the object model explain this pose (in the tracking frame)?"""
+def _gate(prm: EstimatorParams, obj: ObjectModel, t_m: float, p_m: V3, R_m: M9,
+          slack_p: float = 0.0, slack_r: float = 0.0) -> bool:
+    """The innovation test: can the object model explain this pose (in the tracking frame)?
+    slack_p, slack_r: variances the placement adds (the stamp's timing)."""
     p, _, _, R, _, _, sp, sr = _predict(prm, obj, t_m)
     fp, fr = prm.pose_gate_floor_m, prm.pose_gate_floor_deg * _DEG
-    Sp = sp * sp + prm.pose_position_noise_m ** 2 + fp * fp
-    Sr = sr * sr + (prm.pose_angle_noise_deg * _DEG) ** 2 + fr * fr
+    Sp = sp * sp + prm.pose_position_noise_m ** 2 + fp * fp + slack_p
+    Sr = sr * sr + (prm.pose_angle_noise_deg * _DEG) ** 2 + fr * fr + slack_r
     ex, ey, ez = p_m[0] - p[0], p_m[1] - p[1], p_m[2] - p[2]
     d = log9(mmt(R_m, R))
     d2 = (ex * ex + ey * ey + ez * ez) / Sp + (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) / Sr
