@@ -194,6 +194,11 @@ class MavlinkConfig:
     target_system: int = integer(1, min=1, max=255)
     target_component: int = integer(1, min=0, max=255)
     command: str = choice("manual_control", ("manual_control", "rc_override"))
+    # MAVLink 2 signing (relsvc/mavlink_signing.py): the file with the 32-byte key ArduSub is set up
+    # with (32 raw bytes or 64 hex digits); the link then signs what it sends and ignores what
+    # arrives without a valid signature. "": unsigned. Read at start, relative to the working
+    # directory.
+    signing_key_file: str = string("", nonempty=False)
     # ATTITUDE carries the same estimate as ATTITUDE_QUATERNION (the link keeps the newer):
     # at the GCS rate it costs little; the loop's attitude comes from the quaternion at 100 Hz
     attitude_hz: float = num(10.0, positive=True, max=_MAX_MSG_HZ)
@@ -209,6 +214,11 @@ class MavlinkConfig:
 
 @dataclass(frozen=True)
 class ZenohConfig:
+    # a zenoh JSON5 configuration (TLS / mTLS, user-password authentication, access control:
+    # config/zenoh/, README "On the real vehicle") the session starts from; the keys below are
+    # applied over it: mode and multicast_scouting always, connect and listen when not empty.
+    # "": none (zenoh's defaults). Read when the session opens, relative to the working directory.
+    config_file: str = string("", nonempty=False)
     mode: str = choice("peer", ("peer", "client"))
     connect: tuple = str_list(())                 # e.g. ["tcp/192.168.2.1:7447"]
     listen: tuple = str_list(())                  # e.g. ["tcp/0.0.0.0:7447"]

@@ -14,8 +14,9 @@ States
 - engaged:  on an engage command only, and only while armed, in an allowed mode (MANUAL by
             default), with fresh telemetry and a fresh object estimate. Commands are sent.
 - failsafe: engaged, but telemetry older than its timeout (0.2 s), the object estimate older
-            than its timeout (1 s) or the object farther than the limit: neutral commands are
-            sent. It stays there until a disengage (-> ready) or a new engage.
+            than its timeout (1 s), poses that contradict it (a conflict or a lost lock, see
+            the estimator's pose gate) or the object farther than the limit: neutral commands
+            are sent. It stays there until a disengage (-> ready) or a new engage.
 A pilot disarming or changing mode disengages at once (engaged or failsafe -> ready) and stops
 sending; nothing re-engages without a new command. On shutdown: neutral commands, closed log.
 
@@ -37,6 +38,7 @@ from dataclasses import replace
 
 from relsvc.align import TelemetryAligner
 from relsvc.logclock import LogClock
+from relsvc.core.estimator import pose_gate_counts
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
 from relsvc.core.views import raw
 from relsvc.osthread import ThreadSchedStat
@@ -151,7 +153,7 @@ class Service:
         self.seq = 0
         self.figures = LoopFigures()
         self.events: list = []                      # (t, kind, message) kept for the status
-        self._seen = {"attitude": None, "position": None, "pose": None}
+        self._seen = {"attitude": None, "position": None}
         self._stop = threading.Event()
         self._last_out = None
         self._sent_count = 0
@@ -226,6 +228,10 @@ class Service:
             "ages_s": {"attitude": None if att is None else now - att.t_rx,
                        "position": None if pos is None else now - pos.t_rx,
                        "object": None if est is None or not math.isfinite(est.pose_age_s) else est.pose_age_s},
+            # the estimator's pose gate (docs/pose_gate.md): outliers refused, re-acquisitions, fault
+            "pose_gate": None if self.state.estimator is None else
+            {**pose_gate_counts(self.state.estimator),
+             "fault": None if est is None or not est.pose_fault else est.pose_fault},
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
             "held_late_ticks": self._held_late,
@@ -260,6 +266,8 @@ class Service:
             why.append(f"telemetry {age:.2f} s old (timeout {fs.telemetry_timeout_s} s)")
         if est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
             why.append("no fresh object estimate")
+        elif est.pose_fault:
+            why.append(est.pose_fault)
         if self.link.input_ignored:
             why.append(self.link.input_ignored)
         return why
@@ -352,7 +360,7 @@ class Service:
         inputs = StepInputs(t_ref=0.0 if self.t_engage is None else now - self.t_engage, t=now,
                             attitude=self._new("attitude", att),
                             position=self._new("position", pos),
-                            poses=self._new("pose", None if self.zlink is None else self.zlink.latest_pose()),
+                            poses=() if self.zlink is None else self.zlink.take_poses(),
                             pilot_gain=gain, Mbar=self.Mbar_override)
         self._inputs = (reset, inputs)
         self.state, out = step(self.params, self.state, inputs)
@@ -373,6 +381,8 @@ class Service:
             elif obj_old:
                 age = math.inf if est is None else est.pose_age_s
                 self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
+            elif est.pose_fault:
+                self._set_mode(now, FAILSAFE, est.pose_fault)
             elif out.rel is not None and (dist := math.hypot(*raw(out.rel, "P"))) > fs.max_relative_distance_m:
                 self._set_mode(now, FAILSAFE, f"object {dist:.1f} m away "
                                f"(limit {fs.max_relative_distance_m} m)")

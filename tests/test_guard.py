@@ -120,7 +120,7 @@ def guarded(chain: str, duration_s: float, authority: float = 1.0):
         from sim.sensors import SensingConfig
         sensing = SensingConfig()
     alloc = actuation_for(spec)
-    params = StepParams(actuation=alloc, estimator=estimator_for(chain, "wave", runner.Scenario()),
+    params = StepParams(actuation=alloc, estimator=estimator_for(chain, "wave"),
                         guard=G.GuardParams() if alloc is None else guard_params(C.Config(), alloc))
     seen = []
     inner = runner.step

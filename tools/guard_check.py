@@ -47,7 +47,7 @@ def guarded_run(chain: str, duration_s: float, authority: float = 1.0, mode: str
                          vehicle=vehicle_with_authority(authority))
     alloc = actuation_for(spec)
     g = GuardParams(mode=mode) if alloc is None else GuardParams(mode=mode, wrench_scale=wrench_limits(alloc))
-    params = StepParams(actuation=alloc, estimator=estimator_for(chain, "wave", runner.Scenario()), guard=g)
+    params = StepParams(actuation=alloc, estimator=estimator_for(chain, "wave"), guard=g)
     if mode == "off":       # the detector alone: scores, no action
         params = replace(params, guard=replace(g, mode="scale", threshold=1e9))
     seen: list = []

@@ -2,7 +2,7 @@
 
 Decode only, no control math, and nothing slow on zenoh's threads: the pose subscriber's
 callback decodes and stores the newest sample; the command queryable's callback checks and
-enqueues the command and replies; the control loop takes both when it wants (`latest_pose()`,
+enqueues the command and replies; the control loop takes both when it wants (`take_poses()`,
 `take_commands()`). A payload that cannot be used is counted under the reason it failed and
 dropped; nothing a peer sends can raise into zenoh's threads or the loop.
 
@@ -26,12 +26,20 @@ synchronised with ours (same computer, or NTP/chrony on the tether); a stamp mor
 `max_future_s` ahead is rejected as "future", one older than `max_age_s` as "stale", and one
 slightly ahead (skew within the tolerance) is taken as measured on arrival (t = t_rx). With
 `stamp = "receive"` the arrival time is the measurement time (senders without a synced clock).
-A sample whose stamp is not newer than the newest accepted one's, or whose t would not grow, is
-rejected as "out_of_order".
+A sample whose stamp is not newer than the newest accepted one's of its stream, or whose t would
+not grow, is rejected as "out_of_order".
+
+Streams. A stream is a key expression and a frame id (a JSON pose's frame): two publishers that
+differ in either never reject each other's samples as out of order, and the loop takes every
+sample accepted since its last tick (`take_poses()`), whichever stream it is on, so one stream
+cannot hide another by publishing just after it. Which stream the object estimate follows is
+the estimator's decision (its pose gate, relsvc/core/estimator.py).
 """
 from __future__ import annotations
 
+import collections
 import json
+import logging
 import math
 import queue
 import struct
@@ -48,8 +56,11 @@ from relsvc.osthread import NamedThread
 
 import zenoh
 
+log = logging.getLogger("relsvc.zenoh")
 MAX_PAYLOAD = 4096              # a pose is < 200 bytes; bigger is not a pose, don't parse it
 MAX_FRAME_ID = 255
+MAX_STREAMS = 64                # per-stream order kept for this many (key, frame id) pairs
+PENDING = 16                    # accepted poses kept for the loop between two ticks
 POSE_STAMPED_TYPE = "geometry_msgs::msg::dds_::PoseStamped_"
 # RIHS01 type hash of geometry_msgs/msg/PoseStamped (rosidl type description, SHA-256)
 POSE_STAMPED_HASH = "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8"
@@ -247,13 +258,16 @@ class PoseDecoder:
         self._wall_ns = wall_ns
         self._lock = threading.Lock()
         self._latest: PoseSample | None = None
-        self._latest_stamp = None
+        self._last: dict[str, tuple[float, int]] = {}   # stream -> (t, stamp) of its newest
+        self._pending: collections.deque = collections.deque(maxlen=PENDING)
+        self._pending_dropped = 0
         self._accepted = 0
         self._by_format = {"json": 0, "cdr": 0}
         self._rejected = {r: 0 for r in REASONS}
         self._last_reject: str | None = None
 
-    def on_payload(self, buf: bytes, encoding: str | None = None) -> PoseSample | None:
+    def on_payload(self, buf: bytes, encoding: str | None = None, key: str = "") -> PoseSample | None:
+        """`key`: the key expression the sample came on (with the frame id, its stream)."""
         t_rx = self._mono()
         wall_rx = self._wall_ns()
         try:
@@ -265,15 +279,24 @@ class PoseDecoder:
         except Exception as e:          # a decoder bug must not reach zenoh's thread
             self._count("internal", f"{type(e).__name__}: {e}")
             return None
+        stream = f"{key}#{msg.frame if msg.frame_id is None else msg.frame_id}"
         with self._lock:
-            # newest by the sender's stamp; and t must grow too (an estimator divides by it)
-            if self._latest is not None and (sample.t <= self._latest.t or (
-                    self.cfg.stamp == "sender" and msg.stamp_ns <= self._latest_stamp)):
+            # newest of its stream by the sender's stamp; and t must grow too (an estimator
+            # divides by it)
+            last = self._last.get(stream)
+            if last is not None and (sample.t <= last[0] or (
+                    self.cfg.stamp == "sender" and msg.stamp_ns <= last[1])):
                 self._rejected["out_of_order"] += 1
-                self._last_reject = "out_of_order: not newer than the newest accepted sample"
+                self._last_reject = "out_of_order: not newer than the newest accepted sample of its stream"
                 return None
-            self._latest = sample
-            self._latest_stamp = msg.stamp_ns
+            if last is None and len(self._last) >= MAX_STREAMS:
+                del self._last[next(iter(self._last))]      # the longest-known stream
+            self._last[stream] = (sample.t, msg.stamp_ns)
+            if self._latest is None or sample.t > self._latest.t:
+                self._latest = sample
+            if len(self._pending) == PENDING:
+                self._pending_dropped += 1
+            self._pending.append(sample)
             self._accepted += 1
             self._by_format[msg.fmt] += 1
         return sample
@@ -305,11 +328,23 @@ class PoseDecoder:
         return PoseSample(t=t, t_rx=t_rx, frame=m.frame, p=np.array(m.p), q=q)
 
     def latest(self) -> PoseSample | None:
+        """The newest accepted sample of any stream."""
         return self._latest             # one reference read: atomic
+
+    def take(self) -> tuple[PoseSample, ...]:
+        """Every sample accepted since the last call, oldest arrival first (never blocks long:
+        the zenoh callback holds the lock only to append)."""
+        if not self._pending:           # the usual tick: nothing new, no lock
+            return ()
+        with self._lock:
+            out = tuple(self._pending)
+            self._pending.clear()
+        return out
 
     def counters(self) -> dict:
         with self._lock:
             return {"accepted": self._accepted, "by_format": dict(self._by_format),
+                    "streams": len(self._last), "pending_dropped": self._pending_dropped,
                     "rejected": {k: v for k, v in self._rejected.items() if v},
                     "rejected_total": sum(self._rejected.values()),
                     "last_reject": self._last_reject}
@@ -337,12 +372,63 @@ class ZenohError(RuntimeError):
 
 
 def session_config(cfg: ZenohConfig) -> "zenoh.Config":
-    c = zenoh.Config()
+    """zenoh's configuration: `config_file` (if any) with relsvc's keys applied over it. Without
+    a file the endpoints are relsvc's alone (none: zenoh's default peer would listen on every
+    interface)."""
+    if cfg.config_file:
+        try:
+            c = zenoh.Config.from_file(cfg.config_file)
+        except Exception as e:
+            raise ZenohError(f"zenoh.config_file: cannot use {cfg.config_file!r}: "
+                             f"{str(e).splitlines()[0][:300]}") from None
+    else:
+        c = zenoh.Config()
     c.insert_json5("mode", json.dumps(cfg.mode))
-    c.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-    c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    for key, eps in (("connect/endpoints", cfg.connect), ("listen/endpoints", cfg.listen)):
+        if eps or not cfg.config_file:
+            c.insert_json5(key, json.dumps(list(eps)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
     return c
+
+
+_LOOPBACK = ("127.", "localhost", "[::1]", "::1")
+
+
+def _endpoints(c: "zenoh.Config", key: str, mode: str) -> list[str]:
+    """A config's endpoints (a list, or zenoh's per-mode table {peer: [...], ...})."""
+    try:
+        v = json.loads(c.get_json(key))
+    except Exception:
+        return []
+    if isinstance(v, dict):
+        v = v.get(mode, [])
+    return [e for e in v if isinstance(e, str)] if isinstance(v, list) else []
+
+
+def _get(c: "zenoh.Config", key: str):
+    try:
+        return json.loads(c.get_json(key))
+    except Exception:
+        return None
+
+
+def exposure_warning(c: "zenoh.Config", mode: str) -> str | None:
+    """One line when the session listens beyond loopback and a peer needs no credentials to be
+    heard there: not mutual TLS on that endpoint, no user-password authentication."""
+    authenticated_by_password = bool(_get(c, "transport/auth/usrpwd/dictionary_file"))
+    mtls = _get(c, "transport/link/tls/enable_mtls") is True
+    open_eps = []
+    for ep in _endpoints(c, "listen/endpoints", mode):
+        proto, _, addr = ep.partition("/")
+        if addr.startswith(_LOOPBACK):
+            continue
+        if authenticated_by_password or (mtls and proto in ("tls", "quic")):
+            continue
+        open_eps.append(ep)
+    if not open_eps:
+        return None
+    return (f"zenoh listens on {', '.join(open_eps)} without authentication: anyone on that network "
+            "can command the vehicle and publish poses (set [zenoh] config_file, see config/zenoh/)")
 
 
 _log_init = False
@@ -353,8 +439,12 @@ def open_session(cfg: ZenohConfig) -> "zenoh.Session":
     if not _log_init:
         zenoh.init_log_from_env_or("error")
         _log_init = True
+    c = session_config(cfg)
+    warning = exposure_warning(c, cfg.mode)
+    if warning:
+        log.warning(warning)
     try:
-        return zenoh.open(session_config(cfg))
+        return zenoh.open(c)
     except Exception as e:
         raise ZenohError(f"zenoh: cannot open a {cfg.mode} session (listen {list(cfg.listen)}, "
                          f"connect {list(cfg.connect)}): {e}") from None
@@ -439,13 +529,17 @@ class ZenohLink:
         try:
             buf = sample.payload.to_bytes()
             enc = str(sample.encoding)
+            key = str(sample.key_expr)
         except Exception as e:
             self.poses._count("internal", f"{type(e).__name__}: {e}")
             return
-        self.poses.on_payload(buf, enc)
+        self.poses.on_payload(buf, enc, key)
 
     def latest_pose(self) -> PoseSample | None:
         return self.poses.latest()
+
+    def take_poses(self) -> tuple[PoseSample, ...]:
+        return self.poses.take()
 
     # status out
     def set_status(self, status: dict) -> None:
