@@ -164,7 +164,9 @@ def test_the_tune_procedure_flies_through_the_daemon_and_replays(tmp_path):
     from relsvc.tunehook import TuneHook
     from tests.rig import Rig, wait_for
     short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, max_s=8.0)
-    r = Rig(tmp_path, hook=lambda cfg: TuneHook(cfg, short))
+    def lenient(cfg):       # the subject is the procedure: a stall of a loaded machine must not end it
+        return replace(cfg, failsafe=replace(cfg.failsafe, telemetry_timeout_s=3.0, object_timeout_s=5.0))
+    r = Rig(tmp_path, hook=lambda cfg: TuneHook(cfg, short), cfg_changes=lenient)
     try:
         hook = r.hook
         r.arm_and_engage()
