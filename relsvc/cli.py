@@ -15,13 +15,27 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from relsvc.osthread import os_thread_name, set_os_thread_name  # noqa: E402
 
 
+class StartupError(Exception):
+    """A start-up step of `relsvc run` failed; str() is one line naming the key it is about."""
+
+
+def _startup(key: str, what, *args, **kw):
+    """what(*args, **kw), any failure turned into a StartupError naming `key`."""
+    try:
+        return what(*args, **kw)
+    except Exception as e:
+        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise StartupError(f"{key}: {text}") from None
+
+
 def _cmd_run(a) -> int:
-    """The daemon against a real vehicle (or SITL, or `relsvc sim`)."""
+    """The daemon against a real vehicle (or SITL, or `relsvc sim`). A start-up failure is one
+    line naming the key (exit 2): whatever had started is closed first, so the process ends."""
     # threads that libraries start unnamed inherit this name; the loop's own is set at its start
     set_os_thread_name("relsvc")
     from relsvc import config as config_mod
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.live import LiveUnavailable, describe, live_for_config
+    from relsvc.io.live import describe, live_for_config
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
@@ -29,27 +43,32 @@ def _cmd_run(a) -> int:
 
     try:
         cfg = config_mod.load(a.config)
+        config_mod.preflight(cfg)
     except (config_mod.ConfigError, OSError) as e:
         print(f"relsvc run: {e}", file=sys.stderr)
         return 2
     rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
     from relsvc.service import hold_cpu_latency
     rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
+    live = link = zlink = recorder = None
     try:
-        live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
-    except LiveUnavailable as e:
+        live = _startup("foxglove.listen", live_for_config, cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
+        for line in describe(live) if live is not None else ():
+            print(f"relsvc run: {line}", file=sys.stderr)
+        link = _startup("mavlink.connection", lambda: MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start())
+        zlink = _startup("zenoh.listen" if cfg.zenoh.listen else "zenoh.connect",
+                         lambda: ZenohLink(cfg.zenoh, reference=cfg.reference,
+                                           max_distance_m=cfg.failsafe.max_relative_distance_m).open())
+        if cfg.log.enabled:
+            recorder = _startup("log.directory", Recorder.for_config, cfg, {TICK_TOPIC: TICK_SCHEMA},
+                                metadata={"kind": "run"})
+            print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
+        service = _startup("controller", lambda: Service(cfg, step_params(cfg), link, zlink, recorder, live=live,
+                                                         log_clock=None if recorder is None else recorder.clock))
+    except StartupError as e:
+        _close_all(live, zlink, link, recorder)
         print(f"relsvc run: {e}", file=sys.stderr)
         return 2
-    for line in describe(live) if live is not None else ():
-        print(f"relsvc run: {line}", file=sys.stderr)
-    link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
-    zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
-    recorder = None
-    if cfg.log.enabled:
-        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, metadata={"kind": "run"})
-        print(f"relsvc run: logging to {recorder.path}", file=sys.stderr)
-    service = Service(cfg, step_params(cfg), link, zlink, recorder, live=live,
-                      log_clock=None if recorder is None else recorder.clock)
     install_signal_handlers(service)
     rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
@@ -58,14 +77,19 @@ def _cmd_run(a) -> int:
         with os_thread_name("relsvc-loop"):     # this thread runs the loop (ps, top -H, latetrace)
             figures = service.run(duration_s=a.duration)
     finally:
-        if live is not None:
-            live.close()
-        zlink.close()
-        link.close()
-        if recorder is not None:
-            recorder.close()
+        _close_all(live, zlink, link, recorder)
     print(json.dumps({"loop": figures}), file=sys.stderr)
     return 0
+
+
+def _close_all(*parts) -> None:
+    """Close what started, in the order given; a failing close does not stop the others."""
+    for p in parts:
+        if p is not None:
+            try:
+                p.close()
+            except Exception as e:
+                print(f"relsvc run: closing {type(p).__name__}: {e}", file=sys.stderr)
 
 
 def _cpu_list(text: str) -> set:

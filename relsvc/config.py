@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -171,6 +172,89 @@ def listen_address(default: str) -> Any:
     return field(default=default, metadata={"check": check})
 
 
+def _port(text: str, lo: int) -> int | None:
+    return int(text) if text.isdigit() and lo <= int(text) <= 65535 else None
+
+
+def parse_connection(text: str) -> tuple[str, str, int]:
+    """A pymavlink-style connection string -> (kind, host or device path, port or baud):
+    udpin:HOST:PORT (also udp:), udpout:HOST:PORT, tcp:HOST:PORT (also tcpout:),
+    serial:/dev/X[:BAUD] or /dev/X[,BAUD] (baud 115200 by default); kind is "udpin", "udpout",
+    "tcp" or "serial". ValueError says what is wrong (relsvc.io.mavlink opens what this parses)."""
+    if not isinstance(text, str) or not text:
+        raise ValueError(f"expected a non-empty string like 'tcp:127.0.0.1:5760', got {_fmt(text)}")
+    kind, sep, rest = text.partition(":")
+    kinds = {"udpin": "udpin", "udp": "udpin", "udpout": "udpout", "tcp": "tcp", "tcpout": "tcp"}
+    if sep and kind in kinds:
+        host, sep2, port = rest.rpartition(":")
+        p = _port(port, 1)
+        if not sep2 or not host or any(c.isspace() for c in host) or p is None:
+            raise ValueError(f"{_fmt(text)}: expected {kind}:HOST:PORT with a port 1..65535")
+        return kinds[kind], host, p
+    if kind == "serial" and sep:
+        path, _, baud = rest.partition(":")
+    elif text.startswith("/"):
+        path, _, baud = text.partition(",")
+    else:
+        raise ValueError(f"{_fmt(text)}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                         "serial:/dev/X[:BAUD] or /dev/X[,BAUD]")
+    if not path.startswith("/"):
+        raise ValueError(f"{_fmt(text)}: expected a device path like /dev/ttyACM0")
+    if baud and not (baud.isdigit() and 0 < int(baud) <= 20_000_000):
+        raise ValueError(f"{_fmt(text)}: baud rate {_fmt(baud)} is not a positive integer")
+    return "serial", path, int(baud) if baud else 115200
+
+
+def connection(default: str) -> Any:
+    def check(key, v):
+        try:
+            parse_connection(v)
+        except ValueError as e:
+            raise ConfigError(key, str(e)) from None
+        return v
+    return field(default=default, metadata={"check": check})
+
+
+# zenoh's link protocols (zenoh-link-*): those addressed by HOST:PORT, and those by a path
+_ZENOH_IP_LINKS = ("tcp", "udp", "tls", "quic", "ws")
+_ZENOH_PATH_LINKS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+
+
+def check_endpoint(text: str, listen: bool) -> None:
+    """A zenoh endpoint "PROTO/ADDRESS[?metadata][#config]", e.g. "tcp/192.168.2.2:7447":
+    ValueError says what is wrong. Port 0 (any free port) only for listening."""
+    if not isinstance(text, str):
+        raise ValueError(f"expected an endpoint like \"tcp/127.0.0.1:7447\", got {_fmt(text)}")
+    proto, sep, addr = text.partition("/")
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
+    if not sep or proto not in _ZENOH_IP_LINKS + _ZENOH_PATH_LINKS:
+        raise ValueError(f"{_fmt(text)}: expected PROTO/ADDRESS with PROTO one of "
+                         f"{', '.join(_ZENOH_IP_LINKS + _ZENOH_PATH_LINKS)}, e.g. \"tcp/127.0.0.1:7447\"")
+    if proto in _ZENOH_PATH_LINKS:
+        if not addr:
+            raise ValueError(f"{_fmt(text)}: expected {proto}/PATH")
+        return
+    host, sep, port = addr.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not sep or not host or any(c.isspace() or c in "[]/" for c in host) or _port(port, 0 if listen else 1) is None:
+        raise ValueError(f"{_fmt(text)}: expected {proto}/HOST:PORT with a port "
+                         f"{'0' if listen else '1'}..65535")
+
+
+def endpoints(*, listen: bool) -> Any:
+    base = str_list(()).metadata["check"]
+
+    def check(key, v):
+        v = base(key, v)
+        for i, e in enumerate(v):
+            try:
+                check_endpoint(e, listen)
+            except ValueError as err:
+                raise ConfigError(f"{key}[{i}]", str(err)) from None
+        return v
+    return field(default=(), metadata={"check": check})
+
+
 # -- sections -----------------------------------------------------------------------------------
 
 # ArduSub's flight modes (custom_mode names, AP ArduSub/mode.h).
@@ -186,7 +270,7 @@ _MAX_MSG_HZ = 250.0
 
 @dataclass(frozen=True)
 class MavlinkConfig:
-    connection: str = string("tcp:127.0.0.1:5760")   # where ArduSub's SITL listens
+    connection: str = connection("tcp:127.0.0.1:5760")   # where ArduSub's SITL listens
     # ArduSub takes pilot input only from its GCS system id (MAV_GCS_SYSID / SYSID_MYGCS,
     # default 255); the component id is not checked, 191 is MAV_COMP_ID_ONBOARD_COMPUTER.
     source_system: int = integer(255, min=1, max=255)
@@ -210,8 +294,8 @@ class MavlinkConfig:
 @dataclass(frozen=True)
 class ZenohConfig:
     mode: str = choice("peer", ("peer", "client"))
-    connect: tuple = str_list(())                 # e.g. ["tcp/192.168.2.1:7447"]
-    listen: tuple = str_list(())                  # e.g. ["tcp/0.0.0.0:7447"]
+    connect: tuple = endpoints(listen=False)      # e.g. ["tcp/192.168.2.1:7447"]
+    listen: tuple = endpoints(listen=True)        # e.g. ["tcp/0.0.0.0:7447"]
     # Off by default: a vehicle's peers are known, and discovery by multicast on a shared
     # tether network (or in CI) connects to whatever else is running.
     multicast_scouting: bool = boolean(False)
@@ -235,6 +319,12 @@ class ZenohConfig:
     max_age_s: float = num(1.0, positive=True)    # older on arrival: rejected as "stale"
     quat_norm_tol: float = num(0.01, positive=True, max=0.5)
     max_position_m: float = num(1000.0, positive=True)   # sanity bound on |p|
+    # commands (engage, reference) per second and per sender (the query's source id when the
+    # sender declares one: zenoh does not authenticate it, so all senders share one more bucket
+    # of the same size); beyond a burst of command_burst they are refused and counted. A
+    # disengage is never limited.
+    command_rate_hz: float = num(2.0, positive=True, max=100.0)
+    command_burst: int = integer(5, min=1, max=100)
 
 
 @dataclass(frozen=True)
@@ -337,6 +427,33 @@ def ref_params(kind: str) -> Any:
     return field(default=check(f"reference.{kind}", {}), metadata={"check": check, "table": True})
 
 
+REFERENCE_HORIZON_S = 600.0     # a reference without a period is judged over its first 10 minutes
+REFERENCE_SAMPLES = 2000
+
+
+def reference_excess(ref, max_distance_m: float, max_speed_m_s: float, max_acceleration_m_s2: float) -> str | None:
+    """What a reference asks beyond the limits, from its analytic P_d, v_d, a_d sampled over one
+    period (`period_s`, when it has one) or REFERENCE_HORIZON_S; None when it stays inside."""
+    period = getattr(ref, "period_s", None)
+    horizon = float(period) if _is_num(period) and period > 0 else REFERENCE_HORIZON_S
+    worst = [0.0, 0.0, 0.0]          # distance, speed, acceleration
+    for k in range(REFERENCE_SAMPLES + 1):
+        s = ref.sample(horizon * k / REFERENCE_SAMPLES)
+        for i, v in enumerate((s.P_d, s.v_d, s.a_d)):
+            n = math.sqrt(sum(float(x) * float(x) for x in v))
+            worst[i] = n if not math.isfinite(n) else max(worst[i], n)
+        if not all(math.isfinite(w) for w in worst):
+            return "the path is not finite"
+    for (what, unit, key), value, limit in zip(
+            (("reaches", "m from the object", "failsafe.max_relative_distance_m"),
+             ("needs a speed of", "m/s", "reference.max_speed_m_s"),
+             ("needs an acceleration of", "m/s^2", "reference.max_acceleration_m_s2")),
+            worst, (max_distance_m, max_speed_m_s, max_acceleration_m_s2)):
+        if value > limit * (1.0 + 1e-9):
+            return f"the path {what} {value:.3g} {unit}, beyond {key} = {limit:g}"
+    return None
+
+
 @dataclass(frozen=True)
 class ReferenceConfig:
     """`kind` is the reference flown after engage; the others can be selected by command.
@@ -345,6 +462,20 @@ class ReferenceConfig:
     petal: tuple = ref_params("petal")
     hold: tuple = ref_params("hold")
     circle: tuple = ref_params("circle")
+    # what the vehicle can fly relative to the object (a BlueROV2: ~1.5 m/s flat out, with
+    # margin left for the object's own motion and for the controller to correct errors)
+    max_speed_m_s: float = num(1.0, positive=True)
+    max_acceleration_m_s2: float = num(0.5, positive=True)
+
+    def checked(self, kind: str | None, overrides: dict | None, max_distance_m: float):
+        """build(kind, overrides), refused (ConfigError naming `reference.<kind>`) unless every
+        point of the path stays within max_distance_m of the object and within the speed and
+        acceleration limits (reference_excess)."""
+        ref = self.build(kind, overrides)
+        why = reference_excess(ref, max_distance_m, self.max_speed_m_s, self.max_acceleration_m_s2)
+        if why:
+            raise ConfigError(f"reference.{self.kind if kind is None else kind}", why)
+        return ref
 
     def build(self, kind: str | None = None, overrides: dict | None = None):
         """The trajectory object for `kind` (default: the configured one), with optional
@@ -391,6 +522,9 @@ class FailsafeConfig:
     object_timeout_s: float = num(1.0, positive=True)
     max_relative_distance_m: float = num(15.0, positive=True)
     allowed_modes: tuple = str_list(("MANUAL",), options=ARDUSUB_MODES, nonempty=True)
+    # after a jump of the vehicle's own estimate (an EKF reset or glitch: the estimator restarts
+    # on the new value), an engage waits until the estimate has been consistent this long
+    estimate_settle_s: float = num(1.0, positive=True, max=60.0)
 
 
 @dataclass(frozen=True)
@@ -500,6 +634,7 @@ def _cross_checks(cfg: Config) -> None:
         raise ConfigError("controller.guard_settle_s",
                           f"expected at least guard_window_s ({c.guard_window_s} s): the detector needs "
                           "that long to judge a new Mbar")
+    cfg.reference.checked(None, None, cfg.failsafe.max_relative_distance_m)
     if cfg.failsafe.telemetry_timeout_s < 1.0 / cfg.controller.rate_hz:
         raise ConfigError("failsafe.telemetry_timeout_s",
                           f"expected at least one control period ({1.0 / cfg.controller.rate_hz} s)")
@@ -525,6 +660,31 @@ def load(path: str | Path | None = None) -> Config:
     except UnicodeDecodeError:
         raise ConfigError("", f"{p}: not UTF-8 text") from None
     return loads(text, str(p))
+
+
+def writable_directory(path: str) -> str | None:
+    """Why a log directory cannot be used (None: it can): it, or the nearest existing parent
+    it would be created in, must be a directory this process may write into."""
+    p = Path(path).expanduser()
+    probe = p
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        return f"{probe} is not a directory"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"{probe} is not writable" if probe == p else f"cannot create {p}: {probe} is not writable"
+    return None
+
+
+def preflight(cfg: Config) -> None:
+    """What `relsvc run` needs from this machine beyond a valid file (`relsvc config check`
+    asks the same): a writable log directory when logging. ConfigError naming the key."""
+    if cfg.log.enabled:
+        why = writable_directory(cfg.log.directory)
+        if why:
+            raise ConfigError("log.directory", why)
 
 
 @dataclass(frozen=True)
@@ -560,6 +720,7 @@ def check(path: str | Path | None) -> CheckReport:
     name = "<defaults>" if path is None else str(path)
     try:
         cfg = load(path)
+        preflight(cfg)
     except ConfigError as e:
         return CheckReport(name, False, str(e))
     margin = theorem1_margin(np.diag(cfg.model.M), np.array(cfg.controller.Mbar))

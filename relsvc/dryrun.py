@@ -190,7 +190,8 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         # the simulator opens its zenoh listener a moment after start: retry the connect
         for attempt in range(50):
             try:
-                zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
+                zlink = ZenohLink(cfg.zenoh, reference=cfg.reference,
+                                  max_distance_m=cfg.failsafe.max_relative_distance_m).open()
                 break
             except Exception:
                 if sim.poll() is not None:

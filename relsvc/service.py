@@ -38,6 +38,7 @@ from dataclasses import replace
 from relsvc.align import TelemetryAligner
 from relsvc.logclock import LogClock
 from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_state, step
+from relsvc.core.estimator import vehicle_jumps
 from relsvc.core.views import raw
 from relsvc.osthread import ThreadSchedStat
 from relsvc.io.recorder import TOPIC_EVENT, event_record
@@ -167,6 +168,8 @@ class Service:
         self._announced: set = set()
         self._guard_actions = 0
         self._guard_reason: str | None = None
+        self._jumps = (0, 0)                        # the estimator's vehicle jumps (position, attitude)
+        self._t_jump: float | None = None           # ... and when the newest was seen
         self.cpu_s = 0.0
         self.wall_s = 0.0
         c = cfg.controller
@@ -226,6 +229,7 @@ class Service:
             "sent": self._sent_count, "neutral_sent": self._neutral_sent,
             "nonfinite_blocked": self._nonfinite_blocked, "errors": self.errors,
             "held_late_ticks": self._held_late,
+            "vehicle_jumps": dict(zip(("position", "attitude"), self._jumps)),
             "loop": self._loop_summary(),
             "telemetry_align": None if self.aligner is None else
             {"locked": self.aligner.locked, "shift_ms": self.phase_s * 1e3},
@@ -259,11 +263,19 @@ class Service:
             why.append("no fresh object estimate")
         if self.link.input_ignored:
             why.append(self.link.input_ignored)
+        if self._t_jump is not None and now - self._t_jump < fs.estimate_settle_s:
+            why.append(f"the vehicle's estimate jumped {now - self._t_jump:.2f} s ago (EKF reset or "
+                       f"glitch; consistent for {fs.estimate_settle_s} s first)")
         return why
 
     def _handle(self, now: float, cmd) -> None:
         est = None if self._last_out is None else self._last_out.estimate
         if cmd.cmd == "engage":
+            if self.mode == ENGAGED:
+                # a repeated engage changes nothing: a reset here would restart the TDE and the
+                # reference (t_ref back to 0: a step in the desired pose) at every repeat
+                self._event(now, "command", f"engage #{cmd.id}: already engaged", id=cmd.id)
+                return
             why = self._engage_blockers(now, est)
             if why:
                 self._event(now, "command", f"engage #{cmd.id} refused: {'; '.join(why)}", id=cmd.id)
@@ -283,6 +295,11 @@ class Service:
                         params=cmd.params)
 
     def _disengage(self, now: float, reason: str) -> None:
+        if self.mode in (ENGAGED, FAILSAFE):
+            # ArduSub keeps a pilot input until the next one or its timeout (RC_OVERRIDE_TIME,
+            # FS_PILOT_TIMEOUT): going quiet would leave our last command acting
+            self._send(self._neutral())
+            self._neutral_sent += 1
         self.t_engage = None
         ok = self.link.status is not None and self._telemetry_age(now) <= self.cfg.failsafe.telemetry_timeout_s
         self._set_mode(now, READY if ok else WAITING, reason)
@@ -347,13 +364,17 @@ class Service:
         self._last_out = out
         if out.guard is not None and out.guard.action is not None:
             self._guard_event(now, out.guard)
+        jumped = self._estimate_jumps(now)
+
 
         hold = False
         if self.mode == ENGAGED:
             est = out.estimate
             tel_old = tel_age > fs.telemetry_timeout_s
             obj_old = est is None or not est.ready or est.pose_age_s > fs.object_timeout_s
-            if self._hold_late_tick(now - deadline, tel_old or obj_old):
+            if jumped:
+                self._set_mode(now, FAILSAFE, jumped)
+            elif self._hold_late_tick(now - deadline, tel_old or obj_old):
                 hold = True
             elif tel_old:
                 self._set_mode(now, FAILSAFE, f"telemetry {tel_age:.3f} s old (timeout {fs.telemetry_timeout_s} s)")
@@ -401,6 +422,23 @@ class Service:
             self.recorder.kick()
         if self.live is not None:
             self.live.kick()
+
+    def _estimate_jumps(self, now: float) -> str | None:
+        """A jump of ArduSub's own position or attitude in this tick (the estimator restarted
+        its vehicle filter on the new value): an event, and what the failsafe says. None
+        without one."""
+        est = self.state.estimator
+        jumps = (0, 0) if est is None else vehicle_jumps(est)
+        if jumps == self._jumps:
+            return None
+        kinds = [k for k, n, n0 in zip(("position", "attitude"), jumps, self._jumps) if n > n0]
+        self._jumps = jumps
+        self._t_jump = now
+        size = est.last_jump
+        text = (f"the vehicle's {' and '.join(kinds)} jumped ({size[0]:.3g} m, {math.degrees(size[1]):.3g} deg "
+                f"beyond what it can move in the time; EKF reset or glitch): its estimate restarts on the new value")
+        self._event(now, "estimate", text, jumps=dict(zip(("position", "attitude"), jumps)))
+        return text
 
     def _hold_late_tick(self, lateness: float, inputs_old: bool) -> bool:
         hold = holds_late_tick(lateness, self.period, inputs_old, self._held_last)

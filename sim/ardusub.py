@@ -302,6 +302,10 @@ class SimArduSub:
         # until then a stream of its own, so that what start-up took does not shift the mission's
         self._make_sensors(c.seed + PRE_RELEASE_SEED if c.freeze_until_thrust else c.seed)
         self._meas = None               # (q, w_B, p, v_W, rpy): the newest measurement
+        # an error of the autopilot's own estimate (an EKF reset or glitch, for tests): added to
+        # the position and the heading that telemetry reports, never to the vehicle or its poses
+        self.estimate_error_m = (0.0, 0.0, 0.0)
+        self.estimate_error_yaw_rad = 0.0
         self._meas_step = -1            # the loop it was drawn in
         self._pose_queue: list = []     # (t_deliver, t_meas, frame, p, q)
         self._next_pose = 0.0
@@ -802,6 +806,11 @@ class SimArduSub:
             R = quat_to_R(q)
         else:
             q = R_to_quat(R)
+        if self.estimate_error_yaw_rad:         # the estimate's world frame turned about down
+            Rz = euler_to_R(0.0, 0.0, self.estimate_error_yaw_rad)
+            R, v_W = Rz @ R, Rz @ v_W
+            q = R_to_quat(R)
+        p = np.asarray(p, float) + self.estimate_error_m
         # plain floats: the encoders below run ~500 times a second
         self._meas = (tuple(float(x) for x in q), tuple(float(x) for x in w_B), tuple(float(x) for x in p),
                       tuple(float(x) for x in v_W), tuple(float(x) for x in R_to_euler(R)))

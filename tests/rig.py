@@ -100,7 +100,8 @@ class Rig:
 
     def _open_zenoh(self):
         try:
-            return ZenohLink(self.cfg.zenoh, reference=self.cfg.reference).open()
+            return ZenohLink(self.cfg.zenoh, reference=self.cfg.reference,
+                             max_distance_m=self.cfg.failsafe.max_relative_distance_m).open()
         except Exception:
             return None
 

@@ -199,6 +199,17 @@ class EstimatorParams:
     coast_accel_after_s: float = 0.15   # beyond this without a pose the acceleration decays
     coast_accel_tau_s: float = 0.3
     history_s: float = 0.6
+    # a jump of the vehicle's telemetry (an EKF reset or glitch): a LOCAL_POSITION_NED farther
+    # from the filter's prediction than jump_speed_m_s times the time since the last one plus
+    # jump_position_m, or an attitude farther than jump_rate_rad_s times that time plus
+    # jump_angle_rad, is taken as the autopilot's estimate having moved, not the vehicle: the
+    # filter restarts on the new value (counted) instead of following it with position_tau_s /
+    # attitude_tau_s. Twice a BlueROV2's top speed (~1.5 m/s) and yaw rate (~1.5 rad/s): the
+    # prediction already holds the measured velocity and rates, so its error grows slower still.
+    jump_speed_m_s: float = 3.0
+    jump_position_m: float = 1.0
+    jump_rate_rad_s: float = 3.0
+    jump_angle_rad: float = 0.2
 
     def __post_init__(self) -> None:
         if self.vehicle_model not in ("kf", "raw"):
@@ -213,7 +224,8 @@ class EstimatorParams:
                   "ang_jerk_rad_s3", "snap_m_s4", "wave_period_s", "wave_rate_m_s", "wave_ang_rate_rad_s",
                   "drift_acc_m_s2", "drift_ang_rad_s2", "wave_track_tau_s", "ang_snap_rad_s4", "poly_window_s", "max_pose_age_s", "max_telemetry_age_s",
                   "stale_after_s", "max_coast_s", "history_s", "quat_norm_tolerance",
-                  "coast_accel_after_s", "coast_accel_tau_s"):
+                  "coast_accel_after_s", "coast_accel_tau_s", "jump_speed_m_s", "jump_position_m",
+                  "jump_rate_rad_s", "jump_angle_rad"):
             if k == "output_tau_s":
                 continue
             v = getattr(self, k)
@@ -317,6 +329,8 @@ class EstimatorState(NamedTuple):
     raw_att: Optional[AttSample]   # newest accepted samples (raw vehicle model)
     raw_pos: Optional[PosSample]
     out: Optional[Out] = None      # (t, p, v, R, w): the output stage's pose and its rates
+    jumps: Counts = (0, 0)         # the vehicle's telemetry jumps the filter restarted on (position, attitude)
+    last_jump: Tuple[float, float] = (0.0, 0.0)   # the newest one's size: [m], [rad] (0: not that kind)
 
 
 def initial_state(params: EstimatorParams | None = None) -> EstimatorState:
@@ -332,6 +346,12 @@ def rejections(state: EstimatorState) -> dict[str, int]:
 
 def accepted(state: EstimatorState) -> dict[str, int]:
     return dict(zip(STREAMS, state.accepted))
+
+
+def vehicle_jumps(state: EstimatorState) -> tuple[int, int]:
+    """How many times the vehicle filter restarted on a jump of its telemetry: (position, attitude)."""
+    j = state.jumps
+    return (j[0], j[1])
 
 
 # ------------------------------------------------------------------------------------------
@@ -521,7 +541,9 @@ def _hist_at(hist: Hist, t: float, now: HistEntry) -> tuple[V3, M9, V6]:
 
 
 def _veh_att_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, R_m: M9, w_m: V3, hist: Hist,
-                    Ts: float, Mbar: V6) -> tuple[VehicleFilter, Hist]:
+                    Ts: float, Mbar: V6) -> tuple[VehicleFilter, Hist, float]:
+    """The filter after an ATTITUDE sample, its history, and the size of the jump it restarted
+    on [rad] (0.0: none, the sample was fused)."""
     if not vf.have_att:
         P0 = vf.P
         rw = (prm.rate_noise_deg_s * _DEG) ** 2
@@ -529,10 +551,18 @@ def _veh_att_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, R_m: M9
         P0 = (P0[0], P0[1], P0[2], (rw, 0.0, Mbar[3] ** 2), (rw, 0.0, Mbar[4] ** 2), (rw, 0.0, Mbar[5] ** 2))
         n0 = vf.nu
         return VehicleFilter(vf.t, (n0[0], n0[1], n0[2], w_m[0], w_m[1], w_m[2]), vf.H, P0, R_m, vf.bg, vf.p_odo, vf.off, t_s, vf.t_pos, True,
-                             vf.have_vel, vf.nu_dot), hist
+                             vf.have_vel, vf.nu_dot), hist, 0.0
     _, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
     # attitude: pull toward the measurement (world-frame error), Mahony integral on the bias
     d = log9(mmt(R_m, R_h))
+    angle = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    if angle > prm.jump_angle_rad + prm.jump_rate_rad_s * max(0.0, t_s - vf.t_att):
+        # the autopilot's attitude moved, not the vehicle: turn the estimate and its history
+        # by the same rotation, at once (rates and bias are unchanged)
+        dR = exp9(d[0], d[1], d[2])
+        turned = tuple((h[0], h[1], ortho9(mm(dR, h[2])), h[3]) for h in hist)
+        return (VehicleFilter(vf.t, vf.nu, vf.H, vf.P, ortho9(mm(dR, vf.R)), vf.bg, vf.p_odo, vf.off, t_s,
+                              vf.t_pos, vf.have_att, vf.have_vel, vf.nu_dot), turned, angle)
     kp = 1.0 / prm.attitude_tau_s
     ka = min(1.0, kp * Ts)
     ki = 0.25 * kp * kp * Ts
@@ -550,7 +580,7 @@ def _veh_att_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, R_m: M9
         corr.append((i, dnu, dH))
     return (VehicleFilter(vf.t, _l6(nu), _l6(H), _p6(P), R, bg, vf.p_odo, vf.off, t_s, vf.t_pos,
                           vf.have_att, vf.have_vel, vf.nu_dot),
-            _carry_back(hist, t_s, corr, Mbar))
+            _carry_back(hist, t_s, corr, Mbar), 0.0)
 
 
 def _l6(x: list[float]) -> V6:
@@ -605,9 +635,11 @@ def _carry_back(hist: Hist, t_s: float, corr: list[Corr], Mbar: V6) -> Hist:
 
 
 def _veh_pos_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, p_m: V3, v_m: V3, hist: Hist,
-                    Ts: float, Mbar: V6) -> tuple[VehicleFilter, Hist]:
+                    Ts: float, Mbar: V6) -> tuple[VehicleFilter, Hist, float]:
+    """The filter after a LOCAL_POSITION_NED sample, its history, and the size of the jump it
+    restarted on [m] (0.0: none, the sample was fused)."""
     if not vf.have_att:
-        return vf, hist      # cannot rotate v_W into B yet: wait for the first attitude
+        return vf, hist, 0.0      # cannot rotate v_W into B yet: wait for the first attitude
     if not vf.have_vel:
         vB = mtv(vf.R, v_m)
         P0 = vf.P
@@ -617,8 +649,17 @@ def _veh_pos_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, p_m: V3
         n0 = vf.nu
         return (VehicleFilter(vf.t, (vB[0], vB[1], vB[2], n0[3], n0[4], n0[5]), vf.H, P0, vf.R, vf.bg, p_m, _Z3,
                               vf.t_att, t_s, vf.have_att, True, vf.nu_dot),
-                hist)
+                hist, 0.0)
     p_h, R_h, nu_h = _hist_at(hist, t_s, (vf.t, vf.p_odo, vf.R, vf.nu))
+    o = vf.off
+    e = (p_m[0] - p_h[0] - o[0], p_m[1] - p_h[1] - o[1], p_m[2] - p_h[2] - o[2])
+    jump = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    if jump > prm.jump_position_m + prm.jump_speed_m_s * max(0.0, t_s - vf.t_pos):
+        # the autopilot's position moved, not the vehicle: the offset takes the new value at
+        # once (the odometry, and the object tracked in it, are the vehicle's own motion)
+        return (VehicleFilter(vf.t, vf.nu, vf.H, vf.P, vf.R, vf.bg, vf.p_odo,
+                              (p_m[0] - p_h[0], p_m[1] - p_h[1], p_m[2] - p_h[2]), vf.t_att, t_s,
+                              vf.have_att, vf.have_vel, vf.nu_dot), hist, jump)
     z = mtv(R_h, v_m)
     nu, H, P = list(vf.nu), list(vf.H), list(vf.P)
     rv = prm.velocity_noise_m_s ** 2
@@ -628,12 +669,11 @@ def _veh_pos_update(vf: VehicleFilter, prm: EstimatorParams, t_s: float, p_m: V3
         dnu, dH = _kf_scalar(nu, H, P, i, z[i] - nu_h[i], rv, age / Mbar[i])
         corr.append((i, dnu, dH))
     kp = min(1.0, Ts / prm.position_tau_s)
-    o = vf.off
     off = (o[0] + kp * (p_m[0] - p_h[0] - o[0]), o[1] + kp * (p_m[1] - p_h[1] - o[1]),
            o[2] + kp * (p_m[2] - p_h[2] - o[2]))
     return (VehicleFilter(vf.t, _l6(nu), _l6(H), _p6(P), vf.R, vf.bg, vf.p_odo, off, vf.t_att, t_s,
                           vf.have_att, vf.have_vel, vf.nu_dot),
-            _carry_back(hist, t_s, corr, Mbar))
+            _carry_back(hist, t_s, corr, Mbar), 0.0)
 
 
 def _new_vehicle(t: float) -> VehicleFilter:
@@ -1236,10 +1276,18 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
         if veh.t != t:
             veh = VehicleFilter(t, veh.nu, veh.H, veh.P, veh.R, veh.bg, veh.p_odo, veh.off, veh.t_att,
                                 veh.t_pos, veh.have_att, veh.have_vel, veh.nu_dot)
-    veh, raw_att, _, hist, counts, acc = _vehicle_stream(
+    jumps, last_jump = state.jumps, state.last_jump
+    veh, raw_att, _, hist, counts, acc, turn = _vehicle_stream(
         0, attitude, veh, raw_att, None, hist, counts, acc, t, prm, Ts, Mb)
-    veh, _, raw_pos, hist, counts, acc = _vehicle_stream(
+    veh, _, raw_pos, hist, counts, acc, shift = _vehicle_stream(
         1, position, veh, None, raw_pos, hist, counts, acc, t, prm, Ts, Mb)
+    out_prev = state.out
+    if shift > 0.0 or turn > 0.0:
+        jumps = (jumps[0] + (shift > 0.0), jumps[1] + (turn > 0.0))
+        last_jump = (shift, turn)
+        if turn > 0.0:
+            # the object was placed in W with the old attitude: it restarts from its next pose
+            obj, out_prev = None, None
 
     if veh is not None:
         v_ready = veh.have_att and veh.have_vel
@@ -1305,7 +1353,8 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
 
     age = t - t_pose
     if not (v_ready and obj is not None):
-        new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, state.out)
+        new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, out_prev,
+                                   jumps, last_jump)
         # the vehicle alone may be ready (no pose yet): say what is known
         if v_ready:
             return new_state, Estimate(False, (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2]), RW, nu,
@@ -1327,12 +1376,12 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
         p, v, a, R, w, dw = ro.p, ro.v, ro.a, ro.R, ro.w, ro.dw
         sp = prm.pose_position_noise_m
         sr = prm.pose_angle_noise_deg * _DEG
-    out = state.out
+    out = out_prev
     if prm.object_model != "raw" and (prm.output_tau_s > 0.0 or (prm.output_tau_pos_s or 0.0) > 0.0):
         tp = prm.output_tau_s if prm.output_tau_pos_s is None else prm.output_tau_pos_s
-        out = _follow(state.out, t, p, v, R, w, prm.output_tau_s, tp)
+        out = _follow(out_prev, t, p, v, R, w, prm.output_tau_s, tp)
         _, p, v, R, w = out
-    new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, out)
+    new_state = EstimatorState(t, veh, hist, obj, t_pose, counts, acc, raw_att, raw_pos, out, jumps, last_jump)
     pC, pB = (p[0] + off[0], p[1] + off[1], p[2] + off[2]), (pW[0] + off[0], pW[1] + off[1], pW[2] + off[2])
     of = ObjectF(pC, R, v, a, w, dw)
     ndo = veh.nu_dot if veh is not None else None
@@ -1379,10 +1428,13 @@ def _follow(out: Out | None, t: float, p_f: V3, v_f: V3, R_f: M9, w_f: V3, tau: 
 def _vehicle_stream(k: int, samples: Sequence[Any], veh: VehicleFilter | None, raw_att: AttSample | None,
                     raw_pos: PosSample | None, hist: Hist, counts: Counts, acc: Counts, t: float,
                     prm: EstimatorParams, Ts: float, Mb: V6
-                    ) -> tuple[VehicleFilter | None, AttSample | None, PosSample | None, Hist, Counts, Counts]:
+                    ) -> tuple[VehicleFilter | None, AttSample | None, PosSample | None, Hist, Counts, Counts,
+                               float]:
     """Stream k's samples (0 attitude, 1 position) in stamp order: refused ones counted,
     accepted ones applied to the vehicle filter (or kept as the raw newest without one).
-    Returns (veh, raw_att, raw_pos, hist, counts, acc)."""
+    Returns (veh, raw_att, raw_pos, hist, counts, acc, jump): jump is the largest jump of the
+    telemetry the filter restarted on (0.0: none)."""
+    jump = 0.0
     if veh is not None:
         t_last = veh.t_att if k == 0 else veh.t_pos
     else:
@@ -1403,20 +1455,22 @@ def _vehicle_stream(k: int, samples: Sequence[Any], veh: VehicleFilter | None, r
             t_s = fa[0]
             if veh is not None:
                 dt_s = min(max(t_s - veh.t_att, 0.0), 0.2) if veh.have_att else Ts
-                veh, hist = _veh_att_update(veh, prm, t_s, fa[1], fa[2], hist, dt_s, Mb)
+                veh, hist, j = _veh_att_update(veh, prm, t_s, fa[1], fa[2], hist, dt_s, Mb)
+                jump = max(jump, j)
             else:
                 raw_att = fa
         elif fp is not None:
             t_s = fp[0]
             if veh is not None:
                 dt_s = min(max(t_s - veh.t_pos, 0.0), 0.2) if veh.have_vel else Ts
-                veh, hist = _veh_pos_update(veh, prm, t_s, fp[1], fp[2], hist, dt_s, Mb)
+                veh, hist, j = _veh_pos_update(veh, prm, t_s, fp[1], fp[2], hist, dt_s, Mb)
+                jump = max(jump, j)
             else:
                 raw_pos = fp
         else:
             continue                # (an accepted sample always has its fields)
         t_last = t_s
-    return veh, raw_att, raw_pos, hist, counts, acc
+    return veh, raw_att, raw_pos, hist, counts, acc, jump
 
 
 def _bump(counts: Counts, i: int) -> Counts:

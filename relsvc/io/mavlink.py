@@ -54,6 +54,7 @@ from dataclasses import dataclass
 os.environ.setdefault("MAVLINK20", "1")   # reference sec. 9, for any mavutil import after this one
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
+from relsvc.config import parse_connection  # noqa: E402
 from relsvc.core.samples import AttitudeSample, PositionSample, attitude_from_euler  # noqa: E402
 from relsvc.osthread import NamedThread  # noqa: E402
 
@@ -171,13 +172,6 @@ class BootClock:
 
 
 # -- transports ---------------------------------------------------------------------------------
-
-def _host_port(spec: str, what: str) -> tuple[str, int]:
-    host, sep, port = spec.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ValueError(f"MAVLink connection {what}:{spec!r}: expected HOST:PORT with a port 1..65535")
-    return host, int(port)
-
 
 class _Transport:
     """Non-blocking byte transport. write() never blocks: False means dropped (reason in
@@ -442,29 +436,16 @@ class _Serial(_Transport):
 
 
 def open_transport(connection: str, *, tcp_retry_s: float = 1.0) -> _Transport:
-    """udpin:HOST:PORT | udpout:HOST:PORT | tcp:HOST:PORT | /dev/DEVICE[,BAUD] | serial:/dev/DEVICE[:BAUD]."""
-    if not isinstance(connection, str) or not connection:
-        raise ValueError(f"MAVLink connection: expected a string like 'tcp:127.0.0.1:5760', got {connection!r}")
-    kind, sep, rest = connection.partition(":")
-    if sep and kind in ("udpin", "udp"):
-        return _Udp(*_host_port(rest, kind), bind=True)
-    if sep and kind == "udpout":
-        return _Udp(*_host_port(rest, kind), bind=False)
-    if sep and kind in ("tcp", "tcpout"):
-        return _Tcp(*_host_port(rest, kind), retry_s=tcp_retry_s)
-    path, baud = None, 115200
-    if kind == "serial" and sep:
-        path, _, b = rest.partition(":")
-    elif connection.startswith("/dev/") or connection.startswith("/"):
-        path, _, b = connection.partition(",")
-    else:
-        raise ValueError(f"MAVLink connection {connection!r}: expected udpin:, udpout:, tcp:, "
-                         f"serial:/dev/X[:BAUD] or /dev/X[,BAUD]")
-    if b:
-        if not b.isdigit():
-            raise ValueError(f"MAVLink connection {connection!r}: baud rate {b!r} is not a number")
-        baud = int(b)
-    return _Serial(path, baud, retry_s=tcp_retry_s)
+    """udpin:HOST:PORT | udpout:HOST:PORT | tcp:HOST:PORT | /dev/DEVICE[,BAUD] | serial:/dev/DEVICE[:BAUD]
+    (relsvc.config.parse_connection: ValueError for anything else)."""
+    kind, where, n = parse_connection(connection)
+    if kind == "udpin":
+        return _Udp(where, n, bind=True)
+    if kind == "udpout":
+        return _Udp(where, n, bind=False)
+    if kind == "tcp":
+        return _Tcp(where, n, retry_s=tcp_retry_s)
+    return _Serial(where, n, retry_s=tcp_retry_s)
 
 
 # -- the link -----------------------------------------------------------------------------------

@@ -365,21 +365,71 @@ def _status_json(d: dict) -> bytes:
     return encode(d)[0]
 
 
+class CommandLimiter:
+    """Token buckets: `rate_hz` commands a second with bursts of `burst`, one bucket per
+    (sender, command) and one for every sender together. The sender is the query's source id
+    when its sender declares one (zenoh-python's Query.source_info; a get() sends none by
+    default, and nothing authenticates it: that is the [zenoh] access control's job), else
+    "unknown". At most MAX_SENDERS buckets are kept (the least recently used go), so senders
+    that invent ids cannot grow the daemon's memory; the shared bucket still bounds them."""
+    MAX_SENDERS = 64
+
+    def __init__(self, rate_hz: float, burst: int):
+        self.rate = float(rate_hz)
+        self.burst = float(burst)
+        self._buckets: dict = {}        # key -> (tokens, t); insertion order = least recent first
+
+    def _take(self, key, now: float, cost: float) -> bool:
+        tokens, t = self._buckets.pop(key, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - t) * self.rate)
+        ok = tokens >= 1.0
+        self._buckets[key] = (tokens - cost if ok else tokens, now)
+        return ok
+
+    def allow(self, sender: str, cmd: str, now: float) -> bool:
+        """Whether a command may pass now (both its sender's bucket and the shared one have a
+        token; a refused command costs neither)."""
+        key = (sender, cmd)
+        if not self._take(key, now, 0.0) or not self._take(None, now, 0.0):
+            return False
+        self._take(key, now, 1.0)
+        self._take(None, now, 1.0)
+        while len(self._buckets) > self.MAX_SENDERS + 1:
+            oldest = next(k for k in self._buckets if k is not None)
+            del self._buckets[oldest]
+        return True
+
+
+def query_sender(query) -> str:
+    """The sender a query declares (its source entity's zenoh id), or "unknown"."""
+    try:
+        si = query.source_info
+        sid = None if si is None else si.source_id
+        return "unknown" if sid is None else str(sid.zid)
+    except Exception:
+        return "unknown"
+
+
 class ZenohLink:
     """The daemon's zenoh side. open() declares: a subscriber per pose key, a publisher on the
     status key fed by a thread at status_hz, a liveliness token, and the command queryable.
-    `reference` (a config.ReferenceConfig) lets the queryable check reference selections."""
+    `reference` (a config.ReferenceConfig) lets the queryable check reference selections, and
+    refuse a reference that goes beyond `max_distance_m` (failsafe.max_relative_distance_m) or
+    the reference's speed and acceleration limits. Commands other than disengage are
+    rate-limited (CommandLimiter, zenoh.command_rate_hz and command_burst)."""
 
-    def __init__(self, cfg: ZenohConfig, reference=None, *, mono: Callable[[], float] = time.monotonic,
-                 command_queue: int = 32):
+    def __init__(self, cfg: ZenohConfig, reference=None, *, max_distance_m: float = math.inf,
+                 mono: Callable[[], float] = time.monotonic, command_queue: int = 32):
         self.cfg = cfg
         self._reference = reference
+        self._max_distance_m = max_distance_m
+        self._limiter = CommandLimiter(cfg.command_rate_hz, cfg.command_burst)
         self._mono = mono
         self.poses = PoseDecoder(cfg, mono=mono)
         self._cmds: queue.Queue = queue.Queue(maxsize=command_queue)
         self._cmd_lock = threading.Lock()
         self._cmd_id = 0
-        self._cmd_counts = {"accepted": 0, "refused": 0}
+        self._cmd_counts = {"accepted": 0, "refused": 0, "rate_limited": 0}
         self._status: dict | None = None
         self._status_new = threading.Event()
         self._status_sent = 0
@@ -479,6 +529,8 @@ class ZenohLink:
             reply = {"accepted": False, "error": f"internal error: {type(e).__name__}: {e}"}
         with self._cmd_lock:
             self._cmd_counts["accepted" if reply.get("accepted") else "refused"] += 1
+            if reply.get("rate_limited"):
+                self._cmd_counts["rate_limited"] += 1
         try:
             query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception:
@@ -508,6 +560,13 @@ class ZenohLink:
         if cmd not in COMMANDS:
             return {"accepted": False,
                     "error": f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}"}
+        if cmd != "disengage":          # handing the vehicle back is never refused
+            with self._cmd_lock:
+                ok = self._limiter.allow(query_sender(query), cmd, t_rx)
+            if not ok:
+                return {"accepted": False, "rate_limited": True,
+                        "error": f"{cmd}: too many commands (limit {self.cfg.command_rate_hz:g}/s, "
+                                 f"burst {self.cfg.command_burst}: zenoh.command_rate_hz, command_burst)"}
         kind, params, ref = None, {}, None
         if cmd == "reference":
             kind = req.get("kind")
@@ -518,7 +577,7 @@ class ZenohLink:
                 return {"accepted": False, "error": "reference: 'params' must be an object"}
             if self._reference is not None:
                 try:
-                    ref = self._reference.build(kind, params)
+                    ref = self._reference.checked(kind, params, self._max_distance_m)
                 except ConfigError as e:
                     return {"accepted": False, "error": str(e)}
         with self._cmd_lock:
