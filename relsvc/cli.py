@@ -35,7 +35,7 @@ def _cmd_run(a) -> int:
     set_os_thread_name("relsvc")
     from relsvc import config as config_mod
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.live import describe, live_for_config
+    from relsvc.io.live import LiveUnavailable, describe, live_for_config
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
@@ -52,7 +52,10 @@ def _cmd_run(a) -> int:
     rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
     live = link = zlink = recorder = None
     try:
-        live = _startup("foxglove.listen", live_for_config, cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
+        try:
+            live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
+        except LiveUnavailable as e:        # its message names the key (or --foxglove)
+            raise StartupError(str(e)) from None
         for line in describe(live) if live is not None else ():
             print(f"relsvc run: {line}", file=sys.stderr)
         link = _startup("mavlink.connection", lambda: MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start())

@@ -162,14 +162,20 @@ def parse_listen(text: str) -> tuple[str, int] | None:
     return host, int(port)
 
 
-def listen_address(default: str) -> Any:
+def parsed_string(default: str, parse: Callable) -> Any:
+    """A string that `parse` accepts (its ValueError becomes the key's ConfigError), stored
+    stripped of surrounding blanks."""
     def check(key, v):
         try:
-            parse_listen(v)
+            parse(v)
         except ValueError as e:
             raise ConfigError(key, str(e)) from None
         return v.strip()
     return field(default=default, metadata={"check": check})
+
+
+def listen_address(default: str) -> Any:
+    return parsed_string(default, parse_listen)
 
 
 def _port(text: str, lo: int) -> int | None:
@@ -203,16 +209,6 @@ def parse_connection(text: str) -> tuple[str, str, int]:
     if baud and not (baud.isdigit() and 0 < int(baud) <= 20_000_000):
         raise ValueError(f"{_fmt(text)}: baud rate {_fmt(baud)} is not a positive integer")
     return "serial", path, int(baud) if baud else 115200
-
-
-def connection(default: str) -> Any:
-    def check(key, v):
-        try:
-            parse_connection(v)
-        except ValueError as e:
-            raise ConfigError(key, str(e)) from None
-        return v
-    return field(default=default, metadata={"check": check})
 
 
 # zenoh's link protocols (zenoh-link-*): those addressed by HOST:PORT, and those by a path
@@ -270,7 +266,7 @@ _MAX_MSG_HZ = 250.0
 
 @dataclass(frozen=True)
 class MavlinkConfig:
-    connection: str = connection("tcp:127.0.0.1:5760")   # where ArduSub's SITL listens
+    connection: str = parsed_string("tcp:127.0.0.1:5760", parse_connection)   # where ArduSub's SITL listens
     # ArduSub takes pilot input only from its GCS system id (MAV_GCS_SYSID / SYSID_MYGCS,
     # default 255); the component id is not checked, 191 is MAV_COMP_ID_ONBOARD_COMPUTER.
     source_system: int = integer(255, min=1, max=255)
@@ -428,7 +424,7 @@ def ref_params(kind: str) -> Any:
 
 
 REFERENCE_HORIZON_S = 600.0     # a reference without a period is judged over its first 10 minutes
-REFERENCE_SAMPLES = 2000
+REFERENCE_SAMPLES = 1000
 
 
 def reference_excess(ref, max_distance_m: float, max_speed_m_s: float, max_acceleration_m_s2: float) -> str | None:

@@ -14,10 +14,16 @@ States
 - engaged:  on an engage command only, and only while armed, in an allowed mode (MANUAL by
             default), with fresh telemetry and a fresh object estimate. Commands are sent.
 - failsafe: engaged, but telemetry older than its timeout (0.2 s), the object estimate older
-            than its timeout (1 s) or the object farther than the limit: neutral commands are
-            sent. It stays there until a disengage (-> ready) or a new engage.
-A pilot disarming or changing mode disengages at once (engaged or failsafe -> ready) and stops
-sending; nothing re-engages without a new command. On shutdown: neutral commands, closed log.
+            than its timeout (1 s), the object farther than the limit, or a jump of the
+            vehicle's own estimate (an EKF reset or glitch: the estimator restarts on the new
+            value): neutral commands are sent. It stays there until a disengage (-> ready) or a
+            new engage; after a jump an engage waits until the estimate has been consistent
+            for failsafe.estimate_settle_s.
+A pilot disarming or changing mode disengages at once (engaged or failsafe -> ready); every
+hand-back (those, and a disengage command) sends one neutral command, then nothing: ArduSub
+would otherwise keep our last command until its pilot-input timeout. Nothing re-engages
+without a new command, and an engage while engaged changes nothing (no reset: the reference's
+t_ref goes on). On shutdown: neutral commands, closed log.
 
 While not engaged the controller's delayed values are reset every tick (the wrench acting on
 the vehicle is the pilot's, not ours), so an engage starts the TDE from rest; the estimator's
