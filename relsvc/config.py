@@ -423,18 +423,25 @@ def ref_params(kind: str) -> Any:
     return field(default=check(f"reference.{kind}", {}), metadata={"check": check, "table": True})
 
 
-REFERENCE_HORIZON_S = 600.0     # a reference without a period is judged over its first 10 minutes
-REFERENCE_SAMPLES = 1000
+REFERENCE_HORIZON_S = 120.0     # a reference without a period or duration: its first 2 minutes
+REFERENCE_SAMPLES = 1000        # at least, over the horizon ...
+REFERENCE_STEP_S = 0.05         # ... and at most this far apart (20 Hz: faster than a vehicle moves)
 
 
 def reference_excess(ref, max_distance_m: float, max_speed_m_s: float, max_acceleration_m_s2: float) -> str | None:
     """What a reference asks beyond the limits, from its analytic P_d, v_d, a_d sampled over one
-    period (`period_s`, when it has one) or REFERENCE_HORIZON_S; None when it stays inside."""
-    period = getattr(ref, "period_s", None)
-    horizon = float(period) if _is_num(period) and period > 0 else REFERENCE_HORIZON_S
+    period (`period_s`), its `duration_s`, or else REFERENCE_HORIZON_S; None when it stays
+    inside."""
+    horizon = REFERENCE_HORIZON_S
+    for name in ("period_s", "duration_s"):
+        v = getattr(ref, name, None)
+        if _is_num(v) and 0 < v < math.inf:
+            horizon = float(v)
+            break
+    samples = max(REFERENCE_SAMPLES, math.ceil(horizon / REFERENCE_STEP_S))
     worst = [0.0, 0.0, 0.0]          # distance, speed, acceleration
-    for k in range(REFERENCE_SAMPLES + 1):
-        s = ref.sample(horizon * k / REFERENCE_SAMPLES)
+    for k in range(samples + 1):
+        s = ref.sample(horizon * k / samples)
         for i, v in enumerate((s.P_d, s.v_d, s.a_d)):
             n = math.sqrt(sum(float(x) * float(x) for x in v))
             worst[i] = n if not math.isfinite(n) else max(worst[i], n)
@@ -630,7 +637,6 @@ def _cross_checks(cfg: Config) -> None:
         raise ConfigError("controller.guard_settle_s",
                           f"expected at least guard_window_s ({c.guard_window_s} s): the detector needs "
                           "that long to judge a new Mbar")
-    cfg.reference.checked(None, None, cfg.failsafe.max_relative_distance_m)
     if cfg.failsafe.telemetry_timeout_s < 1.0 / cfg.controller.rate_hz:
         raise ConfigError("failsafe.telemetry_timeout_s",
                           f"expected at least one control period ({1.0 / cfg.controller.rate_hz} s)")
@@ -675,8 +681,11 @@ def writable_directory(path: str) -> str | None:
 
 
 def preflight(cfg: Config) -> None:
-    """What `relsvc run` needs from this machine beyond a valid file (`relsvc config check`
-    asks the same): a writable log directory when logging. ConfigError naming the key."""
+    """What `relsvc run` needs beyond a valid file (`relsvc config check` asks the same): a
+    reference the vehicle can fly (ReferenceConfig.checked; not a parse rule, so a log whose
+    reference is beyond today's limits still replays) and a writable log directory when
+    logging. ConfigError naming the key."""
+    cfg.reference.checked(None, None, cfg.failsafe.max_relative_distance_m)
     if cfg.log.enabled:
         why = writable_directory(cfg.log.directory)
         if why:

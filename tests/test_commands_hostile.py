@@ -54,6 +54,7 @@ def test_engage_flood_while_engaged_resets_nothing_and_is_rate_limited(tmp_path)
         z = r.cfg.zenoh
         accepted = [x for x in replies if x["accepted"]]
         limited = [x for x in replies if x.get("rate_limited")]
+        print(f"\n300 engages in {elapsed:.2f} s: {len(accepted)} accepted (already engaged), {len(limited)} rate-limited")
         assert len(replies) == 300 and len(accepted) + len(limited) == 300
         assert 1 <= len(accepted) <= z.command_burst + z.command_rate_hz * elapsed + 1, (len(accepted), elapsed)
         assert all("too many commands" in x["error"] for x in limited)
@@ -109,18 +110,26 @@ def test_a_reference_beyond_the_limits_is_refused_by_the_queryable(params, why):
         link.close()
 
 
-def test_a_configured_reference_beyond_the_limits_is_refused_naming_the_key():
-    with pytest.raises(C.ConfigError, match=r"^reference.hold: the path reaches 20 m .*max_relative_distance_m"):
-        C.loads("[reference]\nkind = 'hold'\n[reference.hold]\nP_m = [20.0, 0.0, -1.0]")
-    with pytest.raises(C.ConfigError, match=r"^reference.circle: the path needs a speed of 1.88 m/s"):
-        C.loads("[reference]\nkind = 'circle'\n[reference.circle]\nperiod_s = 10.0")
-    # a stricter limit refuses the default petal (0.52 m/s), a looser one admits the fast circle
-    with pytest.raises(C.ConfigError, match=r"^reference.petal: .*reference.max_speed_m_s = 0.5"):
-        C.loads("[reference]\nmax_speed_m_s = 0.5")
-    cfg = C.loads("[reference]\nkind = 'circle'\nmax_speed_m_s = 2.0\nmax_acceleration_m_s2 = 1.5\n[reference.circle]\nperiod_s = 10.0")
-    assert cfg.reference.kind == "circle"
-    # only the flown reference's limits at start: the others are checked when commanded
-    C.loads("[reference.circle]\nradius_m = 100.0")
+def test_a_configured_reference_beyond_the_limits_is_refused_naming_the_key(tmp_path):
+    """What run and config check ask (config.preflight); a file alone still parses, so a log
+    whose reference is beyond today's limits still replays."""
+    def refused(text):
+        with pytest.raises(C.ConfigError) as e:
+            C.preflight(C.loads(text + f"\n[log]\ndirectory = '{tmp_path}'"))
+        return str(e.value)
+    hold = "[reference]\nkind = 'hold'\n[reference.hold]\nP_m = [20.0, 0.0, -1.0]"
+    assert refused(hold).startswith("reference.hold: the path reaches 20 m from the object, beyond "
+                                    "failsafe.max_relative_distance_m = 15")
+    assert C.loads(hold).reference.kind == "hold"
+    fast = "[reference]\nkind = 'circle'\n[reference.circle]\nperiod_s = 10.0"
+    assert refused(fast).startswith("reference.circle: the path needs a speed of 1.88 m/s")
+    # a stricter limit refuses the default petal (0.52 m/s), looser ones admit the fast circle
+    assert refused("[reference]\nmax_speed_m_s = 0.5").startswith("reference.petal: ")
+    assert "reference.max_speed_m_s = 0.5" in refused("[reference]\nmax_speed_m_s = 0.5")
+    C.preflight(C.loads(fast.replace("kind = 'circle'", "kind = 'circle'\nmax_speed_m_s = 2.0\n"
+                                     "max_acceleration_m_s2 = 1.5") + f"\n[log]\ndirectory = '{tmp_path}'"))
+    # only the flown reference at start: the others are checked when commanded
+    C.preflight(C.loads(f"[reference.circle]\nradius_m = 100.0\n[log]\ndirectory = '{tmp_path}'"))
 
 
 def test_the_reference_limits_are_the_analytic_maxima():

@@ -1283,7 +1283,7 @@ def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: S
         1, position, veh, None, raw_pos, hist, counts, acc, t, prm, Ts, Mb)
     out_prev = state.out
     if shift > 0.0 or turn > 0.0:
-        jumps = (jumps[0] + (shift > 0.0), jumps[1] + (turn > 0.0))
+        jumps = (jumps[0] + (1 if shift > 0.0 else 0), jumps[1] + (1 if turn > 0.0 else 0))
         last_jump = (shift, turn)
         if turn > 0.0:
             # the object was placed in W with the old attitude: it restarts from its next pose
