@@ -96,6 +96,9 @@ class Pilot(NamedThread):
                                            connect=(f"tcp/127.0.0.1:{self.daemon_zenoh_port}",)))
             for _ in range(20):
                 reply = _engage_over_zenoh(session, self.cfg.zenoh.cmd_key)
+                if reply.get("rate_limited"):   # retried faster than zenoh.command_rate_hz
+                    time.sleep(1.0 / self.cfg.zenoh.command_rate_hz)
+                    continue
                 if not reply.get("accepted"):
                     raise RuntimeError(f"dry run: engage refused: {reply.get('error')}")
                 t_ask = time.monotonic()
