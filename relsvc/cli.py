@@ -24,6 +24,7 @@ def _startup(key: str, what, *args, **kw):
     try:
         return what(*args, **kw)
     except Exception as e:
+        logging.getLogger("relsvc.cli").debug("start-up step for %s failed", key, exc_info=True)
         text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise StartupError(f"{key}: {text}") from None
 

@@ -372,7 +372,6 @@ class Service:
             self._guard_event(now, out.guard)
         jumped = self._estimate_jumps(now)
 
-
         hold = False
         if self.mode == ENGAGED:
             est = out.estimate
@@ -437,12 +436,13 @@ class Service:
         jumps = (0, 0) if est is None else vehicle_jumps(est)
         if jumps == self._jumps:
             return None
-        kinds = [k for k, n, n0 in zip(("position", "attitude"), jumps, self._jumps) if n > n0]
+        m, rad = est.last_jump
+        what = [w for w, n, n0 in zip((f"position by {m:.4g} m", f"attitude by {math.degrees(rad):.4g} deg"),
+                                      jumps, self._jumps) if n > n0]
         self._jumps = jumps
         self._t_jump = now
-        size = est.last_jump
-        text = (f"the vehicle's {' and '.join(kinds)} jumped ({size[0]:.3g} m, {math.degrees(size[1]):.3g} deg "
-                f"beyond what it can move in the time; EKF reset or glitch): its estimate restarts on the new value")
+        text = (f"the vehicle's estimate jumped: {' and '.join(what)}, beyond what it can move in the "
+                "time (EKF reset or glitch); it restarts on the new value")
         self._event(now, "estimate", text, jumps=dict(zip(("position", "attitude"), jumps)))
         return text
 
