@@ -31,7 +31,12 @@ the translational acceleration through m r_g and, with the ArduSub chain, to the
 Attitude: a complementary filter on SO(3) (propagated with the filtered body rates, pulled to
 each ATTITUDE sample with time constant attitude_tau_s) with a Mahony integral that removes the
 rate bias. Position: the body velocity integrated in W (odometry: smooth) plus an offset that
-follows LOCAL_POSITION_NED with time constant position_tau_s.
+follows LOCAL_POSITION_NED with time constant position_tau_s. A telemetry sample farther from
+the prediction than the vehicle can move since the last one (jump_* parameters: an EKF reset
+or glitch of the autopilot) is a jump, counted (`vehicle_jumps`): the offset, or the attitude
+and its history, take the new value at once, where following it decayed for seconds (a 1 km
+step for 1 s: 383 m off 1 s after the step back, 19 m after 6 s); after an attitude jump the
+object restarts from its next pose (docs/safety.md).
 
 Object. With the pose measured in {B} (the default) the object is tracked in the vehicle's
 odometry frame, p_WC = p_odo(t_m) + R_WB(t_m) p_BC and R_WC = R_WB(t_m) R_BC, with the
