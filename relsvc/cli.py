@@ -15,65 +15,85 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from relsvc.osthread import os_thread_name, set_os_thread_name  # noqa: E402
 
 
-def _open_daemon(cfg, foxglove, kind: str, prog: str):
-    """The daemon as `relsvc run` builds it from a configuration: (service, closer, rt text).
-    Raises LiveUnavailable for a live view asked for without its package."""
+class StartupError(Exception):
+    """A start-up step of the daemon failed; str() is one line naming the key it is about."""
+
+
+def _startup(key: str, what, *args, **kw):
+    """what(*args, **kw), any failure turned into a StartupError naming `key`."""
+    try:
+        return what(*args, **kw)
+    except Exception as e:
+        logging.getLogger("relsvc.cli").debug("start-up step for %s failed", key, exc_info=True)
+        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise StartupError(f"{key}: {text}") from None
+
+
+def _close_all(*parts, prog: str = "relsvc run") -> None:
+    """Close what started, in the order given; a failing close does not stop the others."""
+    for p in parts:
+        if p is not None:
+            try:
+                p.close()
+            except Exception as e:
+                print(f"{prog}: closing {type(p).__name__}: {e}", file=sys.stderr)
+
+
+def _open_daemon(a, kind: str, prog: str):
+    """The daemon as `relsvc run` builds it from `a.config`: (cfg, service, close, rt text),
+    or None after one line naming the key of what failed (whatever had started is closed)."""
+    from relsvc import config as config_mod
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.live import describe, live_for_config
+    from relsvc.io.live import LiveUnavailable, describe, live_for_config
     from relsvc.io.recorder import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
     from relsvc.service import TICK_TOPIC, Service, hold_cpu_latency, install_signal_handlers, tune_process
-    rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
-    rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
-    live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, foxglove)
-    for line in describe(live) if live is not None else ():
-        print(f"{prog}: {line}", file=sys.stderr)
-    link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
-    zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
-    recorder = None
-    if cfg.log.enabled:
-        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, prefix="relsvc" if kind == "run" else f"relsvc-{kind}",
-                                       metadata={"kind": kind})
-        print(f"{prog}: logging to {recorder.path}", file=sys.stderr)
-    service = Service(cfg, step_params(cfg), link, zlink, recorder, live=live,
-                      log_clock=None if recorder is None else recorder.clock)
-    install_signal_handlers(service)
 
-    def close():
-        if live is not None:
-            live.close()
-        zlink.close()
-        link.close()
-        if recorder is not None:
-            recorder.close()
-    return service, close, rt
-
-
-def _load_config(path, prog: str):
-    from relsvc import config as config_mod
     try:
-        return config_mod.load(path)
+        cfg = config_mod.load(a.config)
+        config_mod.preflight(cfg)
     except (config_mod.ConfigError, OSError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
+    rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
+    rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
+    live = link = zlink = recorder = None
+    try:
+        try:
+            live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
+        except LiveUnavailable as e:        # its message names the key (or --foxglove)
+            raise StartupError(str(e)) from None
+        for line in describe(live) if live is not None else ():
+            print(f"{prog}: {line}", file=sys.stderr)
+        link = _startup("mavlink.connection", lambda: MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start())
+        zlink = _startup("zenoh.listen" if cfg.zenoh.listen else "zenoh.connect",
+                         lambda: ZenohLink(cfg.zenoh, reference=cfg.reference,
+                                           max_distance_m=cfg.failsafe.max_relative_distance_m).open())
+        if cfg.log.enabled:
+            recorder = _startup("log.directory", Recorder.for_config, cfg, {TICK_TOPIC: TICK_SCHEMA},
+                                prefix="relsvc" if kind == "run" else f"relsvc-{kind}", metadata={"kind": kind})
+            print(f"{prog}: logging to {recorder.path}", file=sys.stderr)
+        service = _startup("controller", lambda: Service(cfg, step_params(cfg), link, zlink, recorder, live=live,
+                                                         log_clock=None if recorder is None else recorder.clock))
+    except StartupError as e:
+        _close_all(live, zlink, link, recorder, prog=prog)
+        print(f"{prog}: {e}", file=sys.stderr)
+        return None
+    install_signal_handlers(service)
+    return cfg, service, lambda: _close_all(live, zlink, link, recorder, prog=prog), rt
 
 
 def _cmd_run(a) -> int:
-    """The daemon against a real vehicle (or SITL, or `relsvc sim`)."""
+    """The daemon against a real vehicle (or SITL, or `relsvc sim`). A start-up failure is one
+    line naming the key (exit 2): whatever had started is closed first, so the process ends."""
     # threads that libraries start unnamed inherit this name; the loop's own is set at its start
     set_os_thread_name("relsvc")
-    from relsvc.io.live import LiveUnavailable
     from relsvc.service import realtime_loop
-
-    cfg = _load_config(a.config, "relsvc run")
-    if cfg is None:
+    opened = _open_daemon(a, "run", "relsvc run")
+    if opened is None:
         return 2
-    try:
-        service, close, rt = _open_daemon(cfg, a.foxglove, "run", "relsvc run")
-    except LiveUnavailable as e:
-        print(f"relsvc run: {e}", file=sys.stderr)
-        return 2
+    cfg, service, close, rt = opened
     rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
@@ -89,18 +109,12 @@ def _cmd_run(a) -> int:
 def _cmd_tune(a) -> int:
     """Remark 5 on the vehicle, through the daemon's own path (relsvc/tune.py, tunehook.py)."""
     set_os_thread_name("relsvc")
-    from relsvc.io.live import LiveUnavailable
     from relsvc.service import realtime_loop
     from relsvc.tunehook import TuneHook
-
-    cfg = _load_config(a.config, "relsvc tune")
-    if cfg is None:
+    opened = _open_daemon(a, "tune", "relsvc tune")
+    if opened is None:
         return 2
-    try:
-        service, close, rt = _open_daemon(cfg, a.foxglove, "tune", "relsvc tune")
-    except LiveUnavailable as e:
-        print(f"relsvc tune: {e}", file=sys.stderr)
-        return 2
+    cfg, service, close, rt = opened
     hook = TuneHook(cfg)
     rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
     print(f"relsvc tune: {cfg.mavlink.connection}, {rt}. The vehicle will keep station where it is "
@@ -125,7 +139,7 @@ def _cmd_tune(a) -> int:
 
 def _report_tune(tuner, log_path, as_json: bool, prog: str) -> int:
     """The tune's outcome: the chosen Mbar as TOML, why per axis, and what `identify` finds in
-    its log (the figures the issue of Remark 5 asks to see)."""
+    its log (the vehicle's effective inertia and thrust lag)."""
     from relsvc.tune import toml_fragment
     res = tuner.result()
     res["log"] = None if log_path is None else str(log_path)

@@ -97,6 +97,9 @@ class Pilot(NamedThread):
                                            connect=(f"tcp/127.0.0.1:{self.daemon_zenoh_port}",)))
             for _ in range(20):
                 reply = _engage_over_zenoh(session, self.cfg.zenoh.cmd_key)
+                if reply.get("rate_limited"):   # retried faster than zenoh.command_rate_hz
+                    time.sleep(1.0 / self.cfg.zenoh.command_rate_hz)
+                    continue
                 if not reply.get("accepted"):
                     raise RuntimeError(f"dry run: engage refused: {reply.get('error')}")
                 t_ask = time.monotonic()
@@ -218,7 +221,8 @@ def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, rea
         # the simulator opens its zenoh listener a moment after start: retry the connect
         for attempt in range(50):
             try:
-                zlink = ZenohLink(cfg.zenoh, reference=cfg.reference).open()
+                zlink = ZenohLink(cfg.zenoh, reference=cfg.reference,
+                                  max_distance_m=cfg.failsafe.max_relative_distance_m).open()
                 break
             except Exception:
                 if sim.poll() is not None:
