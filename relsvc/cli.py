@@ -1,4 +1,4 @@
-"""`relsvc run | sim | dry-run | config check | analyze | identify | replay | latetrace`."""
+"""`relsvc run | sim | dry-run | config check | analyze | campaign | identify | replay | latetrace`."""
 from __future__ import annotations
 
 import argparse
@@ -203,6 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("file")
     # analyze and replay parse their own arguments (relsvc analyze --help)
     sub.add_parser("analyze", help="metrics and plots from MCAP logs (relsvc analyze --help)", add_help=False)
+    sub.add_parser("campaign", help="Monte Carlo campaign: both controllers over vehicles drawn from a plant "
+                   "family, locally or on a Dask cluster (relsvc campaign --help)", add_help=False)
     sub.add_parser("identify", help="the vehicle's M_eff per axis and thrust lag from a log, and the Mbar "
                    "they recommend (relsvc identify --help)", add_help=False)
     sub.add_parser("replay", help="replay a log through core.step, or what other gains would have "
@@ -218,6 +220,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "analyze":
         from relsvc.analysis import main as analyze_main
         return analyze_main(argv[1:], prog="relsvc analyze")
+    if argv and argv[0] == "campaign":
+        from relsvc.campaign import main as campaign_main
+        return campaign_main(argv[1:], prog="relsvc campaign")
     if argv and argv[0] == "identify":
         from relsvc.identify import main as identify_main
         return identify_main(argv[1:], prog="relsvc identify")

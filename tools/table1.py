@@ -92,9 +92,12 @@ def controller_params(chain: str, estimator: str | None, cfg=None) -> tuple[Step
 
 
 def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | None = None, *,
-              plant=None, cfg=None) -> dict:
-    """Both controllers on `plant` (sim.plant.PlantSpec; None: the default Heavy), the
-    controller's side from `cfg` (a relsvc Config; None: the built-in defaults)."""
+              plant=None, cfg=None, obj=None, sensing_seed: int | None = None,
+              controllers: tuple = ("proposed", "compared")) -> dict:
+    """Both controllers (or those named in `controllers`) on `plant` (sim.plant.PlantSpec;
+    None: the default Heavy), the controller's side from `cfg` (a relsvc Config; None: the
+    built-in defaults). `obj` (sim.ocean.DriftingObject) and `sensing_seed` replace the paper's
+    object and the sensors' seed (a campaign's draws, relsvc/campaign.py)."""
     if chain not in CHAINS:
         raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
     if estimator is not None and estimator not in ESTIMATORS:
@@ -106,16 +109,19 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
     sensing = None
     if chain in SENSED_CHAINS:
         from sim.sensors import SensingConfig
-        sensing = SensingConfig()
+        sensing = SensingConfig() if sensing_seed is None else SensingConfig(seed=int(sensing_seed))
     command = "manual_control" if cfg is None else cfg.mavlink.command
     sc = Scenario.of_plant(world, actuated=chain in ACTUATED_CHAINS, command_mode=command,
-                           duration_s=duration_s, control_dt_s=dt, sensing=sensing)
+                           duration_s=duration_s, control_dt_s=dt, sensing=sensing,
+                           **({} if obj is None else {"obj": obj}))
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
     if params.estimator is not None:
         result["estimator_mode"] = estimator or ("wave" if cfg is None else "config")
     if plant is not None:
         result["plant"] = plant.to_dict()
     for name, moving in (("proposed", True), ("compared", False)):
+        if name not in controllers:
+            continue
         # the compared controller gets the same sensing and estimator (it ignores the motion)
         log = run(sc, replace(params, moving_object=moving))
         result["controllers"][name] = log.metrics(sc.control_dt_s)
@@ -134,7 +140,7 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
             result["controllers"][name]["saturated_fraction"] = frac
             if name == "proposed":
                 result["saturated_fraction"] = frac
-        if name == "proposed":
+        if name == controllers[0]:
             result["realtime_factor"] = duration_s / log.wall_s
     return result
 
