@@ -196,7 +196,7 @@ def _run_dask(todo, fn, address: str, on_result, on_failure):
     try:
         futures = client.map(fn, todo, pure=False)
         by_key = dict(zip((f.key for f in futures), todo))
-        for fut in as_completed(futures):
+        for fut in as_completed(futures, loop=client.loop):
             try:
                 rec = fut.result()
             except Exception as e:      # KilledWorker after the scheduler's retries, or the mission's error
