@@ -208,7 +208,7 @@ class Pilot:
         self._n_read = 0
         self._early_change = False              # a read run by _before_message changed radio_in
         self._buttons = 0
-        self.events: list = []                   # (time_s, severity, text): STATUSTEXT
+        self.events = []                        # [(time_s, severity, text)]: STATUSTEXT
         self.rejected = {"sender": 0}
         self.reads = 0
 

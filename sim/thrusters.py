@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .pilot import r32
+from .pilot import Pilot, r32
 
 # the vehicle's facts (thruster layout, T200 table) are shared with the daemon's allocation
 from relsvc.thrusters import (FRAME_VECTORED, FRAME_VECTORED_6DOF, KGF_TO_N, T200_CSV,  # noqa: E402,F401
@@ -52,6 +52,7 @@ class T200:
     pwm_us: tuple
     thrust_N: tuple
     limits: bool = True
+    _int: tuple = field(init=False, repr=False, compare=False, default=())   # __post_init__
 
     @staticmethod
     def at_voltage(voltage: float = 16.0, *, dead_band: bool = True, limits: bool = True,
@@ -69,7 +70,8 @@ class T200:
         # thrust at every integer PWM 1100..1900 (the outputs are integers): one list lookup
         object.__setattr__(self, "_int", tuple(self._interp(float(q)) for q in range(1100, 1901)))
 
-    def thrust(self, pwm: float) -> float:
+    def thrust(self, pwm: int | float) -> float:
+        # int | float, not float: compiled, a float parameter would turn the ints into floats
         if pwm.__class__ is int and 1100 <= pwm <= 1900:
             return self._int[pwm - 1100]
         return self._interp(pwm)
@@ -182,7 +184,7 @@ class Motors6DOF:
         object.__setattr__(self, "_fac", FACTORS[self.frame])
 
     @property
-    def _rows(self):
+    def _rows(self) -> tuple:
         return self._fac
 
     @property
@@ -302,7 +304,7 @@ class ActuatorChain:
     """MANUAL_CONTROL / RC override -> sim.pilot (overrides, 50 Hz read, failsafe, arming) ->
     AP_Motors6DOF -> T200 with lag -> body wrench. Messages sent at t arrive at t + latency_s
     and are handed to the pilot at the first sub-step boundary at or after that time."""
-    pilot: "object"
+    pilot: Pilot
     motors: Motors6DOF
     bank: ThrusterBank
     latency_s: float = 0.0

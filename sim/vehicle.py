@@ -95,7 +95,7 @@ class Plant:
     def __post_init__(self):
         p = self.params
         self._solve = _sparse_solver(np.linalg.inv(p.M()))
-        self._const = (p.m, p.r_g, p.r_b, p.inertia, p.added_mass, p.lin_damping, p.quad_damping,
+        self._consts = (p.m, p.r_g, p.r_b, p.inertia, p.added_mass, p.lin_damping, p.quad_damping,
                        p.W, p.B)
 
     # -- state access -----------------------------------------------------------------------
@@ -120,7 +120,7 @@ class Plant:
 
     # -- dynamics ---------------------------------------------------------------------------
     def deriv(self, x, tau):
-        m, rg, rb, I, ma, dl, dq, Wt, Bt = self._const
+        m, rg, rb, I, ma, dl, dq, Wt, Bt = self._consts
         px, py, pz, qw, qx, qy, qz, u, v, w, p, q, r = x
         n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         qw, qx, qy, qz = qw * n, qx * n, qy * n, qz * n

@@ -217,12 +217,26 @@ def _chain_params():
     return StepParams(actuation=build_allocation(ChainSpec()))
 
 
+class _KnownWrench:
+    """An actuator chain whose thrusters produce `w` (the rest delegated to the real chain, a
+    compiled class whose methods cannot be replaced on the instance)."""
+
+    def __init__(self, chain, w):
+        self.chain, self.w = chain, w
+
+    def advance(self, t, h):
+        return list(self.w)
+
+    def __getattr__(self, name):
+        return getattr(self.chain, name)
+
+
 def test_the_wire_simulator_applies_the_authority():
     plant = PlantSpec(authority=AUTH, current_W_mps=(0.0, 0.0, 0.0))
     sim = ardusub.SimArduSub(ardusub.SimConfig(listen=(), plant=plant))
     try:
         w = (3.0, -2.0, 5.0, 0.4, -0.3, 0.2)
-        sim.chain.advance = lambda t, h: list(w)         # the thrusters' wrench, known
+        sim.chain = _KnownWrench(sim.chain, w)           # the thrusters' wrench, known
         ref = Plant(plant.vehicle_params(), current_W=(0.0, 0.0, 0.0), dt_max=sim.plant.dt_max)
         ref.x = list(sim.plant.x)
         h = 1.0 / sim.cfg.loop_hz

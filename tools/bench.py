@@ -202,6 +202,24 @@ def realtime_factor(duration_s: float, repeats: int = 3) -> float:
     return duration_s / best
 
 
+CAMPAIGN_MISSION_S = 120.0     # a campaign's default mission: the paper's 120 s, full chain, both controllers
+
+
+def campaign_throughput(duration_s: float, repeats: int = 3) -> dict:
+    """Campaign missions (relsvc/campaign.py's run_mission on the family's first draw) per minute
+    of one core, for missions of CAMPAIGN_MISSION_S: measured on `duration_s`-long ones (the
+    loop's cost is per tick), best of `repeats`, in this process (a worker runs exactly this)."""
+    from relsvc import campaign
+    from sim.plant import load_family
+    family = load_family(Path(__file__).resolve().parent.parent / "config" / "plants" / "bluerov2_like.toml")
+    m = campaign.missions(family, 0, 1, chain="full", duration_s=duration_s, controllers=("proposed", "compared"),
+                          tune=False)[1]
+    wall = min(campaign.run_mission(m)["wall_s"] for _ in range(repeats))
+    per_mission_s = wall * CAMPAIGN_MISSION_S / duration_s
+    return {"campaign_missions_per_core_min": 60.0 / per_mission_s, "campaign_mission_s": CAMPAIGN_MISSION_S,
+            "campaign_mission_wall_s": per_mission_s}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true")
@@ -217,6 +235,7 @@ def main(argv=None) -> int:
     res.update(time_sensing(a.duration, recorded))
     if a.cold_ticks > 0:
         res.update(time_cold(a.duration, a.cold_ticks, recorded=recorded))
+    res.update(campaign_throughput(min(a.duration, 30.0)))
     if a.json:
         print(json.dumps(res))
     else:
@@ -236,6 +255,9 @@ def main(argv=None) -> int:
             print(f"whole tick, cold (9.5 ms sleep before each, "
                   f"{'SCHED_FIFO, pinned' if res['tick_cold_sched_fifo'] else 'ordinary scheduling'}): "
                   f"median {tc['p50']:.1f} us, p99 {tc['p99']:.1f} us over {tc['n']} ticks")
+        print(f"campaign: {res['campaign_missions_per_core_min']:.2f} missions per core-minute "
+              f"({res['campaign_mission_s']:.0f} s full-chain missions, both controllers, "
+              f"{res['campaign_mission_wall_s']:.1f} s each on one core)")
     return 0
 
 

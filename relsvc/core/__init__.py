@@ -28,12 +28,15 @@ def pure() -> bool:
 
 
 class _SourceFirst(importlib.abc.MetaPathFinder):
-    """Imports relsvc.core.X from X.py, ahead of a compiled X.*.so beside it."""
+    """Imports PACKAGE.X from X.py, ahead of a compiled X.*.so beside it."""
+
+    def __init__(self, package: str, here: str):
+        self.package, self.here = package, here
 
     def find_spec(self, name, path=None, target=None):
         pkg, _, mod = name.rpartition(".")
-        source = os.path.join(_HERE, mod + ".py")
-        if pkg != __name__ or not os.path.exists(source):
+        source = os.path.join(self.here, mod + ".py")
+        if pkg != self.package or not os.path.exists(source):
             return None
         return importlib.util.spec_from_file_location(name, source)
 
@@ -41,30 +44,37 @@ class _SourceFirst(importlib.abc.MetaPathFinder):
 GROUP = "relsvc_core__mypyc"     # mypyc's shared library: the compiled code of all of them
 
 
-def _refuse_stale() -> None:
-    exts = glob.glob(os.path.join(_HERE, "*.so")) + glob.glob(os.path.join(_HERE, "*.pyd"))
+def _refuse_stale(here: str) -> None:
+    exts = glob.glob(os.path.join(here, "*.so")) + glob.glob(os.path.join(here, "*.pyd"))
     if not exts:
         return
     try:        # the build's record of the sources it compiled (setup.py BuildCore)
-        with open(os.path.join(_HERE, "_compiled.json")) as f:
+        with open(os.path.join(here, "_compiled.json")) as f:
             built = json.load(f)
     except (OSError, ValueError):
         built = {}
+    rel = os.path.relpath(here, os.path.dirname(os.path.dirname(_HERE)))
     for ext in exts:
         mod = os.path.basename(ext).split(".", 1)[0]
-        source = os.path.join(_HERE, mod + ".py")
+        source = os.path.join(here, mod + ".py")
         if not os.path.exists(source):
             continue
         with open(source, "rb") as f:
             digest = hashlib.sha256(f.read()).hexdigest()
         if built.get(mod) != digest:
             raise ImportError(
-                f"relsvc/core/{mod}.py has changed since it was compiled ({os.path.basename(ext)}): "
+                f"{rel}/{mod}.py has changed since it was compiled ({os.path.basename(ext)}): "
                 f"rebuild (pip install -e . , or python setup.py build_ext --inplace) or run the "
                 f"source with RELSVC_PURE=1")
 
 
-if pure():
-    sys.meta_path.insert(0, _SourceFirst())
-else:
-    _refuse_stale()
+def guard_compiled(package: str, here: str) -> None:
+    """For a package with mypyc-compiled modules in directory `here` (relsvc.core, sim): its
+    source under RELSVC_PURE=1, else refuse a compiled module whose source changed."""
+    if pure():
+        sys.meta_path.insert(0, _SourceFirst(package, here))
+    else:
+        _refuse_stale(here)
+
+
+guard_compiled(__name__, _HERE)
