@@ -289,7 +289,7 @@ def _metric_leaves(m: dict, prefix=()):
     for k, v in m.items():
         if isinstance(v, dict):
             yield from _metric_leaves(v, prefix + (k,))
-        elif isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None:
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
             yield prefix + (k,), float(v)
 
 
@@ -372,7 +372,7 @@ def write_plots(s: dict, controllers, directory) -> list:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    rows = [r for r in s["by_mission"]]
+    rows = s["by_mission"]
     paths = []
     fig, axs = plt.subplots(2, 3, figsize=(12, 6.5))
     for ax, a in zip(axs.flat, AXES):

@@ -75,6 +75,7 @@ def die_on_mission_1(m):
 def test_a_dead_worker_loses_no_finished_mission_and_the_rerun_completes(reference, tmp_path):
     first = campaign.run_campaign(FAMILY, 3, seed=7, workers=1, out=tmp_path, mission_fn=die_on_mission_1, **SHORT)
     assert first["failed"] and 1 not in first["records"]
+    assert None in first["records"]     # the nominal mission finished long before mission 1 started
     directory = Path(first["directory"])
     stored = sorted(p.name for p in directory.glob("*.json") if p.name != "campaign.json")
     # every mission that finished is on disk, whole, and nothing else is (no temporary files left)
