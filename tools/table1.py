@@ -93,11 +93,14 @@ def controller_params(chain: str, estimator: str | None, cfg=None) -> tuple[Step
 
 
 def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | None = None, *,
-              plant=None, cfg=None, tune: bool = False) -> dict:
-    """Both controllers on `plant` (sim.plant.PlantSpec; None: the default Heavy), the
-    controller's side from `cfg` (a relsvc Config; None: the built-in defaults). With `tune`,
+              plant=None, cfg=None, obj=None, sensing_seed: int | None = None,
+              controllers: tuple = ("proposed", "compared"), tune: bool = False) -> dict:
+    """Both controllers (or those named in `controllers`) on `plant` (sim.plant.PlantSpec;
+    None: the default Heavy), the controller's side from `cfg` (a relsvc Config; None: the
+    built-in defaults). `obj` (sim.ocean.DriftingObject) and `sensing_seed` replace the paper's
+    object and the sensors' seed (a campaign's draws, relsvc/campaign.py). With `tune`,
     Remark 5's procedure (relsvc/tune.py) first finds Mbar on that plant, keeping station
-    where the mission starts, and both controllers fly the mission with it."""
+    where the mission starts, and the controllers fly the mission with it."""
     if chain not in CHAINS:
         raise SystemExit(f"unknown chain {chain!r}; choose from {', '.join(CHAINS)}")
     if estimator is not None and estimator not in ESTIMATORS:
@@ -109,17 +112,16 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
     sensing = None
     if chain in SENSED_CHAINS:
         from sim.sensors import SensingConfig
-        sensing = SensingConfig()
+        sensing = SensingConfig() if sensing_seed is None else SensingConfig(seed=int(sensing_seed))
     command = "manual_control" if cfg is None else cfg.mavlink.command
     sc = Scenario.of_plant(world, actuated=chain in ACTUATED_CHAINS, command_mode=command,
-                           duration_s=duration_s, control_dt_s=dt, sensing=sensing)
+                           duration_s=duration_s, control_dt_s=dt, sensing=sensing,
+                           **({} if obj is None else {"obj": obj}))
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
     if tune:
         from sim.runner import tune as tune_offline
         tuner = tune_offline(sc, params, reference_config=None if cfg is None else cfg.reference)
-        result["tune"] = tuner.result()
-        if tuner.aborted:
-            raise SystemExit(f"table1: the tune procedure stopped: {tuner.aborted}")
+        result["tune"] = tuner.result()     # aborted (the plant diverged): flown with where it stood
         g = params.gains
         params = replace(params, gains=TdcGains(np.array(tuner.Mbar, float), g.KD, g.KP, g.L))
     if params.estimator is not None:
@@ -127,6 +129,8 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
     if plant is not None:
         result["plant"] = plant.to_dict()
     for name, moving in (("proposed", True), ("compared", False)):
+        if name not in controllers:
+            continue
         # the compared controller gets the same sensing and estimator (it ignores the motion)
         log = run(sc, replace(params, moving_object=moving))
         result["controllers"][name] = log.metrics(sc.control_dt_s)
@@ -147,7 +151,7 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
             result["controllers"][name]["saturated_after_10s"] = float(after.mean()) if len(after) else None
             if name == "proposed":
                 result["saturated_fraction"] = frac
-        if name == "proposed":
+        if name == controllers[0]:
             result["realtime_factor"] = duration_s / log.wall_s
     return result
 
