@@ -49,6 +49,12 @@ from relsvc.osthread import NamedThread
 import zenoh
 
 MAX_PAYLOAD = 4096              # a pose is < 200 bytes; bigger is not a pose, don't parse it
+# zenoh's own limit on a message it reassembles for the daemon's session: anything bigger is
+# dropped inside zenoh, fragment by fragment, and never reaches a callback (nor the GIL). One
+# zenoh batch (64 KiB): poses and commands are < MAX_PAYLOAD. Only over a network link: shared
+# memory (zenoh's default between processes on one host) hands a whole buffer over unchecked,
+# so the daemon's session does not take part in it.
+RX_MAX_MESSAGE = 65536
 MAX_FRAME_ID = 255
 POSE_STAMPED_TYPE = "geometry_msgs::msg::dds_::PoseStamped_"
 # RIHS01 type hash of geometry_msgs/msg/PoseStamped (rosidl type description, SHA-256)
@@ -342,6 +348,8 @@ def session_config(cfg: ZenohConfig) -> "zenoh.Config":
     c.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
+    c.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE))
+    c.insert_json5("transport/shared_memory/enabled", "false")
     return c
 
 
@@ -437,6 +445,10 @@ class ZenohLink:
     # pose in (zenoh thread)
     def _on_pose(self, sample) -> None:
         try:
+            n = len(sample.payload)
+            if n > MAX_PAYLOAD:         # by its length: a big payload is never copied
+                self.poses._count("too_large", f"too_large: {n} bytes")
+                return
             buf = sample.payload.to_bytes()
             enc = str(sample.encoding)
         except Exception as e:
@@ -488,10 +500,10 @@ class ZenohLink:
         t_rx = self._mono()
         req: dict = {}
         payload = query.payload
-        if payload is not None and len(payload.to_bytes()) > 0:
+        if payload is not None and len(payload) > 0:
+            if len(payload) > MAX_PAYLOAD:
+                return {"accepted": False, "error": f"request too large ({len(payload)} bytes)"}
             raw = payload.to_bytes()
-            if len(raw) > MAX_PAYLOAD:
-                return {"accepted": False, "error": f"request too large ({len(raw)} bytes)"}
             try:
                 req = json.loads(raw)
             except ValueError as e:
