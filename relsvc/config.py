@@ -42,6 +42,17 @@ def _is_num(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _finite_num(v) -> bool:
+    """A number a float can hold: not NaN or infinite, nor an integer beyond float range
+    (TOML integers are unbounded; math.isfinite raises OverflowError on those)."""
+    if not _is_num(v):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _fmt(v) -> str:
     s = repr(v)
     return s if len(s) <= 60 else s[:57] + "..."
@@ -53,7 +64,7 @@ def _num_check(lo, hi, lo_open, integer):
             ok = isinstance(v, int) and not isinstance(v, bool)
             what = "an integer"
         else:
-            ok = _is_num(v) and math.isfinite(v)
+            ok = _finite_num(v)
             what = "a number"
         bounds = []
         if lo is not None:
@@ -109,7 +120,7 @@ def vector(default, n: int, *, positive=False, nonneg=False) -> Any:
     what = "positive " if positive else "non-negative " if nonneg else ""
 
     def check(key, v):
-        ok = isinstance(v, (list, tuple)) and len(v) == n and all(_is_num(x) and math.isfinite(x) for x in v)
+        ok = isinstance(v, (list, tuple)) and len(v) == n and all(_finite_num(x) for x in v)
         if ok and positive:
             ok = all(x > 0 for x in v)
         if ok and nonneg:
@@ -311,7 +322,7 @@ def _ref_value(key, default, x):
             raise ConfigError(key, f"expected a positive integer, got {_fmt(x)}")
         return x
     if isinstance(default, float):
-        if not (_is_num(x) and math.isfinite(x)):
+        if not (_finite_num(x)):
             raise ConfigError(key, f"expected a number, got {_fmt(x)}")
         if key.rsplit(".", 1)[-1] in ("period_s", "radius_m", "amplitude_m") and x <= 0:
             raise ConfigError(key, f"expected a positive number, got {_fmt(x)}")
@@ -320,13 +331,13 @@ def _ref_value(key, default, x):
         shape = (len(default), len(default[0]))
         ok = (isinstance(x, (list, tuple)) and len(x) == shape[0]
               and all(isinstance(r, (list, tuple)) and len(r) == shape[1]
-                      and all(_is_num(e) and math.isfinite(e) for e in r) for r in x))
+                      and all(_finite_num(e) for e in r) for r in x))
         if not ok:
             raise ConfigError(key, f"expected a {shape[0]}x{shape[1]} matrix of numbers, got {_fmt(x)}")
         return tuple(tuple(float(e) for e in r) for r in x)
     if isinstance(default, tuple):
         if not (isinstance(x, (list, tuple)) and len(x) == len(default)
-                and all(_is_num(e) and math.isfinite(e) for e in x)):
+                and all(_finite_num(e) for e in x)):
             raise ConfigError(key, f"expected {len(default)} numbers, got {_fmt(x)}")
         return tuple(float(e) for e in x)
     raise ConfigError(key, "unsupported parameter type")    # a new trajectory field type
@@ -510,6 +521,10 @@ def loads(text: str, source: str = "<string>") -> Config:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("", f"{source}: not valid TOML: {e}") from None
+    except ValueError as e:         # an integer literal longer than int() reads (4300 digits)
+        raise ConfigError("", f"{source}: not valid TOML: {e}") from None
+    except RecursionError:          # tomllib recurses per nested array or inline table
+        raise ConfigError("", f"{source}: not valid TOML: arrays or tables nested too deeply") from None
     return from_dict(d)
 
 

@@ -506,8 +506,8 @@ class ZenohLink:
             raw = payload.to_bytes()
             try:
                 req = json.loads(raw)
-            except ValueError as e:
-                return {"accepted": False, "error": f"request is not JSON: {e}"}
+            except (ValueError, RecursionError) as e:      # RecursionError: nested too deep
+                return {"accepted": False, "error": f"request is not JSON: {type(e).__name__}: {e}"}
             if not isinstance(req, dict):
                 return {"accepted": False, "error": "request must be a JSON object like {\"cmd\": \"engage\"}"}
         else:       # selector parameters: relsvc/cmd?cmd=reference;kind=hold
