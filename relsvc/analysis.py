@@ -20,6 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -135,24 +137,26 @@ class _TopicReader:
     def __init__(self, want: tuple):
         import struct
         self.loads = _json_loads()
-        self.out: dict[str, list] = {t: [] for t in want}
+        self.want = want
         self.channels: dict[int, str | None] = {}
         self.u16 = struct.Struct("<H").unpack_from
         self.u32 = struct.Struct("<I").unpack_from
         self.u64 = struct.Struct("<Q").unpack_from
+        self.complete: bool | None = None
+        self.error: str | None = None
 
     def channel(self, cid: int, topic: str, enc: str) -> None:
-        self.channels[cid] = topic if (topic in self.out and enc == "json") else None
+        self.channels[cid] = topic if (topic in self.want and enc == "json") else None
 
-    def message(self, cid: int, payload) -> None:
+    def message(self, cid: int, payload, out: list) -> None:
         topic = self.channels.get(cid)
         if topic is not None:
             try:
-                self.out[topic].append(self.loads(payload))
+                out.append((topic, self.loads(payload)))
             except ValueError:
                 pass                # cannot happen with our writer; not data either way
 
-    def chunk(self, data: bytes) -> None:
+    def chunk(self, data: bytes, out: list) -> None:
         u16, u32, u64 = self.u16, self.u32, self.u64
         pos, n = 0, len(data)
         while pos < n:
@@ -162,38 +166,49 @@ class _TopicReader:
             if pos > n:
                 raise ValueError("record runs past the end of its chunk")
             if op == 0x05:              # Message: channel u16, sequence u32, 2 x time u64, data
-                self.message(u16(data, body)[0], data[body + 22:pos])
+                self.message(u16(data, body)[0], data[body + 22:pos], out)
             elif op == 0x04:            # Channel: id u16, schema u16, topic, encoding, metadata
                 (tl,) = u32(data, body + 4)
                 (el,) = u32(data, body + 8 + tl)
                 self.channel(u16(data, body)[0], data[body + 8:body + 8 + tl].decode(),
                              data[body + 12 + tl:body + 12 + tl + el].decode())
 
-    def read(self, path: Path):
+    def records(self, path: Path) -> Iterator[tuple[str, Any]]:
+        """(topic, decoded message) in file order, a chunk's worth at a time; then
+        self.complete and self.error say how the read ended."""
         from mcap.stream_reader import StreamReader
-        complete, error = None, None
         with open(path, "rb") as f:
             it = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=1 << 28).records
             while True:
+                out: list = []
+                end = False
                 try:
                     rec = next(it)
                     name = type(rec).__name__
                     if name == "Chunk":
-                        self.chunk(_decompress(rec))
+                        self.chunk(_decompress(rec), out)
                     elif name == "Channel":
                         self.channel(rec.id, rec.topic, rec.message_encoding)
                     elif name == "Message":
-                        self.message(rec.channel_id, rec.data)
+                        self.message(rec.channel_id, rec.data, out)
                     elif name == "Footer":
-                        complete, error = True, None
+                        self.complete, self.error = True, None
                 except StopIteration:
-                    break
+                    end = True
                 except Exception as e:  # EndOfFile, CRC, zstd, struct errors: torn or damaged
-                    complete = False
-                    error = (f"log ends early (killed writer or damaged file): {type(e).__name__} "
-                             f"at byte {f.tell()}: {e}")
-                    break
-        return self.out, complete, error
+                    self.complete = False
+                    self.error = (f"log ends early (killed writer or damaged file): {type(e).__name__} "
+                                  f"at byte {f.tell()}: {e}")
+                    end = True
+                yield from out      # what a torn chunk held before its tear, too
+                if end:
+                    return
+
+    def read(self, path: Path):
+        got: dict[str, list] = {t: [] for t in self.want}
+        for topic, d in self.records(path):
+            got[topic].append(d)
+        return got, self.complete, self.error
 
 
 def truth_log_path(path: str | Path) -> Path:
@@ -272,18 +287,64 @@ def _mT_v(A, v):
 
 # -- the truth ----------------------------------------------------------------------------------
 
+_TRUTH_KEYS = ("t_ns", "p_WB", "q_WB", "p_WC", "q_WC")
+
+
+class TruthColumns:
+    """The truth records, kept as float columns as they are read (a 2-hour log holds 720 000
+    of them: as decoded dicts that was gigabytes). arrays() sorts them by time."""
+
+    def __init__(self):
+        from array import array
+        self.t_ns = array("q")          # a list instead once a stamp is not an int64
+        self.lag = array("d")
+        self.cols = {k: array("d") for k in ("p_WB", "q_WB", "p_WC", "q_WC")}
+
+    def add(self, r) -> None:
+        from array import array
+        if not (isinstance(r, dict) and all(k in r for k in _TRUTH_KEYS)):
+            return
+        lag = r.get("lag_us")
+        lag = math.nan if lag is None else float(lag)
+        rows = []
+        for k in ("p_WB", "q_WB", "p_WC", "q_WC"):
+            v = r[k]
+            if not isinstance(v, list) or len(v) != (4 if k[0] == "q" else 3):
+                raise ValueError(f"a truth record's {k} has the wrong shape: {str(v)[:60]}")
+            try:
+                rows.append(array("d", v))
+            except TypeError:       # None (a non-finite value in the log) or junk: NaN, as numpy reads it
+                rows.append(array("d", [float(x) if isinstance(x, (int, float)) else math.nan for x in v]))
+        try:
+            self.t_ns.append(r["t_ns"])
+        except (TypeError, OverflowError):
+            self.t_ns = list(self.t_ns)
+            self.t_ns.append(r["t_ns"])
+        for k, vals in zip(("p_WB", "q_WB", "p_WC", "q_WC"), rows):
+            self.cols[k].extend(vals)
+        self.lag.append(lag)
+
+    def arrays(self) -> dict | None:
+        """Sorted by time: t [s], lag_us, p_WB, q_WB, p_WC, q_WC (the attitudes stay quaternions:
+        truth_at makes the matrices it needs)."""
+        if not self.t_ns:
+            return None
+        if isinstance(self.t_ns, list):
+            order = np.array(sorted(range(len(self.t_ns)), key=self.t_ns.__getitem__), np.intp)
+        else:           # the same order: a stable sort by the stamp
+            order = np.argsort(np.frombuffer(self.t_ns, np.int64), kind="stable")
+        t = np.array(self.t_ns, float)[order] * 1e-9
+        out = {"t": t, "lag_us": np.frombuffer(self.lag, float)[order]}
+        for k, col in self.cols.items():
+            out[k] = np.frombuffer(col, float).reshape(-1, 4 if k[0] == "q" else 3)[order]
+        return out
+
+
 def _truth_arrays(truth: list) -> dict | None:
-    truth = [r for r in truth if isinstance(r, dict) and all(k in r for k in ("t_ns", "p_WB", "q_WB", "p_WC", "q_WC"))]
-    if not truth:
-        return None
-    truth = sorted(truth, key=lambda r: r["t_ns"])
-    lag = [r.get("lag_us") for r in truth]
-    return {"t": np.array([r["t_ns"] for r in truth], float) * 1e-9,
-            "lag_us": np.array([np.nan if v is None else v for v in lag], float),
-            "p_WB": np.array([r["p_WB"] for r in truth], float),
-            "R_WB": quats_to_R(np.array([r["q_WB"] for r in truth], float)),
-            "p_WC": np.array([r["p_WC"] for r in truth], float),
-            "R_WC": quats_to_R(np.array([r["q_WC"] for r in truth], float))}
+    tc = TruthColumns()
+    for r in truth:
+        tc.add(r)
+    return tc.arrays()
 
 
 def truth_at(tr: dict, t: np.ndarray) -> dict:
@@ -306,7 +367,7 @@ def truth_at(tr: dict, t: np.ndarray) -> dict:
     aa = a[:, None]
     p_WB = tr["p_WB"][i0] + aa * (tr["p_WB"][i] - tr["p_WB"][i0])
     p_WC = tr["p_WC"][i0] + aa * (tr["p_WC"][i] - tr["p_WC"][i0])
-    R_WB, R_WC = tr["R_WB"][j], tr["R_WC"][j]
+    R_WB, R_WC = quats_to_R(tr["q_WB"][j]), quats_to_R(tr["q_WC"][j])
     return {"p_WB": p_WB, "R_WB": R_WB, "p_WC": p_WC, "R_WC": R_WC,
             "P": _mT_v(R_WC, p_WB - p_WC), "R_CB": _mT_m(R_WC, R_WB)}
 
@@ -379,66 +440,127 @@ def _ms(v, scale=1e-3):
 
 
 def _period_s(ticks: list) -> float:
-    if len(ticks) < 2:
+    return _period_of(np.array([r["deadline_ns"] for r in ticks], np.int64)) if len(ticks) >= 2 else 0.01
+
+
+def _period_of(deadline_ns: np.ndarray) -> float:
+    if len(deadline_ns) < 2:
         return 0.01
-    d = np.diff(np.array([r["deadline_ns"] for r in ticks], np.int64))
-    return float(np.median(d)) * 1e-9
+    return float(np.median(np.diff(deadline_ns))) * 1e-9
+
+
+class _Episodes:
+    """Contiguous runs of the failsafe state, from ticks given in order in any number of blocks."""
+
+    def __init__(self):
+        self.done: list = []            # (episode, what ended it)
+        self.cur: dict | None = None
+        self.t_first: float | None = None
+
+    def add(self, ticks: list) -> None:
+        if self.t_first is None and ticks:
+            self.t_first = ticks[0]["t_ns"] * 1e-9
+        for r in ticks:
+            if r["state"] == "failsafe":
+                if self.cur is None:
+                    self.cur = {"start_s": r["t_ns"] * 1e-9, "ticks": 0, "cause": r.get("reason"),
+                                "since_start_s": r["t_ns"] * 1e-9 - self.t_first}
+                self.cur["ticks"] += 1
+            elif self.cur is not None:
+                self.done.append((self.cur, f"{r['state']}: {r.get('reason')}"))
+                self.cur = None
+
+    def result(self, period: float) -> list:
+        eps = self.done + ([(self.cur, None)] if self.cur is not None else [])
+        return [{**e, "duration_s": e["ticks"] * period, "ended_by": end} for e, end in eps]
 
 
 def failsafe_episodes(ticks: list) -> list:
     """Contiguous runs of the failsafe state: start (daemon clock and since the log's first
     tick), ticks, duration, the cause the daemon gave and what ended it."""
-    out, cur = [], None
-    period = _period_s(ticks)
-    t_first = ticks[0]["t_ns"] * 1e-9 if ticks else 0.0
+    ep = _Episodes()
+    ep.add(ticks)
+    return ep.result(_period_s(ticks))
 
-    def close(cur, nxt):
-        cur["duration_s"] = cur["ticks"] * period
-        cur["ended_by"] = None if nxt is None else f"{nxt['state']}: {nxt.get('reason')}"
-        out.append(cur)
 
-    for r in ticks:
-        if r["state"] == "failsafe":
-            if cur is None:
-                cur = {"start_s": r["t_ns"] * 1e-9, "ticks": 0, "cause": r.get("reason"),
-                       "since_start_s": r["t_ns"] * 1e-9 - t_first}
-            cur["ticks"] += 1
-        elif cur is not None:
-            close(cur, r)
-            cur = None
-    if cur is not None:
-        close(cur, None)
-    return out
+class _GuardActions:
+    """The stability guard's actions in the tick records (relsvc/core/guard.py), from ticks
+    given in order in blocks."""
+
+    def __init__(self):
+        self.acts: list = []
+        self.t_first: float | None = None
+
+    def add(self, ticks: list) -> None:
+        if self.t_first is None and ticks:
+            self.t_first = ticks[0]["t_ns"] * 1e-9
+        for r in ticks:
+            g = r.get("guard")
+            if isinstance(g, dict) and g.get("action"):
+                ax = g.get("axis")
+                self.acts.append({"since_start_s": r["t_ns"] * 1e-9 - self.t_first, "action": g["action"],
+                                  "axis": AXES[ax] if isinstance(ax, int) and 0 <= ax < 6 else None,
+                                  "scale": g.get("scale"), "message": g.get("message")})
+
+    def result(self) -> dict:
+        acts = self.acts
+        return {"actions": len(acts), "axes": sorted({a["axis"] for a in acts if a["axis"]}, key=AXES.index),
+                "events": acts}
 
 
 def guard_actions(ticks: list) -> dict:
-    """The stability guard's actions in the tick records (relsvc/core/guard.py): how many, on
-    which axes, and each with its time since the log's first tick, the Mbar factors after it
-    and its message."""
-    t_first = ticks[0]["t_ns"] * 1e-9 if ticks else 0.0
-    acts = []
-    for r in ticks:
-        g = r.get("guard")
-        if isinstance(g, dict) and g.get("action"):
-            ax = g.get("axis")
-            acts.append({"since_start_s": r["t_ns"] * 1e-9 - t_first, "action": g["action"],
-                         "axis": AXES[ax] if isinstance(ax, int) and 0 <= ax < 6 else None,
-                         "scale": g.get("scale"), "message": g.get("message")})
-    return {"actions": len(acts), "axes": sorted({a["axis"] for a in acts if a["axis"]}, key=AXES.index),
-            "events": acts}
+    """How many actions, on which axes, and each with its time since the log's first tick, the
+    Mbar factors after it and its message."""
+    g = _GuardActions()
+    g.add(ticks)
+    return g.result()
+
+
+class _Columns:
+    """Numeric columns built from blocks of ticks: numpy blocks, joined once at the end."""
+
+    def __init__(self):
+        self.blocks: dict[str, list] = {}
+
+    def add(self, **cols) -> None:
+        for k, v in cols.items():
+            self.blocks.setdefault(k, []).append(v)
+
+    def get(self, key: str, empty=(0,), dtype=float) -> np.ndarray:
+        b = self.blocks.get(key)
+        if not b:
+            return np.zeros(empty, dtype)
+        if len(b) > 1:
+            b[:] = [np.concatenate(b)]      # joined in place: the blocks go, never both at once
+        return b[0]
+
+
+def _loop_columns(ticks: list) -> dict:
+    tim = [r.get("timing") or {} for r in ticks]
+    return {"lat": _fcol(tim, "lateness_us"), "comp": _fcol(tim, "compute_us"), "cpu": _fcol(tim, "cpu_us"),
+            "wakeups": _fcol(tim, "loop_wakeups"),
+            "dl": np.array([r["deadline_ns"] for r in ticks], np.int64),
+            "seq": np.array([r.get("seq", -1) for r in ticks], np.int64),
+            "ts": np.array([r["t_ns"] for r in ticks], np.int64)}
 
 
 def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dict:
-    tim = [r.get("timing") or {} for r in ticks]
-    lat, comp = _fcol(tim, "lateness_us"), _fcol(tim, "compute_us")
-    dl = np.array([r["deadline_ns"] for r in ticks], np.int64)
+    c = _Columns()
+    if ticks:
+        c.add(**_loop_columns(ticks))
+    return _loop_result(c, dt, sim_stalls)
+
+
+def _loop_result(c: _Columns, dt: float, sim_stalls: list | None = None) -> dict:
+    lat, comp = c.get("lat"), c.get("comp")
+    dl = c.get("dl", dtype=np.int64)
     missed = np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0) if len(dl) > 1 else np.zeros(0)
     misses = int(np.sum(missed))
-    seq = np.array([r.get("seq", -1) for r in ticks], np.int64)
+    seq = c.get("seq", dtype=np.int64)
     # each tick's cpu_us is the daemon's CPU since the tick before it started: over the
     # intervals whose both ends are in the log (a record the recorder dropped takes its own)
-    cpu = _fcol(tim, "cpu_us")
-    ts = np.array([r["t_ns"] for r in ticks], np.int64)
+    cpu = c.get("cpu")
+    ts = c.get("ts", dtype=np.int64)
     both = (np.diff(seq) == 1) & np.isfinite(cpu[1:]) if len(ts) > 1 else np.zeros(0, bool)
     cpu_pct = (float(100.0 * np.sum(cpu[1:][both]) * 1e-6 / (np.sum(np.diff(ts)[both]) * 1e-9))
                if both.sum() >= 0.5 * max(len(ts) - 1, 1) and both.any() else None)
@@ -454,15 +576,128 @@ def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dic
             "period_jitter_p50_ms": _ms(_npct(alat[fin], 50)),
             "period_jitter_max_ms": _ms(float(alat[fin].max()) if fin.any() else None),
             "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
-            "overruns": overruns, "ticks": len(ticks), "seq_gaps": gaps, "period_ms": dt * 1e3,
+            "overruns": overruns, "ticks": len(ts), "seq_gaps": gaps, "period_ms": dt * 1e3,
             "deadline_misses_paused": (None if sim_stalls is None else
-                                       _misses_in_pauses(ticks, tim, ts * 1e-9, missed, sim_stalls, dt)),
+                                       _misses_in_pauses(dl, c.get("wakeups"), ts * 1e-9, missed, sim_stalls, dt)),
             "cpu_percent": cpu_pct}
 
 
-def _misses_in_pauses(ticks, tim, t, missed, stalls, dt) -> int:
+_EST_TAIL = 512     # ready ticks kept from the block before: a sample is placed with the tick nearest
+                    # its measurement time, never more than max_age_s (1 s) before its own tick
+
+
+class _EstimatorFigures:
+    """Health of the estimator over every tick it ran: readiness, pose staleness, predicted
+    sigma, the innovation of each object pose and vehicle position sample against the
+    estimate of the tick before it (predicted to the sample's time), and, with a truth, the
+    estimate's error. Ticks come in order, in blocks (add)."""
+
+    def __init__(self, tr: dict | None):
+        self.tr = tr
+        self.n_est = self.n_ready = self.n_stale = 0
+        self.age_max: float | None = None
+        self.c = _Columns()
+        self.tail: dict | None = None       # the newest _EST_TAIL ready ticks' columns
+
+    def add(self, ticks: list) -> None:
+        with_est = [r for r in ticks if isinstance(r.get("estimate"), dict)]
+        if not with_est:
+            return
+        ready = [r for r in with_est if r["estimate"].get("ready")]
+        self.n_est += len(with_est)
+        self.n_stale += sum(bool(r["estimate"].get("pose_stale")) for r in with_est)
+        ages = _fcol([r["estimate"] for r in with_est], "pose_age_s")
+        ages = ages[np.isfinite(ages)]
+        if ages.size:
+            self.age_max = float(ages.max()) if self.age_max is None else max(self.age_max, float(ages.max()))
+        self.c.add(sigma=_fcol([r["estimate"] for r in ready], "sigma_p_m"))
+        if ready:
+            self._innovations(ready)
+        self.n_ready += len(ready)
+
+    def _innovations(self, ready: list) -> None:
+        cur = {"t": np.array([r["t_ns"] for r in ready], float) * 1e-9,
+               "p_WC": _col(ready, lambda r: r["estimate"]["p_WC"], 3),
+               "v_WC": _col(ready, lambda r: r["estimate"]["v_WC"], 3),
+               "p_WB": _col(ready, lambda r: r["estimate"]["p_WB"], 3),
+               "R_WB": quats_to_R(_col(ready, lambda r: r["estimate"]["q_WB"], 4)),
+               "nu": _col(ready, lambda r: r["estimate"]["nu"], 6)}
+        if self.tr is not None:
+            tt = truth_at(self.tr, cur["t"])
+            R_WC = quats_to_R(_col(ready, lambda r: r["estimate"]["q_WC"], 4))
+            P_hat = _mT_v(R_WC, cur["p_WB"] - cur["p_WC"])
+            self.c.add(ev=np.linalg.norm(cur["p_WB"] - tt["p_WB"], axis=1),
+                       eo=np.linalg.norm(cur["p_WC"] - tt["p_WC"], axis=1),
+                       er=np.linalg.norm(P_hat - tt["P"], axis=1))
+        tail = self.tail
+        off = 0 if tail is None else len(tail["t"])
+        a = cur if tail is None else {k: np.concatenate((tail[k], v)) for k, v in cur.items()}
+        t, p_WC, v_WC, p_WB, R_WB, nu = (a[k] for k in ("t", "p_WC", "v_WC", "p_WB", "R_WB", "nu"))
+        # samples that arrived at ready tick k >= 1 (the log's), against tick k-1's estimate
+        pose_rows, pos_rows = [], []
+        for i, r in enumerate(ready):
+            if self.n_ready + i == 0:
+                continue
+            k = off + i
+            inp = r.get("inputs") or {}
+            for s in inp.get("poses") or ():
+                if isinstance(s, dict) and s.get("p") is not None and s.get("t") is not None:
+                    pose_rows.append((k, float(s["t"]), s.get("frame"), s["p"]))
+            for s in inp.get("position") or ():
+                if isinstance(s, dict) and s.get("p_W") is not None and s.get("t") is not None:
+                    pos_rows.append((k, float(s["t"]), s["p_W"]))
+        if pose_rows:
+            k = np.array([r[0] for r in pose_rows])
+            tm = np.array([r[1] for r in pose_rows])
+            pm = np.array([r[3] for r in pose_rows], float)
+            body = np.array([r[2] == "body" for r in pose_rows])
+            pred = p_WC[k - 1] + v_WC[k - 1] * (tm - t[k - 1])[:, None]
+            # a pose in B is placed in W with the vehicle estimate nearest its measurement time
+            j = np.clip(np.searchsorted(t, tm), 0, len(t) - 1)
+            meas = np.where(body[:, None], p_WB[j] + np.einsum("nij,nj->ni", R_WB[j], pm), pm)
+            self.c.add(obj=meas - pred)
+        if pos_rows:
+            k = np.array([r[0] for r in pos_rows])
+            tm = np.array([r[1] for r in pos_rows])
+            pm = np.array([r[2] for r in pos_rows], float)
+            v_W = np.einsum("nij,nj->ni", R_WB[k - 1], nu[k - 1, :3])
+            pred = p_WB[k - 1] + v_W * (tm - t[k - 1])[:, None]
+            self.c.add(pos=pm - pred)
+        self.tail = {k: v[-_EST_TAIL:] for k, v in a.items()}
+
+    def result(self) -> dict:
+        if not self.n_est:
+            return {}
+        sigma = self.c.get("sigma")
+        out = {"ticks": self.n_est, "not_ready_ticks": self.n_est - self.n_ready,
+               "pose_stale_fraction": self.n_stale / self.n_est,
+               "pose_age_max_ms": _ms(self.age_max, 1e3),
+               "sigma_p_p50_mm": _ms(_pct(sigma, 50), 1e3), "sigma_p_p99_mm": _ms(_pct(sigma, 99), 1e3)}
+        if self.n_ready < 2:
+            return out
+        if self.c.blocks.get("obj"):
+            out["object_innovation_mm"] = _innov(self.c.get("obj", (0, 3)))
+        if self.c.blocks.get("pos"):
+            out["position_innovation_mm"] = _innov(self.c.get("pos", (0, 3)))
+        if self.tr is not None:
+            er = self.c.get("er")
+            out["error_vs_truth"] = {"vehicle_pos_rms_mm": _rms(self.c.get("ev")),
+                                     "object_pos_rms_mm": _rms(self.c.get("eo")),
+                                     "relative_pos_rms_mm": _rms(er),
+                                     "relative_pos_p99_mm": float(np.nanpercentile(er, 99) * 1e3)}
+        return out
+
+
+def _estimator_figures(ticks: list, tr: dict | None) -> dict:
+    e = _EstimatorFigures(tr)
+    e.add(ticks)
+    return e.result()
+
+
+def _misses_in_pauses(dl, wakeups, t, missed, stalls, dt) -> int:
     """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
-    stopped (tim, t: the ticks' timing records and start times [s]). A deadline the loop
+    stopped (dl, wakeups, t: the ticks' deadlines [ns], their timing records' loop_wakeups and
+    their start times [s]). A deadline the loop
     skipped (after tick i's, due at d0: d0 + k dt, k = 1 .. missed[i]) counts when, at it,
     - the loop's CPU was stopped: its thread was not woken again and again for the GIL (a
       thread of ours holding it wakes the waiter every switch interval, 0.5 ms, so a hold that
@@ -488,10 +723,9 @@ def _misses_in_pauses(ticks, tim, t, missed, stalls, dt) -> int:
     st = sorted((r["t_ns"] * 1e-9 - PAUSE_SLACK_S, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6 + PAUSE_SLACK_S)
                 for r in stalls)
     starts, ends = np.array([a for a, _ in st]), np.maximum.accumulate([b for _, b in st])
-    wakeups = _fcol(tim, "loop_wakeups")
     n = 0
     for i in np.nonzero(missed > 0)[0]:
-        skipped = ticks[i]["deadline_ns"] * 1e-9 + dt * np.arange(1, int(missed[i]) + 1)
+        skipped = int(dl[i]) * 1e-9 + dt * np.arange(1, int(missed[i]) + 1)
         # the record j covers (t[j-1], t[j]]: the late tick's own (i) or, for a deadline passed
         # in its compute, the next one's
         j = np.minimum(np.searchsorted(t, skipped, side="left"), len(t) - 1)
@@ -509,68 +743,6 @@ def _num(v):
 
 def _npct(a: np.ndarray, q):
     return float(np.percentile(a, q)) if a.size else None
-
-
-def _estimator_figures(ticks: list, tr: dict | None) -> dict:
-    """Health of the estimator over every tick it ran: readiness, pose staleness, predicted
-    sigma, the innovation of each object pose and vehicle position sample against the
-    estimate of the tick before it (predicted to the sample's time), and, with a truth, the
-    estimate's error."""
-    with_est = [r for r in ticks if isinstance(r.get("estimate"), dict)]
-    if not with_est:
-        return {}
-    ready = [r for r in with_est if r["estimate"].get("ready")]
-    out = {"ticks": len(with_est), "not_ready_ticks": len(with_est) - len(ready),
-           "pose_stale_fraction": float(np.mean([bool(r["estimate"].get("pose_stale")) for r in with_est])),
-           "pose_age_max_ms": _ms(_pct(_fcol([r["estimate"] for r in with_est], "pose_age_s"), 100), 1e3),
-           "sigma_p_p50_mm": _ms(_pct(_fcol([r["estimate"] for r in ready], "sigma_p_m"), 50), 1e3),
-           "sigma_p_p99_mm": _ms(_pct(_fcol([r["estimate"] for r in ready], "sigma_p_m"), 99), 1e3)}
-    if len(ready) < 2:
-        return out
-    t = np.array([r["t_ns"] for r in ready], float) * 1e-9
-    p_WC = _col(ready, lambda r: r["estimate"]["p_WC"], 3)
-    v_WC = _col(ready, lambda r: r["estimate"]["v_WC"], 3)
-    p_WB = _col(ready, lambda r: r["estimate"]["p_WB"], 3)
-    R_WB = quats_to_R(_col(ready, lambda r: r["estimate"]["q_WB"], 4))
-    nu = _col(ready, lambda r: r["estimate"]["nu"], 6)
-    # samples that arrived at ready tick k >= 1, against tick k-1's estimate
-    pose_rows, pos_rows = [], []
-    for k in range(1, len(ready)):
-        inp = ready[k].get("inputs") or {}
-        for s in inp.get("poses") or ():
-            if isinstance(s, dict) and s.get("p") is not None and s.get("t") is not None:
-                pose_rows.append((k, float(s["t"]), s.get("frame"), s["p"]))
-        for s in inp.get("position") or ():
-            if isinstance(s, dict) and s.get("p_W") is not None and s.get("t") is not None:
-                pos_rows.append((k, float(s["t"]), s["p_W"]))
-    if pose_rows:
-        k = np.array([r[0] for r in pose_rows])
-        tm = np.array([r[1] for r in pose_rows])
-        pm = np.array([r[3] for r in pose_rows], float)
-        body = np.array([r[2] == "body" for r in pose_rows])
-        pred = p_WC[k - 1] + v_WC[k - 1] * (tm - t[k - 1])[:, None]
-        # a pose in B is placed in W with the vehicle estimate nearest its measurement time
-        j = np.clip(np.searchsorted(t, tm), 0, len(t) - 1)
-        meas = np.where(body[:, None], p_WB[j] + np.einsum("nij,nj->ni", R_WB[j], pm), pm)
-        out["object_innovation_mm"] = _innov(meas - pred)
-    if pos_rows:
-        k = np.array([r[0] for r in pos_rows])
-        tm = np.array([r[1] for r in pos_rows])
-        pm = np.array([r[2] for r in pos_rows], float)
-        v_W = np.einsum("nij,nj->ni", R_WB[k - 1], nu[k - 1, :3])
-        pred = p_WB[k - 1] + v_W * (tm - t[k - 1])[:, None]
-        out["position_innovation_mm"] = _innov(pm - pred)
-    if tr is not None:
-        tt = truth_at(tr, t)
-        ev = np.linalg.norm(p_WB - tt["p_WB"], axis=1)
-        eo = np.linalg.norm(p_WC - tt["p_WC"], axis=1)
-        R_WC = quats_to_R(_col(ready, lambda r: r["estimate"]["q_WC"], 4))
-        P_hat = _mT_v(R_WC, p_WB - p_WC)
-        er = np.linalg.norm(P_hat - tt["P"], axis=1)
-        out["error_vs_truth"] = {"vehicle_pos_rms_mm": _rms(ev), "object_pos_rms_mm": _rms(eo),
-                                 "relative_pos_rms_mm": _rms(er),
-                                 "relative_pos_p99_mm": float(np.nanpercentile(er, 99) * 1e3)}
-    return out
 
 
 def _rms(x):
@@ -591,8 +763,8 @@ def _innov(d: np.ndarray) -> dict:
 
 def _without_gc(f):
     """Run f with the cyclic garbage collector off: the analysis builds hundreds of thousands
-    of short lists without cycles, and the collector's passes over a heap that holds a whole
-    decoded log cost as much as the work (reference counting still frees everything)."""
+    of short lists without cycles, and the collector's passes over a heap that holds a block
+    of decoded ticks cost as much as the work (reference counting still frees everything)."""
     import functools
     import gc
 
@@ -608,74 +780,220 @@ def _without_gc(f):
     return wrapper
 
 
+class NothingToMeasure(ValueError):
+    """A log without an engaged tick; `context` says what the daemon was doing instead."""
+
+    def __init__(self, message: str, context: str = ""):
+        super().__init__(message)
+        self.context = context
+
+
+class MissionMetrics:
+    """Table 1's record M over the engaged ticks plus the operator's figures, from ticks fed in
+    order in blocks of any size (add), so that a log of any length is measured with the memory
+    of its few numeric columns, never of its decoded records. `tr`: _truth_arrays' truth, or
+    None; sim_stalls: a dry run's simulator's late wake-ups, to tell the machine's pauses from
+    the daemon's misses."""
+
+    def __init__(self, tr: dict | None, sim_stalls: list | None = None):
+        self.tr = tr
+        self.sim_stalls = sim_stalls
+        self.c = _Columns()
+        self.n_eng = 0
+        self.t_eng = None               # first and last engaged tick's t_ns
+        self.states: dict[str, int] = {}
+        self.held = 0
+        self.episodes = _Episodes()
+        self.guard = _GuardActions()
+        self.est = _EstimatorFigures(tr)
+
+    def add(self, ticks: list) -> None:
+        if not ticks:
+            return
+        self.c.add(**_loop_columns(ticks))
+        for r in ticks:
+            s = r["state"]
+            self.states[s] = self.states.get(s, 0) + 1
+        # engaged ticks that sent nothing: the holds after a stall of the daemon (Service._hold_late_tick)
+        self.held += sum(1 for r in ticks if r["state"] == "engaged" and "commands" in r
+                         and r["commands"].get("sent") is None)
+        self.episodes.add(ticks)
+        self.guard.add(ticks)
+        self.est.add(ticks)
+        eng = engaged_ticks(ticks)
+        if not eng:
+            return
+        self.t_eng = (eng[0]["t_ns"] if self.t_eng is None else self.t_eng[0], eng[-1]["t_ns"])
+        self.n_eng += len(eng)
+        c = tracking_columns(eng, self.tr)
+        E = _mT_m(c["R_d"], c["R_CB"])
+        tim = [r.get("timing") or {} for r in eng]
+        self.c.add(pos_err=c["P"] - c["P_d"], eul=euler_of(E), ang=angle_of(E), tau=c["tau_req"],
+                   to_send=_fcol(tim, "to_send_us"), age=_fcol(tim, "sample_age_us"),
+                   pose_age=_fcol([r["estimate"] for r in eng if r.get("estimate")], "pose_age_s"))
+        sat = [r["commands"]["saturated"] for r in eng if r.get("commands")]
+        if sat:
+            self.c.add(sat=np.array(sat, bool))
+
+    def _context(self, events: list | None) -> str:
+        n = sum(self.states.values())
+        last = "; ".join(f"{ev.get('kind')}: {ev.get('message')}" for ev in (events or [])[-3:])
+        return (f" ({n} ticks: {', '.join(f'{k} {v}' for k, v in self.states.items()) or 'none'}; "
+                f"last events: {last or 'none'})")
+
+    def result(self, events: list | None = None, recorder: list | None = None) -> dict:
+        if not self.n_eng:
+            raise NothingToMeasure("the log has no engaged tick with a controller output: nothing to measure",
+                                   self._context(events))
+        c, tr = self.c, self.tr
+        dt = _period_of(c.get("dl", dtype=np.int64))
+        m = table1_metrics(c.get("pos_err"), c.get("eul"), c.get("ang"), c.get("tau"), dt)
+        m["error_source"] = "truth" if tr is not None else "estimate"
+        m["engaged_s"] = self.n_eng * dt
+        if c.blocks.get("sat"):
+            s = c.get("sat")
+            m["saturated_fraction"] = float(np.mean(s.any(axis=1)))
+            m["saturated_by_axis"] = {a: float(v) for a, v in zip(AXES, s.mean(axis=0))}
+            # a loop that saturates an axis this often is not tracking but limit-cycling or
+            # under-actuated (issue 15: 97 % with the guard absent)
+            m["saturation_warning"] = [a for a, v in m["saturated_by_axis"].items() if v > SATURATION_WARN]
+        m["guard"] = self.guard.result()
+        # loop figures over every tick the daemon ran
+        m["loop"] = _loop_result(c, dt, self.sim_stalls)
+        age = c.get("age")
+        m["latency_ms"] = {"tick_to_send_p99": _ms(_pct(c.get("to_send"), 99)),
+                           "sample_age_p50": _ms(_pct(age, 50)), "sample_age_p99": _ms(_pct(age, 99))}
+        ages = c.get("pose_age")
+        m["object_pose_age_ms"] = {"p50": _ms(_pct(ages, 50), 1e3), "p99": _ms(_pct(ages, 99), 1e3)}
+        if tr is not None and np.isfinite(tr["lag_us"]).any():
+            # the simulated vehicle's own stalls (dry runs): a late step reads the daemon's commands
+            # late, which lengthens the actuation latency the allocation models
+            t0, t1 = self.t_eng[0] * 1e-9, self.t_eng[1] * 1e-9
+            lag = tr["lag_us"][(tr["t"] >= t0) & (tr["t"] <= t1)]
+            m["sim_lag_ms"] = {"p50": _ms(_pct(lag, 50)), "p99": _ms(_pct(lag, 99)),
+                               "max": _ms(_pct(lag, 100))}
+        m["failsafe_episodes"] = self.episodes.result(dt)
+        if events is not None:
+            m["events"] = len(events)
+        states: dict[str, float] = {}
+        for k, n in self.states.items():
+            v = 0.0
+            for _ in range(n):          # as a sum per tick, to the last bit
+                v += dt
+            states[k] = v
+        m["states_s"] = states
+        m["held_ticks"] = self.held
+        est = self.est.result()
+        if est:
+            m["estimator"] = est
+        if recorder:
+            last = recorder[-1]
+            m["recorder"] = {"dropped": last.get("dropped"), "dropped_by_topic": last.get("dropped_by_topic"),
+                             "nonfinite": last.get("nonfinite"), "final": last.get("final")}
+        return m
+
+
 @_without_gc
 def mission_metrics(ticks: list, truth: list | None = None, events: list | None = None,
                     recorder: list | None = None, sim_stalls: list | None = None) -> dict:
     """Table 1's record M over the engaged ticks plus the operator's figures (sim_stalls: a dry
     run's simulator's late wake-ups, to tell the machine's pauses from the daemon's misses)."""
-    eng = engaged_ticks(ticks)
-    if not eng:
-        raise ValueError("the log has no engaged tick with a controller output: nothing to measure")
-    dt = _period_s(ticks)
-    tr = _truth_arrays(truth or [])
-    c = tracking_columns(eng, tr)
-    E = _mT_m(c["R_d"], c["R_CB"])
-    m = table1_metrics(c["P"] - c["P_d"], euler_of(E), angle_of(E), c["tau_req"], dt)
-    m["error_source"] = "truth" if tr is not None else "estimate"
-    m["engaged_s"] = len(eng) * dt
-    sat = [r["commands"]["saturated"] for r in eng if r.get("commands")]
-    if sat:
-        s = np.array(sat, bool)
-        m["saturated_fraction"] = float(np.mean(s.any(axis=1)))
-        m["saturated_by_axis"] = {a: float(v) for a, v in zip(AXES, s.mean(axis=0))}
-        # a loop that saturates an axis this often is not tracking but limit-cycling or
-        # under-actuated (issue 15: 97 % with the guard absent)
-        m["saturation_warning"] = [a for a, v in m["saturated_by_axis"].items() if v > SATURATION_WARN]
-    m["guard"] = guard_actions(ticks)
-    # loop figures over every tick the daemon ran
-    m["loop"] = _loop_figures(ticks, dt, sim_stalls)
-    tim = [r.get("timing") or {} for r in eng]
-    age = _fcol(tim, "sample_age_us")
-    m["latency_ms"] = {"tick_to_send_p99": _ms(_pct(_fcol(tim, "to_send_us"), 99)),
-                       "sample_age_p50": _ms(_pct(age, 50)), "sample_age_p99": _ms(_pct(age, 99))}
-    ages = _fcol([r["estimate"] for r in eng if r.get("estimate")], "pose_age_s")
-    m["object_pose_age_ms"] = {"p50": _ms(_pct(ages, 50), 1e3), "p99": _ms(_pct(ages, 99), 1e3)}
-    if tr is not None and np.isfinite(tr["lag_us"]).any():
-        # the simulated vehicle's own stalls (dry runs): a late step reads the daemon's commands
-        # late, which lengthens the actuation latency the allocation models
-        t0, t1 = eng[0]["t_ns"] * 1e-9, eng[-1]["t_ns"] * 1e-9
-        lag = tr["lag_us"][(tr["t"] >= t0) & (tr["t"] <= t1)]
-        m["sim_lag_ms"] = {"p50": _ms(_pct(lag, 50)), "p99": _ms(_pct(lag, 99)),
-                           "max": _ms(_pct(lag, 100))}
-    m["failsafe_episodes"] = failsafe_episodes(ticks)
-    if events is not None:
-        m["events"] = len(events)
-    states: dict[str, float] = {}
-    for r in ticks:
-        states[r["state"]] = states.get(r["state"], 0.0) + dt
-    m["states_s"] = states
-    # engaged ticks that sent nothing: the holds after a stall of the daemon (Service._hold_late_tick)
-    m["held_ticks"] = sum(1 for r in ticks if r["state"] == "engaged" and "commands" in r
-                          and r["commands"].get("sent") is None)
-    est = _estimator_figures(ticks, tr)
-    if est:
-        m["estimator"] = est
-    if recorder:
-        last = recorder[-1]
-        m["recorder"] = {"dropped": last.get("dropped"), "dropped_by_topic": last.get("dropped_by_topic"),
-                         "nonfinite": last.get("nonfinite"), "final": last.get("final")}
-    return m
+    mm = MissionMetrics(_truth_arrays(truth or []), sim_stalls)
+    mm.add(ticks)
+    return mm.result(events, recorder)
 
 
+BLOCK = 1024        # ticks decoded at a time by analyze() and the replay (~8 kB each, decoded)
+
+
+def _is_tick(r) -> bool:
+    return isinstance(r, dict) and "t_ns" in r and "state" in r and "deadline_ns" in r
+
+
+@dataclass
+class LogSide:
+    """What a log holds besides its ticks, read in a first pass (analyze, replay): events,
+    recorder records, the truth as columns (its own or the sibling truth log's) and the
+    simulator's stalls."""
+    config: dict
+    metadata: dict
+    events: list
+    recorder: list
+    truth: dict | None
+    sim_stalls: list | None
+
+
+def read_side(path: str | Path, truth: bool = True) -> LogSide:
+    """The first pass over a log (raises LogError as load does): everything but the ticks."""
+    from relsvc.io.recorder import LogReader
+    reader = LogReader(path)
+    p = Path(path)
+    got = {EVENT_TOPIC: [], RECORDER_TOPIC: []}
+    tc = TruthColumns()
+    want = (TRUTH_TOPIC, EVENT_TOPIC, RECORDER_TOPIC) if truth else (EVENT_TOPIC, RECORDER_TOPIC)
+    for topic, d in _TopicReader(want).records(p):
+        if topic == TRUTH_TOPIC:
+            tc.add(d)
+        elif isinstance(d, dict):
+            got[topic].append(d)
+    stalls = None
+    sibling = truth_log_path(p)
+    if truth and not tc.t_ns and sibling.exists() and sibling != p:
+        sim_meta = LogReader(sibling).metadata
+        raw_stalls = []
+        for topic, d in _TopicReader((TRUTH_TOPIC, SIM_STALL_TOPIC)).records(sibling):
+            if topic == TRUTH_TOPIC:
+                tc.add(d)
+            else:
+                raw_stalls.append(d)
+        if STALL_REPORT_KEY in sim_meta:
+            stalls = [r for r in raw_stalls if isinstance(r, dict) and
+                      isinstance(r.get("t_ns"), int) and isinstance(r.get("late_us"), (int, float))]
+    return LogSide(reader.config, reader.metadata, got[EVENT_TOPIC], got[RECORDER_TOPIC],
+                   tc.arrays() if truth else None, stalls)
+
+
+def tick_blocks(path: str | Path, reader: "_TopicReader | None" = None, size: int | None = None) -> Iterator[list]:
+    """The log's tick records in file order, `size` at a time (a record without the fields
+    every tick has is damage, not data, and left out). After the last block, `reader`'s
+    complete and error say how the read ended."""
+    rd = _TopicReader((TICK_TOPIC,)) if reader is None else reader
+    size = BLOCK if size is None else size
+    block: list = []
+    for _, d in rd.records(Path(path)):
+        if _is_tick(d):
+            block.append(d)
+            if len(block) >= size:
+                # handed over, not kept: the caller's previous block and this one are the
+                # only decoded records alive
+                out, block = block, []
+                yield out
+                out = None
+    if block:
+        yield block
+
+
+@_without_gc
 def analyze(path: str | Path) -> dict:
-    """Load one log and compute its metrics, with where it came from and whether it was torn."""
-    d = load(path)
-    m = mission_metrics(d.ticks, d.truth, d.events, d.recorder, d.sim_stalls)
-    m["log"] = str(d.path)
-    m["controller"] = d.controller
-    m["complete"] = d.complete
-    if d.complete is False:
-        m["read_error"] = d.error
+    """One log's metrics, with where it came from and whether it was torn. Two passes, each
+    streaming: the events and the truth, then the ticks, BLOCK at a time (peak memory: the
+    truth's and the metrics' numeric columns, not the log's records)."""
+    side = read_side(path)
+    mm = MissionMetrics(side.truth, side.sim_stalls)
+    rd = _TopicReader((TICK_TOPIC,))
+    for block in tick_blocks(path, rd):
+        mm.add(block)
+    block = None                    # noqa: F841 (the last block's records, freed before the sums)
+    try:
+        m = mm.result(side.events, side.recorder)
+    except NothingToMeasure as e:
+        e.complete, e.error = rd.complete, rd.error
+        raise
+    m["log"] = str(Path(path))
+    m["controller"] = str(side.config.get("controller", {}).get("variant", "?"))
+    m["complete"] = rd.complete
+    if rd.complete is False:
+        m["read_error"] = rd.error
     return m
 
 
@@ -774,34 +1092,35 @@ def main(argv=None, prog: str = "analyze") -> int:
     status = 0
     datas, metrics = [], []
     for path in a.logs:
+        d = None
         try:
-            d = load(path)
-            m = mission_metrics(d.ticks, d.truth, d.events, d.recorder, d.sim_stalls)
+            if a.plots:         # the figures need every tick: the whole log in memory
+                d = load(path)
+                m = mission_metrics(d.ticks, d.truth, d.events, d.recorder, d.sim_stalls)
+                m["log"], m["controller"], m["complete"] = str(d.path), d.controller, d.complete
+                if d.complete is False:
+                    m["read_error"] = d.error
+            else:
+                m = analyze(path)
         except LogError as e:
             print(f"{prog}: {e}", file=sys.stderr)
             status = 2
             continue
         except ValueError as e:
             # still tell the operator what the daemon was doing: states and its last events
-            states: dict[str, int] = {}
-            for r in d.ticks:
-                states[r["state"]] = states.get(r["state"], 0) + 1
-            last = "; ".join(f"{ev.get('kind')}: {ev.get('message')}" for ev in d.events[-3:])
-            print(f"{prog}: {path}: {e} ({len(d.ticks)} ticks: "
-                  f"{', '.join(f'{k} {v}' for k, v in states.items()) or 'none'}; last events: {last or 'none'})",
-                  file=sys.stderr)
+            print(f"{prog}: {path}: {e}{getattr(e, 'context', '')}", file=sys.stderr)
             status = 2
             continue
         except Exception as e:      # damaged content a reader let through: say so, no traceback
             print(f"{prog}: {path}: cannot analyse this log ({type(e).__name__}: {e})", file=sys.stderr)
             status = 2
             continue
-        m["log"], m["controller"], m["complete"] = str(d.path), d.controller, d.complete
-        if d.complete is False:
-            m["read_error"] = d.error
+        if m["complete"] is False:
             print(f"{prog}: {path}: partial read, analysed up to the last complete chunk "
-                  f"({len(d.ticks)} ticks; {d.error})", file=sys.stderr)
-        datas.append(d)
+                  f"({m['loop']['ticks']} ticks; {m['read_error']})", file=sys.stderr)
+        # the plots' data, or what Table 1's labels need of it
+        datas.append(d if d is not None else SimpleNamespace(controller=m["controller"], label=Path(path).stem,
+                                                             path=Path(path)))
         metrics.append(m)
         print(json.dumps(m) if a.json else format_report(m), flush=True)
     if len(metrics) >= 2 and not a.json:

@@ -99,16 +99,17 @@ def _reference_events(events: list) -> list:
     return sorted(out, key=lambda x: x[0])
 
 
-def _drive(data, cfg, on_tick) -> None:
-    """Step every tick of `data` (an analysis.LogData) with the configuration `cfg`, doing
-    what the daemon did around step; on_tick(k, record, inputs, outputs) after each."""
+def _drive(ticks, events: list, cfg, on_tick) -> None:
+    """Step every tick of `ticks` (an iterable, in log order) with the configuration `cfg`,
+    doing what the daemon did around step (`events`: the log's, for its reference commands);
+    on_tick(k, record, inputs, outputs) after each."""
     from relsvc.params import step_params
     params = step_params(cfg)
     state = initial_state(params)
-    refs = _reference_events(data.events)
+    refs = _reference_events(events)
     ie = 0
     prev = None
-    for k, r in enumerate(data.ticks):
+    for k, r in enumerate(ticks):
         while ie < len(refs) and refs[ie][0] <= r["t_ns"]:
             _, kind, overrides = refs[ie]
             params = replace(params, reference=cfg.reference.build(kind, overrides or None))
@@ -152,12 +153,22 @@ def _replayed_record(r: dict, inputs, out) -> dict:
 
 def replay(path, *, data=None) -> dict:
     """Replay a log with its own configuration; the JSON the tool prints with --json, plus
-    per-field maxima and whether the log was torn."""
-    from relsvc.analysis import load
-    d = data if data is not None else load(path)
-    cfg = config_mod.from_dict(log_config(d.config))
+    per-field maxima and whether the log was torn. The log is read twice, streaming (its
+    events, then its ticks BLOCK at a time): memory does not grow with its length. `data`
+    (an analysis.LogData already loaded) is replayed instead of reading `path`."""
+    from relsvc.analysis import TICK_TOPIC, _TopicReader, read_side, tick_blocks
+    rd = None
+    if data is not None:
+        config, events, ticks = data.config, data.events, data.ticks
+    else:
+        side = read_side(path, truth=False)
+        rd = _TopicReader((TICK_TOPIC,))
+        config, events = side.config, side.events
+        ticks = (r for block in tick_blocks(path, rd) for r in block)
+    cfg = config_mod.from_dict(log_config(config))
     fields = {k: 0.0 for k in COMPARED}
     res = {"ticks": 0, "max_abs_diff": 0.0, "first_mismatch_tick": None}
+    seq = {"last": None, "gaps": 0}
 
     def on_tick(k, r, inputs, out):
         rec = _plain(_replayed_record(r, inputs, out))
@@ -174,16 +185,23 @@ def replay(path, *, data=None) -> dict:
             res["first_mismatch_tick"] = k
             res["first_mismatch_seq"] = r.get("seq")
 
-    _drive(d, cfg, on_tick)
+    def counted(ticks):
+        for r in ticks:
+            a, b = seq["last"], r.get("seq")
+            if isinstance(a, int) and isinstance(b, int) and b != a + 1:
+                seq["gaps"] += 1
+            seq["last"] = b
+            yield r
+
+    _drive(counted(ticks), events, cfg, on_tick)
     res["fields"] = fields
-    res["complete"] = d.complete
-    if d.complete is False:
-        res["read_error"] = d.error
-    seq = [r.get("seq") for r in d.ticks]
-    gaps = sum(1 for a, b in zip(seq, seq[1:]) if isinstance(a, int) and isinstance(b, int) and b != a + 1)
-    if gaps:
+    complete, error = (data.complete, data.error) if rd is None else (rd.complete, rd.error)
+    res["complete"] = complete
+    if complete is False:
+        res["read_error"] = error
+    if seq["gaps"]:
         # a dropped tick record: its inputs are lost, so the replay diverges from there
-        res["seq_gaps"] = gaps
+        res["seq_gaps"] = seq["gaps"]
     return res
 
 
@@ -213,7 +231,7 @@ def what_if(path, cfg, *, data=None) -> dict:
             rows["saturated"][0].append(c["saturated"])
             rows["saturated"][1].append(out.commands.saturated)
 
-    _drive(d, cfg, on_tick)
+    _drive(d.ticks, d.events, cfg, on_tick)
     names = {"tau_req": AXES, "tau_applied": AXES, "manual": ("x", "y", "z", "r", "s", "t")}
     res = {"ticks": len(rows["tau_req"][0]), "open_loop": True}
     for key, (a, b) in rows.items():
@@ -290,28 +308,32 @@ def main(argv=None, prog: str = "replay") -> int:
     from relsvc.analysis import load
     from relsvc.io.recorder import LogError
     try:
-        d = load(a.log)
-    except LogError as e:
-        print(f"{prog}: {e}", file=sys.stderr)
-        return 2
-    if not d.ticks:
-        print(f"{prog}: {a.log}: no tick records to replay", file=sys.stderr)
-        return 2
-    try:
-        if a.config or a.set:
+        if a.config or a.set:       # open loop: every engaged tick's outputs, in memory
+            d = load(a.log)
+            if not d.ticks:
+                print(f"{prog}: {a.log}: no tick records to replay", file=sys.stderr)
+                return 2
             base = config_mod.load(a.config).to_dict() if a.config else log_config(d.config)
             cfg = config_mod.from_dict(apply_sets(base, a.set))
             res = what_if(a.log, cfg, data=d)
+            complete, error = d.complete, d.error
         else:
-            res = replay(a.log, data=d)
+            res = replay(a.log)
+            if not res["ticks"]:
+                print(f"{prog}: {a.log}: no tick records to replay", file=sys.stderr)
+                return 2
+            complete, error = res["complete"], res.get("read_error")
+    except LogError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
     except config_mod.ConfigError as e:
         print(f"{prog}: configuration: {e}", file=sys.stderr)
         return 2
     except ReplayError as e:
         print(f"{prog}: {a.log}: {e}", file=sys.stderr)
         return 2
-    if d.complete is False:
-        print(f"{prog}: {a.log}: partial read, replayed up to the last complete chunk ({d.error})",
+    if complete is False:
+        print(f"{prog}: {a.log}: partial read, replayed up to the last complete chunk ({error})",
               file=sys.stderr)
     if a.json:
         print(json.dumps(res))

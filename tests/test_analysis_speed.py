@@ -1,52 +1,20 @@
 """Benchmark: a 10-minute log (60 000 ticks at 100 Hz, with truth and two /tf transforms per
 tick, as a dry run writes) is read and analysed; the time is printed, not asserted (the
 machine's load decides it). Run with -s to see it."""
-import json
 import time
 from pathlib import Path
 
 import pytest
 
 from relsvc import analysis as A
-from relsvc.io import recorder as R
+from tools.bench_analysis import write_long_log
 
 GOLDEN = Path(__file__).parent / "data" / "golden.mcap"
 N = 60_000
 
 
 def _write_10_minutes(path: Path) -> None:
-    """The golden log's real engaged ticks and truth, cycled to 10 minutes. Written with the
-    mcap writer directly (the Recorder's thread takes ~20 s for this many records) in the
-    Recorder's layout: the same metadata, schemas, topics, JSON and zstd chunks."""
-    from mcap.writer import CompressionType, Writer
-    d = A.load(GOLDEN)
-    eng = [r for r in d.ticks if r["state"] == "engaged"]
-    # the tick without its leading seq/t_ns/deadline_ns, so each record is one format + concat
-    bodies = []
-    for r in eng:
-        rest = {k: v for k, v in r.items() if k not in ("seq", "t_ns", "deadline_ns")}
-        bodies.append(json.dumps(rest, separators=(",", ":"))[1:].encode())
-    truth = [json.dumps({k: v for k, v in t.items() if k != "t_ns"}, separators=(",", ":"))[1:].encode()
-             for t in d.truth]
-    tf = json.dumps(R.frame_transform(0, "world", "body", (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0)))[1:].encode()
-    with open(path, "wb") as f:
-        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
-        w.start(profile="", library="benchmark")
-        w.add_metadata(R.METADATA_NAME, {"schema_version": str(R.SCHEMA_VERSION), "software_version": "bench",
-                                         "config": json.dumps(d.config)})
-        ch = {}
-        for topic, schema in ((A.TICK_TOPIC, R.TICK_SCHEMA), (A.TRUTH_TOPIC, A.TRUTH_SCHEMA),
-                              (R.TOPIC_TF, R.FRAME_TRANSFORM_SCHEMA)):
-            sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
-            ch[topic] = w.register_channel(topic, "json", sid)
-        for k in range(N):
-            t = k * 10_000_000
-            w.add_message(ch[A.TICK_TOPIC], t, b'{"seq":%d,"t_ns":%d,"deadline_ns":%d,' % (k, t, t)
-                          + bodies[k % len(bodies)], t)
-            w.add_message(ch[A.TRUTH_TOPIC], t, b'{"t_ns":%d,' % (t + 3_000_000) + truth[k % len(truth)], t)
-            w.add_message(ch[R.TOPIC_TF], t, b'{"seq":%d,' % k + tf, t)
-            w.add_message(ch[R.TOPIC_TF], t, b'{"seq":%d,' % k + tf, t)
-        w.finish()
+    write_long_log(path, N, GOLDEN)
 
 
 @pytest.mark.benchmark

@@ -177,7 +177,7 @@ def test_what_if_known_answer_for_the_proportional_gain(fresh, tmp_path):
         if k == i:
             got["tau"] = out.tau_req
             got["x_e"] = np.array(rec["error_C"]["Cx_e"])
-    R._drive(d, cfg2, on_tick)
+    R._drive(d.ticks, d.events, cfg2, on_tick)
     assert decode(r["inputs"]).t_ref == 0.0
     # the wrench is J^T-mapped from C to B: compare through the logged relative attitude
     from relsvc.core.relative import J_of

@@ -469,6 +469,7 @@ class Recorder:
         self._writer.flush()                # closes the open chunk: readable after a SIGKILL
         if self._fsync:
             os.fsync(self._file.fileno())
+        release_free_memory()
 
     def _stats_record(self, final: bool) -> None:
         d = {"t_ns": time.monotonic_ns(), "written": self._written, "dropped": self._dropped_total,
@@ -556,6 +557,28 @@ class Recorder:
 
     def __exit__(self, *exc):
         self.close()
+
+
+_LIBC_TRIM = None
+
+
+def release_free_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc malloc_trim; elsewhere nothing).
+    Why: the daemon's native heap (zenoh's threads, zstd, the decoders) frees as much as it
+    allocates, but spread over glibc's per-thread arenas its free pages stay mapped, and the
+    process grew steadily: a 10-minute dry run 74.6 -> 79.2 MB after its first minute while
+    Python's own objects grew 0.2 MB (tracemalloc, docs/memory.md). Called by the writer thread
+    once a flush interval; ctypes releases the GIL for the call."""
+    global _LIBC_TRIM
+    if _LIBC_TRIM is None:
+        try:
+            import ctypes
+            _LIBC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+            _LIBC_TRIM.argtypes = (ctypes.c_size_t,)
+        except (OSError, AttributeError):
+            _LIBC_TRIM = False
+    if _LIBC_TRIM:
+        _LIBC_TRIM(0)
 
 
 # -- reading ------------------------------------------------------------------------------------
