@@ -25,7 +25,6 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from relsvc.core.metrics import table1_metrics
 
 TICK_TOPIC = "/relsvc/tick"
 TRUTH_TOPIC = "/sim/truth"
@@ -332,11 +331,16 @@ class TruthColumns:
         if isinstance(self.t_ns, list):
             order = np.array(sorted(range(len(self.t_ns)), key=self.t_ns.__getitem__), np.intp)
         else:           # the same order: a stable sort by the stamp
-            order = np.argsort(np.frombuffer(self.t_ns, np.int64), kind="stable")
-        t = np.array(self.t_ns, float)[order] * 1e-9
-        out = {"t": t, "lag_us": np.frombuffer(self.lag, float)[order]}
+            ts = np.frombuffer(self.t_ns, np.int64)
+            # written in time order, as a simulator does: no sort, no copies
+            order = None if np.all(ts[1:] >= ts[:-1]) else np.argsort(ts, kind="stable")
+
+        def arranged(a):
+            return a if order is None else a[order]
+        t = arranged(np.array(self.t_ns, float)) * 1e-9
+        out = {"t": t, "lag_us": arranged(np.frombuffer(self.lag, float))}
         for k, col in self.cols.items():
-            out[k] = np.frombuffer(col, float).reshape(-1, 4 if k[0] == "q" else 3)[order]
+            out[k] = arranged(np.frombuffer(col, float).reshape(-1, 4 if k[0] == "q" else 3))
         return out
 
 
@@ -780,6 +784,57 @@ def _without_gc(f):
     return wrapper
 
 
+class _Table1Sums:
+    """relsvc.core.metrics.table1_metrics over samples given in blocks, from running sums (a
+    2-hour log's per-tick errors would be ~100 MB of columns). For a log read in one block the
+    numbers are table1_metrics' to the last bit (a mean is numpy's sum over the count either
+    way); over several blocks the sums are added in another order: the last digit or two may
+    differ. The wrench's rate needs the period, known at the end: each block divides by its
+    own (the same in a steady log) and the sums are rescaled if the log's differs."""
+
+    def __init__(self):
+        self.n = 0
+        self.sq_pos = np.zeros(3)
+        self.sq_ori = np.zeros(3)
+        self.pos = self.theta = self.tau_p = self.tau_o = 0.0
+        self.rate: list = []            # (the block's period, sum |dF/dt|, sum |dF_R/dt|, rows)
+        self.last_tau: np.ndarray | None = None
+
+    def add(self, pos_err, ori, theta, tau, dt_block: float) -> None:
+        self.n += len(pos_err)
+        self.sq_pos = self.sq_pos + np.add.reduce(pos_err ** 2, axis=0)
+        self.sq_ori = self.sq_ori + np.add.reduce(ori ** 2, axis=0)
+        self.pos += float(np.add.reduce(np.linalg.norm(pos_err, axis=1)))
+        self.theta += float(np.add.reduce(theta))
+        self.tau_p += float(np.add.reduce(np.linalg.norm(tau[:, :3], axis=1)))
+        self.tau_o += float(np.add.reduce(np.linalg.norm(tau[:, 3:], axis=1)))
+        t = tau if self.last_tau is None else np.concatenate((self.last_tau, tau))
+        if len(t) > 1:
+            d = np.diff(t, axis=0) / dt_block
+            self.rate.append((dt_block, float(np.add.reduce(np.linalg.norm(d[:, :3], axis=1))),
+                              float(np.add.reduce(np.linalg.norm(d[:, 3:], axis=1))), len(d)))
+        self.last_tau = tau[-1:]
+
+    def result(self, dt: float) -> dict:
+        n = self.n
+        rmse_p = np.sqrt(self.sq_pos / n) * 1e3
+        rmse_o = np.degrees(np.sqrt(self.sq_ori / n))
+        rows = sum(r[3] for r in self.rate)
+        mti_p = sum(r[1] * (r[0] / dt if r[0] != dt else 1.0) for r in self.rate) / rows if rows else 0.0
+        mti_o = sum(r[2] * (r[0] / dt if r[0] != dt else 1.0) for r in self.rate) / rows if rows else 0.0
+        return {
+            "rmse": {"x_mm": float(rmse_p[0]), "y_mm": float(rmse_p[1]), "z_mm": float(rmse_p[2]),
+                     "roll_deg": float(rmse_o[0]), "pitch_deg": float(rmse_o[1]),
+                     "yaw_deg": float(rmse_o[2])},
+            "mae_pos_m": self.pos / n,
+            "mae_ori_deg": float(np.degrees(self.theta / n)),
+            "mai_pos_N": self.tau_p / n,
+            "mai_ori_Nm": self.tau_o / n,
+            "mti_pos_N_per_s": mti_p,
+            "mti_ori_Nm_per_s": mti_o,
+        }
+
+
 class NothingToMeasure(ValueError):
     """A log without an engaged tick; `context` says what the daemon was doing instead."""
 
@@ -806,11 +861,16 @@ class MissionMetrics:
         self.episodes = _Episodes()
         self.guard = _GuardActions()
         self.est = _EstimatorFigures(tr)
+        self.table1 = _Table1Sums()
+        self.last_dl: np.ndarray | None = None      # the block before's last deadline
 
     def add(self, ticks: list) -> None:
         if not ticks:
             return
-        self.c.add(**_loop_columns(ticks))
+        loop = _loop_columns(ticks)
+        self.c.add(**loop)
+        dl = loop["dl"] if self.last_dl is None else np.concatenate((self.last_dl, loop["dl"]))
+        self.last_dl = loop["dl"][-1:]
         for r in ticks:
             s = r["state"]
             self.states[s] = self.states.get(s, 0) + 1
@@ -828,8 +888,8 @@ class MissionMetrics:
         c = tracking_columns(eng, self.tr)
         E = _mT_m(c["R_d"], c["R_CB"])
         tim = [r.get("timing") or {} for r in eng]
-        self.c.add(pos_err=c["P"] - c["P_d"], eul=euler_of(E), ang=angle_of(E), tau=c["tau_req"],
-                   to_send=_fcol(tim, "to_send_us"), age=_fcol(tim, "sample_age_us"),
+        self.table1.add(c["P"] - c["P_d"], euler_of(E), angle_of(E), c["tau_req"], _period_of(dl))
+        self.c.add(to_send=_fcol(tim, "to_send_us"), age=_fcol(tim, "sample_age_us"),
                    pose_age=_fcol([r["estimate"] for r in eng if r.get("estimate")], "pose_age_s"))
         sat = [r["commands"]["saturated"] for r in eng if r.get("commands")]
         if sat:
@@ -842,12 +902,18 @@ class MissionMetrics:
                 f"last events: {last or 'none'})")
 
     def result(self, events: list | None = None, recorder: list | None = None) -> dict:
+        """The record; once (it lets the truth's per-sample columns go)."""
         if not self.n_eng:
             raise NothingToMeasure("the log has no engaged tick with a controller output: nothing to measure",
                                    self._context(events))
         c, tr = self.c, self.tr
+        if tr is not None:
+            # every tick has been placed against the truth: its positions and attitudes go
+            # (2 hours: ~90 MB) before the sums and percentiles make their temporaries
+            for k in ("p_WB", "q_WB", "p_WC", "q_WC"):
+                tr.pop(k, None)
         dt = _period_of(c.get("dl", dtype=np.int64))
-        m = table1_metrics(c.get("pos_err"), c.get("eul"), c.get("ang"), c.get("tau"), dt)
+        m = self.table1.result(dt)
         m["error_source"] = "truth" if tr is not None else "estimate"
         m["engaged_s"] = self.n_eng * dt
         if c.blocks.get("sat"):
@@ -903,7 +969,7 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
     return mm.result(events, recorder)
 
 
-BLOCK = 1024        # ticks decoded at a time by analyze() and the replay (~8 kB each, decoded)
+BLOCK = 256         # ticks decoded at a time by analyze() and the replay (~8 kB each, decoded)
 
 
 def _is_tick(r) -> bool:

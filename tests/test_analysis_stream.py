@@ -1,5 +1,6 @@
-"""`relsvc analyze` and `relsvc replay` stream a log (issue 19, item 6): the numbers do not
-depend on how many ticks are decoded at a time, they are those of the whole decoded log, and
+"""`relsvc analyze` and `relsvc replay` stream a log (issue 19, item 6): the numbers are those
+of the whole decoded log (to the bit when it is read in one block, to the last digits when the
+sums come from several), and
 the memory the analysis holds grows by its few numeric columns per tick, not by the decoded
 records (measured with tracemalloc: allocations, not the machine's speed)."""
 import json
@@ -29,11 +30,34 @@ def offline_log(tmp_path_factory):
     return p
 
 
-@pytest.mark.parametrize("block", [1, 37, 4096])
-def test_blocks_give_the_numbers_of_the_whole_log(monkeypatch, offline_log, block):
-    monkeypatch.setattr(A, "BLOCK", block)
+def test_one_block_gives_the_numbers_of_the_whole_log_to_the_bit(monkeypatch, offline_log):
+    monkeypatch.setattr(A, "BLOCK", 10**6)
     for p in (GOLDEN, offline_log):
         assert json.dumps(A.analyze(p)) == json.dumps(_whole(p)), p
+
+
+def _close(a, b, path=""):
+    """The same JSON tree, floats to 1e-12 relative (sums added in another order)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and list(a) == list(b), path
+        for k in a:
+            _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-300, nan_ok=True), path
+    else:
+        assert a == b, path
+
+
+@pytest.mark.parametrize("block", [1, 37, 256])
+def test_blocks_give_the_numbers_of_the_whole_log(monkeypatch, offline_log, block):
+    whole = {p: _whole(p) for p in (GOLDEN, offline_log)}
+    monkeypatch.setattr(A, "BLOCK", block)
+    for p, m in whole.items():
+        _close(A.analyze(p), m, str(p))
 
 
 def test_replay_streams_bit_for_bit(monkeypatch, offline_log):

@@ -309,6 +309,7 @@ class Recorder:
             self._check_topic(name, schema)
             self._topics[name] = schema
         self._flush_interval = float(flush_interval_s)
+        self._next_trim = time.monotonic() + TRIM_EVERY_S
         self._fsync = fsync
         # A deque, not a queue.Queue: append is atomic and wakes nobody. A Queue's notify costs
         # the producer ~30 us (the woken writer contends for the GIL) on every record; the
@@ -469,7 +470,10 @@ class Recorder:
         self._writer.flush()                # closes the open chunk: readable after a SIGKILL
         if self._fsync:
             os.fsync(self._file.fileno())
-        release_free_memory()
+        now = time.monotonic()
+        if now >= self._next_trim:
+            self._next_trim = now + TRIM_EVERY_S
+            release_free_memory()
 
     def _stats_record(self, final: bool) -> None:
         d = {"t_ns": time.monotonic_ns(), "written": self._written, "dropped": self._dropped_total,
@@ -560,6 +564,10 @@ class Recorder:
 
 
 _LIBC_TRIM = None
+# how often the writer hands free heap pages back (release_free_memory): a trim takes ~0.6 ms
+# and holds each malloc arena's lock meanwhile, so seldom, and right after a flush (the writer
+# runs in the loop's idle time after a kick)
+TRIM_EVERY_S = 30.0
 
 
 def release_free_memory() -> None:
@@ -567,8 +575,8 @@ def release_free_memory() -> None:
     Why: the daemon's native heap (zenoh's threads, zstd, the decoders) frees as much as it
     allocates, but spread over glibc's per-thread arenas its free pages stay mapped, and the
     process grew steadily: a 10-minute dry run 74.6 -> 79.2 MB after its first minute while
-    Python's own objects grew 0.2 MB (tracemalloc, docs/memory.md). Called by the writer thread
-    once a flush interval; ctypes releases the GIL for the call."""
+    Python's own objects grew ~0.2 MB per 4 minutes (tracemalloc, docs/memory.md); with a trim
+    at every flush, 72.0 -> 74.1 MB. ctypes releases the GIL for the call."""
     global _LIBC_TRIM
     if _LIBC_TRIM is None:
         try:
