@@ -163,3 +163,14 @@ def test_fuzz_tool_finds_no_crash():
         r = F.fuzz(name, 300, seed=1)
         assert r["crashes"] == 0, (name, r.get("examples"))
         assert 0 < r["rejected"] < r["inputs"], (name, r)      # both outcomes are exercised
+
+
+def test_what_the_fuzzer_found_is_rejected_cleanly():
+    """Each of these once escaped its decoder as another exception (tools/fuzz.py found them)."""
+    pose = b'{"t_ns": 1' + b"0" * 400 + b', "frame": "body", "p": [0, 0, 0], "q": [1, 0, 0, 0]}'
+    assert F.pose_json(pose) is False                       # OverflowError formatting its age
+    assert F._Cmd()(b"[" * 100_000) is False                # RecursionError in json.loads
+    assert F.config_text("[controller]\nMbar = " + "[" * 5000 + "1" + "]" * 5000) is False   # RecursionError
+    assert F.config_text("[controller]\nrate_hz = " + "9" * 5000) is False                    # int() digit limit
+    assert F.config_text("[controller]\nrate_hz = " + "9" * 400) is False                     # OverflowError
+    assert F.config_text("[reference.petal]\nperiod_s = " + "9" * 400) is False

@@ -136,6 +136,8 @@ def decode_pose_json(buf: bytes) -> PoseMessage:
     t, frame, p, q = d["t_ns"], d["frame"], d["p"], d["q"]
     if not isinstance(t, int) or isinstance(t, bool):
         raise Reject("wrong_type", f"t_ns must be an integer (ns), got {type(t).__name__}")
+    if not -2**63 <= t < 2**63:         # JSON integers are unbounded: the time rule's float maths is not
+        raise Reject("out_of_range", "t_ns beyond a 64-bit integer")
     if not isinstance(frame, str):
         raise Reject("wrong_type", "frame must be a string")
     if frame not in ("body", "world"):
