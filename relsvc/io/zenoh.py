@@ -58,6 +58,12 @@ import zenoh
 
 log = logging.getLogger("relsvc.zenoh")
 MAX_PAYLOAD = 4096              # a pose is < 200 bytes; bigger is not a pose, don't parse it
+# zenoh's own limit on a message it reassembles for the daemon's session: anything bigger is
+# dropped inside zenoh, fragment by fragment, and never reaches a callback (nor the GIL). One
+# zenoh batch (64 KiB): poses and commands are < MAX_PAYLOAD. Only over a network link: shared
+# memory (zenoh's default between processes on one host) hands a whole buffer over unchecked,
+# so the daemon's session does not take part in it.
+RX_MAX_MESSAGE = 65536
 MAX_FRAME_ID = 255
 MAX_STREAMS = 64                # per-stream order kept for this many (key, frame id) pairs
 PENDING = 16                    # accepted poses kept for the loop between two ticks
@@ -141,6 +147,8 @@ def decode_pose_json(buf: bytes) -> PoseMessage:
     t, frame, p, q = d["t_ns"], d["frame"], d["p"], d["q"]
     if not isinstance(t, int) or isinstance(t, bool):
         raise Reject("wrong_type", f"t_ns must be an integer (ns), got {type(t).__name__}")
+    if not -2**63 <= t < 2**63:         # JSON integers are unbounded: the time rule's float maths is not
+        raise Reject("out_of_range", "t_ns beyond a 64-bit integer")
     if not isinstance(frame, str):
         raise Reject("wrong_type", "frame must be a string")
     if frame not in ("body", "world"):
@@ -388,6 +396,8 @@ def session_config(cfg: ZenohConfig) -> "zenoh.Config":
         if eps or not cfg.config_file:
             c.insert_json5(key, json.dumps(list(eps)))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
+    c.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE))
+    c.insert_json5("transport/shared_memory/enabled", "false")
     return c
 
 
@@ -577,6 +587,10 @@ class ZenohLink:
     # pose in (zenoh thread)
     def _on_pose(self, sample) -> None:
         try:
+            n = len(sample.payload)
+            if n > MAX_PAYLOAD:         # by its length: a big payload is never copied
+                self.poses._count("too_large", f"too_large: {n} bytes")
+                return
             buf = sample.payload.to_bytes()
             enc = str(sample.encoding)
             key = str(sample.key_expr)
@@ -634,14 +648,14 @@ class ZenohLink:
         t_rx = self._mono()
         req: dict = {}
         payload = query.payload
-        if payload is not None and len(payload.to_bytes()) > 0:
+        if payload is not None and len(payload) > 0:
+            if len(payload) > MAX_PAYLOAD:
+                return {"accepted": False, "error": f"request too large ({len(payload)} bytes)"}
             raw = payload.to_bytes()
-            if len(raw) > MAX_PAYLOAD:
-                return {"accepted": False, "error": f"request too large ({len(raw)} bytes)"}
             try:
                 req = json.loads(raw)
-            except ValueError as e:
-                return {"accepted": False, "error": f"request is not JSON: {e}"}
+            except (ValueError, RecursionError) as e:      # RecursionError: nested too deep
+                return {"accepted": False, "error": f"request is not JSON: {type(e).__name__}: {e}"}
             if not isinstance(req, dict):
                 return {"accepted": False, "error": "request must be a JSON object like {\"cmd\": \"engage\"}"}
         else:       # selector parameters: relsvc/cmd?cmd=reference;kind=hold
