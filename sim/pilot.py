@@ -128,8 +128,8 @@ def initial_gain(params: PilotParams) -> float:
     return float(min(max(g, _f32(0.1)), _f32(1.0)))
 
 
-def manual_control_channels(gain: float, thr_gain: float, x: int, y: int, z: int, r: int,
-                            s: int = 0, t: int = 0, *, quantize: bool = True,
+def manual_control_channels(gain: float, thr_gain: float, x: int | float, y: int | float, z: int | float,
+                            r: int | float, s: int | float = 0, t: int | float = 0, *, quantize: bool = True,
                             limits: bool = True) -> dict:
     """{channel: value} that one MANUAL_CONTROL sets (channels 1..6), exactly as ArduSub's
     transform_manual_control_to_rc_override: rpyScale = 0.4 gain, throttleScale =
@@ -238,11 +238,13 @@ class Pilot:
             self._early_change = self.update(self._next_read_s())
 
     # -- messages ----------------------------------------------------------------------------
-    def manual_control(self, now_s: float, sysid: int, target: int, x: int, y: int, z: int,
-                       r: int, s: int = 0, t: int = 0, buttons: int = 0) -> bool:
+    def manual_control(self, now_s: float, sysid: int, target: int, x: int | float, y: int | float,
+                       z: int | float, r: int | float, s: int | float = 0, t: int | float = 0,
+                       buttons: int = 0) -> bool:
         """A MANUAL_CONTROL from `sysid` addressed to `target`. Returns False (and counts it) if
         the sender is not accepted. enabled_extensions is ignored, as ArduSub does (s, t apply
-        always; MAVLink zero-fills them when absent)."""
+        always; MAVLink zero-fills them when absent). Floats only from the quantize=False
+        ablation, which sends the allocation's values unrounded."""
         q = self.params.quantize
         if q:
             x, y, z, r, s, t = (_check_int(n, v, -32768, 32767) for n, v in
