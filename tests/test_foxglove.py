@@ -157,8 +157,19 @@ def test_live_view_serves_the_logs_messages(live_dry_run):
         rec = by_seq[d["seq"]]
         assert d == rec.data and t == rec.log_time_ns   # the same record at the same time
     assert {d["seq"] % 5 for _, d in ticks} == {0}        # decimated to rate_hz, 20 of 100 Hz
+    tick_at = {r.log_time_ns: r.data for r in LogReader(m["log"]).messages("/relsvc/tick")}
+    refs = C.load(None).reference
     for t, d in tfs:
-        assert tf_log[(t, d["child_frame_id"])] == d
+        if (t, d["child_frame_id"]) in tf_log:
+            assert tf_log[(t, d["child_frame_id"])] == d
+            continue
+        # transforms go with the first tick 45 ms after the last ones: the log's ticks come
+        # every 10 ms, the live view's every 50 ms, so where a tick was late the two pick
+        # neighbouring ticks. Then the live one must be what the logged tick it was sent with
+        # gives, derived afresh.
+        derived = {msg["child_frame_id"]: msg for topic, msg in
+                   F.FoxgloveView(refs, 100.0).messages("/relsvc/tick", t, tick_at[t]) if topic == "/tf"}
+        assert derived[d["child_frame_id"]] == d
 
 
 def test_log_clock_maps_and_reports_a_step(tmp_path, monkeypatch):
