@@ -15,7 +15,6 @@ import argparse
 import dataclasses
 import hashlib
 import importlib.util
-import inspect
 import json
 import math
 import os
@@ -86,18 +85,13 @@ def missions(family, seed: int, n: int, *, chain: str, duration_s: float, contro
     return out
 
 
-def tune_supported() -> bool:
-    return "tune" in inspect.signature(_table1().run_table).parameters
-
-
 def run_mission(m: Mission) -> dict:
     """One mission: run_table on its draw. The record holds the draw, the result and (apart,
     since it is no result) the wall time."""
     table1 = _table1()
-    kw = {"tune": True} if m.tune else {}
     t0 = time.perf_counter()
     res = table1.run_table(m.chain, m.duration_s, plant=m.plant, obj=m.obj, sensing_seed=m.sensing_seed,
-                           controllers=m.controllers, **kw)
+                           controllers=m.controllers, tune=m.tune)
     wall = time.perf_counter() - t0
     for k in TIMING_KEYS:
         res.pop(k, None)
@@ -234,8 +228,6 @@ def run_campaign(family_path, n: int, *, seed: int = 0, controller: str = "both"
         raise CampaignError(f"--duration: expected a positive number of seconds, got {duration_s!r}")
     if workers is not None and workers <= 0:
         raise CampaignError(f"--workers: expected a positive integer, got {workers!r}")
-    if tune and not tune_supported():
-        raise CampaignError("--tune: this build's runner has no tune procedure yet (run_table(tune=...))")
     try:
         family = load_family(family_path)
         family_bytes = Path(family_path).read_bytes()

@@ -8,7 +8,7 @@ loop's on_tick. On the loop's thread, after every tick:
   logged as a reference event, which the replay applies;
 - while engaged, it gives the tuner the tick's error and the guard's scores, and the next
   tick the tuner's Mbar (the Service's Mbar_override, logged as StepInputs.Mbar);
-- once the tuner is done it disengages (the daemon sends neutral) and stops the loop; a
+- once the tuner is done it disengages (the daemon's hand-back sends neutral) and stops the loop; a
   failsafe or a disengage by anyone else ends the procedure without a result.
 """
 from __future__ import annotations
@@ -45,8 +45,7 @@ class TuneHook:
                       None if out.guard is None else out.guard.score)
             svc.Mbar_override = tuple(t.Mbar)
             if t.done:
-                svc._disengage(now, "tune procedure done")
-                svc._send(svc._neutral())       # ArduSub would hold our last command otherwise
+                svc._disengage(now, "tune procedure done")     # one neutral command, then quiet
                 svc.stop()
             return
         if self._was_engaged:

@@ -144,12 +144,3 @@ def test_cli_errors_are_one_line(args, key, tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and key in err and "Traceback" not in err
-
-
-def test_tune_is_refused_in_one_line_until_the_runner_has_it(tmp_path, capsys):
-    if campaign.tune_supported():
-        pytest.skip("the runner has its tune procedure")
-    from relsvc.cli import main
-    assert main(["campaign", "--family", str(FAMILY), "--missions", "1", "--tune", "--out", str(tmp_path)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "--tune" in err
