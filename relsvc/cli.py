@@ -1,4 +1,4 @@
-"""`relsvc run | sim | dry-run | config check | analyze | campaign | identify | replay | latetrace`."""
+"""`relsvc run | sim | dry-run | config check | analyze | campaign | identify | replay`."""
 from __future__ import annotations
 
 import argparse
@@ -98,7 +98,7 @@ def _cmd_run(a) -> int:
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
     try:
-        with os_thread_name("relsvc-loop"):     # this thread runs the loop (ps, top -H, latetrace)
+        with os_thread_name("relsvc-loop"):     # this thread runs the loop (ps, top -H, tools/latetrace.py)
             figures = service.run(duration_s=a.duration)
     finally:
         close()
@@ -324,8 +324,6 @@ def build_parser() -> argparse.ArgumentParser:
                    "they recommend (relsvc identify --help)", add_help=False)
     sub.add_parser("replay", help="replay a log through core.step, or what other gains would have "
                    "commanded (relsvc replay --help)", add_help=False)
-    sub.add_parser("latetrace", help="a dry run under the kernel's scheduler trace: who made each late tick "
-                   "late, this machine or the hypervisor (root; relsvc latetrace --help)", add_help=False)
     return ap
 
 
@@ -341,9 +339,6 @@ def main(argv=None) -> int:
     if argv and argv[0] == "identify":
         from relsvc.identify import main as identify_main
         return identify_main(argv[1:], prog="relsvc identify")
-    if argv and argv[0] == "latetrace":
-        from relsvc.schedtrace import main as latetrace_main
-        return latetrace_main(argv[1:], prog="relsvc latetrace")
     if argv and argv[0] == "replay":
         from relsvc.replay import main as replay_main
         return replay_main(argv[1:], prog="relsvc replay")

@@ -258,7 +258,7 @@ def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, rea
             if svc.mode == "ready" and pilot.engaged_at is not None and now - pilot.engaged_at > 0.5:
                 svc.stop()              # the pilot or a failsafe disengaged: the mission is over
         try:
-            with os_thread_name("relsvc-loop"):     # ps, top -H, latetrace
+            with os_thread_name("relsvc-loop"):     # ps, top -H, tools/latetrace.py
                 service.run(on_tick=on_tick)
         finally:
             normal_scheduling(cpus)     # the analysis below is no real-time work

@@ -1,7 +1,7 @@
 """Threads that carry their names to the operating system, and what the kernel says of them.
 
 CPython names its threads for Python only: top -H, ps -L, /proc/PID/task/*/comm, a kernel
-trace and so `relsvc latetrace` see every one of them as "python". A NamedThread also sets
+trace and so tools/latetrace.py see every one of them as "python". A NamedThread also sets
 the kernel's name of its thread (Linux prctl PR_SET_NAME, 15 bytes) when it starts, so that
 "who held the GIL" or "what ran on the loop's CPU" names the daemon's part."""
 from __future__ import annotations

@@ -75,6 +75,9 @@ else:
     r = replay({path!r})
     out = {{"ticks": r["ticks"]}}
 out["seconds"] = round(time.perf_counter() - t0, 2)
+ru = resource.getrusage(resource.RUSAGE_SELF)
+# CPU time as well as wall time: on a shared machine only the CPU time is linear in the work
+out["cpu_s"] = round(ru.ru_utime + ru.ru_stime, 2)
 out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 print(json.dumps(out))
 """

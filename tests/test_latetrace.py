@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from relsvc import schedtrace as S
+from tools import latetrace as S
 
 HEADER = """# tracer: nop
 #
@@ -214,7 +214,7 @@ def test_a_real_trace_of_a_sleeping_child():
 
 
 def test_command_line_on_a_recorded_log_and_trace(tmp_path, capsys):
-    """`relsvc latetrace --trace T --log L --tid N --json` on a real MCAP log (written by the
+    """`tools/latetrace.py --trace T --log L --tid N --json` on a real MCAP log (written by the
     Recorder, read back by the analysis loader) and a trace file."""
     import json
 
@@ -230,8 +230,7 @@ def test_command_line_on_a_recorded_log_and_trace(tmp_path, capsys):
     tr.write_text(HEADER + "\n".join([sw(1.011, 1, "python", LOOP, "S", "swapper/1", 0),
                                       wake(1.0319, 1, LOOP, 1),
                                       sw(1.0319, 1, "swapper/1", 0, "R", "python", LOOP, task="<idle>-0")]) + "\n")
-    from relsvc.cli import main
-    assert main(["latetrace", "--trace", str(tr), "--log", str(log), "--tid", str(LOOP), "--json"]) == 0
+    assert S.main(["--trace", str(tr), "--log", str(log), "--tid", str(LOOP), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["deadline_misses"] == 1 and out["misses_host"] == 1 and out["lost_events"] == 42
     (row,) = out["ticks"]
