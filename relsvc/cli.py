@@ -7,7 +7,7 @@ import logging
 import os
 import sys
 
-os.environ.setdefault("MAVLINK20", "1")     # before pymavlink is first imported (ardusub.md s. 9)
+os.environ.setdefault("MAVLINK20", "1")     # before pymavlink's first import (docs/ardusub.md section 9)
 # before numpy is first imported: the controller's matrices are 6x6 at most, an OpenBLAS worker
 # thread only competes with the loop (and would not inherit its scheduling: it starts at import)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

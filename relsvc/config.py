@@ -306,7 +306,7 @@ class MavlinkConfig:
 @dataclass(frozen=True)
 class ZenohConfig:
     # a zenoh JSON5 configuration (TLS / mTLS, user-password authentication, access control:
-    # config/zenoh/, README "On the real vehicle") the session starts from; the keys below are
+    # config/zenoh/, docs/security.md) the session starts from; the keys below are
     # applied over it: mode and multicast_scouting always, connect and listen when not empty.
     # "": none (zenoh's defaults). Read when the session opens, relative to the working directory.
     config_file: str = string("", nonempty=False)

@@ -81,7 +81,7 @@ class Identification:
     lag_cost: tuple = field(repr=False, default=())   # mean unexplained share per grid lag
 
     def to_json(self) -> dict:
-        """The issue's keys first (M_eff, M_eff_rel_ci, thrust_lag_s, Mbar, theorem1_margin),
+        """The keys a user pastes from first (M_eff, M_eff_rel_ci, thrust_lag_s, Mbar, theorem1_margin),
         then the figures behind them; JSON null where an axis was not identified."""
         return {"M_eff": _list(self.M_eff), "M_eff_rel_ci": _list(self.M_eff_rel_ci),
                 "thrust_lag_s": self.thrust_lag_s, "Mbar": _list(self.Mbar),

@@ -3,8 +3,8 @@ Robotics T200 thrust table (relsvc/data/t200_thrust_kgf.csv, the published data,
 
 Both sides use these: the daemon's allocation (relsvc.core.allocation, the controller's model of
 ArduSub's chain) and the simulated vehicle (sim/thrusters.py, written independently of that
-model so that comparing the two in tests means something). Sources: ../shared/reference/
-bluerov2.md section 2 and ardusub.md section 3.
+model so that comparing the two in tests means something). Sources: docs/bluerov2.md
+section 2 and docs/ardusub.md section 3.
 """
 from __future__ import annotations
 
@@ -31,9 +31,9 @@ def thruster_layout(frame: int) -> tuple[tuple, tuple]:
     rear-left; M1 pushes (-1, 1)/sqrt2 (so it helps forward when reversed), M2 (-1, -1),
     M3 (1, 1), M4 (1, -1); verticals push down (+z) so that throttle factor -1 lifts; on the Heavy
     M5..M8 are front-starboard, front-port, rear-starboard, rear-port (roll factor +1 to starboard,
-    pitch factor -1 in front). Positions: Heavy from von Benzon's geometry (bluerov2.md 2a) made
-    exactly symmetric (the 1 mm asymmetries there come from rounding the angles); the standard
-    frame from the uuv_simulator TAM origins converted to FRD (bluerov2.md 2b).
+    pitch factor -1 in front). Positions: Heavy from von Benzon's geometry (docs/bluerov2.md 2a)
+    made exactly symmetric (the 1 mm asymmetries there come from rounding the angles); the standard
+    frame from the uuv_simulator TAM origins converted to FRD (docs/bluerov2.md 2b).
     """
     h_dirs = ((-_S2, _S2, 0.0), (-_S2, -_S2, 0.0), (_S2, _S2, 0.0), (_S2, -_S2, 0.0))
     down = (0.0, 0.0, 1.0)

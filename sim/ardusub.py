@@ -1,6 +1,6 @@
 """A simulated ArduSub vehicle on the wire: the plant, the actuation chain and the sensing
 models behind a MAVLink 2 endpoint that behaves like ArduSub SITL as observed
-(../shared/reference/ardusub.md, section 8 above all; sections 1-5 where 8 is silent).
+(docs/ardusub.md, section 8 above all; sections 1-5 where 8 is silent).
 
 What it does, and where each behaviour comes from:
 - Listens where SITL's SERIAL0 does, tcp:127.0.0.1:5760 (sec. 4), so one daemon configuration

@@ -2,7 +2,7 @@
 RC_CHANNELS_OVERRIDE become RC overrides, the RC channels are read at 50 Hz, MANUAL mode turns
 them into the motor library's inputs, and the pilot-input failsafe goes neutral and disarms.
 
-Facts: ../shared/reference/ardusub.md sections 1, 2 and 8 (8 was observed on ArduSub
+Facts: docs/ardusub.md sections 1, 2 and 8 (8 was observed on ArduSub
 4.7.0-dev SITL and wins where they differ):
 - ArduSub/joystick.cpp transform_manual_control_to_rc_override, computed in 32-bit floats and
   cast to int16 (truncation toward zero: at gain 0.5, x=333 gives 1566; at gain 1, x=-333 gives
@@ -33,7 +33,7 @@ def r32(x: float) -> float:
     53 >= 2*24 + 2); plain floats are several times faster than numpy scalars."""
     return _S32.unpack(_S32.pack(x))[0]
 
-# RC channel map (ArduSub/radio.cpp init_rc_in; ardusub.md section 2), 1-based
+# RC channel map (ArduSub/radio.cpp init_rc_in; docs/ardusub.md section 2), 1-based
 CH_PITCH, CH_ROLL, CH_THROTTLE, CH_YAW, CH_FORWARD, CH_LATERAL = 1, 2, 3, 4, 5, 6
 CH_CAM_PAN, CH_CAM_TILT = 7, 8
 NUM_RC_CHANNELS = 16

@@ -23,7 +23,7 @@ from .vehicle import Plant, VehicleParams
 
 @dataclass(frozen=True)
 class Scenario:
-    """The paper's Section 4 scenario (see README for which choices are ours)."""
+    """The paper's Section 4 scenario (docs/control.md says which choices are ours)."""
     duration_s: float = 120.0
     control_dt_s: float = 0.01
     plant_dt_s: float = 0.0025

@@ -5,15 +5,15 @@ instants the simulator chooses, and answers with relsvc.core.samples types, exac
 daemon's MAVLink and zenoh decoders produce. So the estimator cannot tell the simulator from
 the vehicle.
 
-Vehicle telemetry (ArduSub, ../shared/reference/ardusub.md section 5 and 8):
+Vehicle telemetry (ArduSub, docs/ardusub.md sections 5 and 8):
 - ATTITUDE (Euler angles + body rates) or ATTITUDE_QUATERNION (quaternion + body rates), and
   LOCAL_POSITION_NED (position and velocity in W), stamped with time_boot_ms (integer
   milliseconds, truncated as the autopilot's counter is) and carried as float32 fields.
 - Each channel = truth + slow bias + white noise. The bias is a first-order Gauss-Markov
   process (stationary std `*_bias_*`, correlation time `bias_tau_s`), the white noise is drawn
-  per sample. The defaults are issue 4's (attitude 0.2 deg, rates 0.5 deg/s, velocity
-  0.02 m/s, position 0.05 m) for both the white part and the bias's stationary std: the issue
-  gives one figure per channel and the larger reading is the harder test for the estimator.
+  per sample. The defaults (attitude 0.2 deg, rates 0.5 deg/s, velocity 0.02 m/s, position
+  0.05 m; docs/control.md, "Sensing and estimation") serve for both the white part and the
+  bias's stationary std: one figure per channel, and the larger reading is the harder test.
 - Samples are due every 1 / rate_hz s and are taken at the first simulator instant at or after
   the due time (the offline loop runs at 100 Hz, so 50 Hz is exact).
 
@@ -21,8 +21,8 @@ Object pose (a camera or sonar recognition module):
 - pose of {C} in {B} (default: the camera is fixed to the body) or in {W}, 15 Hz, measured at
   `t`, delivered `latency_s` later (t_rx), position noise 0.01 m per axis, attitude noise
   0.5 deg per axis (a small rotation applied on the left), 2 % of samples dropped at random
-  and loss bursts (Poisson starts, `burst_rate_per_s`, uniform length in `burst_len_s`). The
-  issue says "occasional"; the default is one burst every 45 s on average, 0.2-0.6 s long
+  and loss bursts (Poisson starts, `burst_rate_per_s`, uniform length in `burst_len_s`). Bursts
+  are meant to be occasional: the default is one every 45 s on average, 0.2-0.6 s long
   (a brief occlusion). Longer ones are a setting away; 1 s gaps are in the estimator's tests,
   and with one every 30 s of 0.3-1.0 s the sensing-chain RMSE rose from ~20 / 21 / 28 mm to
   ~24 / 32 / 33 mm: coasting at 5 m from the object's centre with a 0.04 rad/s rate error.

@@ -4,8 +4,8 @@ variants, a quadratic curve and another dead band, sim/plant.py) and the
 thruster layout of the BlueROV2 (FRAME_CONFIG 1, SUB_FRAME_VECTORED, 6 thrusters) and the
 BlueROV2 Heavy (FRAME_CONFIG 2, SUB_FRAME_VECTORED_6DOF, 8 thrusters).
 
-Facts: ../shared/reference/ardusub.md sections 3 and 8 (8 was observed on a real SITL and wins),
-../shared/reference/bluerov2.md section 2, relsvc/data/t200_thrust_kgf.csv (the published table).
+Facts: docs/ardusub.md sections 3 and 8 (8 was observed on a real SITL and wins),
+docs/bluerov2.md section 2, relsvc/data/t200_thrust_kgf.csv (the published table).
 
 The mixer computes in 32-bit floats and truncates PWMs toward zero, as ArduSub does (section 8:
 "a saturated 6DOF output gives 1366, not 1367"). This module is written independently of
@@ -28,7 +28,7 @@ from relsvc.thrusters import (FRAME_VECTORED, FRAME_VECTORED_6DOF, KGF_TO_N, T20
                               t200_curve_at, thruster_layout)
 
 # AP_Motors6DOF::setup_motors factor tables (roll, pitch, yaw, throttle, forward, lateral),
-# ardusub.md section 3; motor n is row n-1.
+# docs/ardusub.md section 3; motor n is row n-1.
 _H = ((0.0, 0.0, 1.0, 0.0, -1.0, 1.0),
       (0.0, 0.0, -1.0, 0.0, -1.0, -1.0),
       (0.0, 0.0, -1.0, 0.0, 1.0, 1.0),
@@ -249,7 +249,7 @@ class Motors6DOF:
 @dataclass
 class ThrusterBank:
     """Each thruster's thrust follows its static curve through a first-order lag
-    (dF/dt = (F_static(pwm) - F) / lag_s; bluerov2.md 2c: von Benzon's dominant time constant
+    (dF/dt = (F_static(pwm) - F) / lag_s; docs/bluerov2.md 2c: von Benzon's dominant time constant
     is about 0.076 s, so 0.08 s by default; 0 means no lag). Mutable: the simulator owns it."""
     curve: "T200 | QuadraticThruster"     # each thruster's static thrust(pwm)
     positions: tuple

@@ -1,5 +1,5 @@
 """Fossen 6-DOF model of the BlueROV2 with the Wu (2018) parameters
-(../shared/reference/bluerov2.md, section 1a), integrated with RK4.
+(docs/bluerov2.md, section 1a), integrated with RK4.
 
     M_RB nu_dot + C_RB(nu) nu + M_A nu_r_dot + C_A(nu_r) nu_r + D(nu_r) nu_r + g(eta) = tau
 

@@ -80,7 +80,7 @@ PUBLISHED_12V = {1900: 3.71, 1100: -2.90, 1600: 0.39, 1700: 1.28, 1400: -0.32, 1
 @pytest.mark.parametrize("volts,points,band", [(16.0, PUBLISHED_16V, (1472, 1528)),
                                                (12.0, PUBLISHED_12V, (1464, 1536))])
 def test_t200_against_published_points(volts, points, band):
-    # bluerov2.md 2c (extracted from Blue Robotics' t200_force_plot.js)
+    # docs/bluerov2.md 2c (extracted from Blue Robotics' t200_force_plot.js)
     t = T200.at_voltage(volts)
     for pwm, kgf in points.items():
         assert t.thrust(pwm) == pytest.approx(kgf * KGF_TO_N, abs=1e-9)

@@ -1,4 +1,4 @@
-"""sim/pilot.py against ArduSub's pilot-input rules (ardusub.md sections 1, 2 and 8): values
+"""sim/pilot.py against ArduSub's pilot-input rules (docs/ardusub.md sections 1, 2 and 8): values
 observed on a real SITL, hand-computed float32 results, override special values, the 50 Hz
 read, the failsafe timing, sender acceptance."""
 import pytest

@@ -1,7 +1,7 @@
 """sim/ardusub.py on the wire, against real pymavlink peers and relsvc.io.mavlink on 127.0.0.1.
 
 Each test starts its own simulated vehicle on a free port (listen on port 0) and stops it.
-What ArduSub does is in ../shared/reference/ardusub.md (section 8 observed on SITL).
+What ArduSub does is in docs/ardusub.md (section 8 observed on SITL).
 """
 import os
 import signal

@@ -22,7 +22,7 @@ AXES = ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")
 
 class Commanded:
     """Gives the TDC the wrench asked of the allocation (after saturation) as tau(t-L) instead
-    of the one the chain produces (what equations.md warns against)."""
+    of the one the chain produces (what docs/equations.md section 6 warns against)."""
 
     def __init__(self, alloc):
         self.alloc = alloc

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Hostile inputs at every decoder of what the daemon reads from others (issue 19, item 7).
+"""Hostile inputs at every decoder of what the daemon reads from others (docs/fuzz.md).
 
     tools/fuzz.py --count N [--seed S] [--json] [--only NAME ...]
 

@@ -31,8 +31,8 @@ ESTIMATORS = ("kf", "kf4", "wave", "poly", "raw")
 def estimator_for(chain: str, kind: str):
     """The estimator for a sensed chain (None: the controller sees the truth). The twist
     filter predicts with the nominal vehicle's rigid-body + added-mass diagonal (what a
-    config's vehicle model gives the daemon: the controller is never told the plant's); the
-    issue's raw mode is newest samples, differences."""
+    config's vehicle model gives the daemon: the controller is never told the plant's); "raw"
+    is the newest samples, differenced by the TDC (docs/control.md)."""
     if chain not in SENSED_CHAINS:
         return None
     from relsvc.core.estimator import EstimatorParams

@@ -1,6 +1,6 @@
 #!/bin/sh
 # A private CA and one certificate per identity of a tether network, for zenoh's mutual TLS
-# (config/zenoh/*.json5; README, "On the real vehicle"):
+# (config/zenoh/*.json5; docs/security.md):
 #   relsvc-vehicle      the daemon on the companion computer (it listens)
 #   relsvc-operator     the operator's station: the only one whose commands are obeyed
 #   relsvc-recognition  the recognition module: the only one whose poses are used

@@ -1,9 +1,9 @@
 """The controller's side of actuation on an ArduSub vehicle in MANUAL mode: desired wrench in
 {B} -> MANUAL_CONTROL (x, y, z, r, s, t) integers (and the equivalent RC override PWMs), and the
 forward model of what those commands really produce, which the TDC uses as tau(t-L)
-(equations.md: "tau(t-L) must be the wrench the thrusters really produced").
+(docs/equations.md section 6: "tau(t-L) must be the wrench the thrusters really produced").
 
-The chain modelled (../shared/reference/ardusub.md sections 1-3 and 8, bluerov2.md section 2):
+The chain modelled (docs/actuation.md; docs/ardusub.md sections 1-3 and 8, docs/bluerov2.md 2):
   MANUAL_CONTROL -> RC channel = trunc(x * 0.4 gain + 1500) (float32), clamped 1100..1900
   -> read at 50 Hz -> norm = (pwm - 1500) / 400 -> AP_Motors6DOF mixing (factor tables,
   6DOF normalisation or vectored clipping with the forward/vertical coupling limit,
@@ -52,13 +52,13 @@ THR: Final = 3
 FWD: Final = 4
 LAT: Final = 5
 PILOT_AXES = ("roll", "pitch", "yaw", "throttle", "forward", "lateral")
-# RC channel (1-based) of each pilot input (ArduSub radio.cpp; ardusub.md section 2)
+# RC channel (1-based) of each pilot input (ArduSub radio.cpp; docs/ardusub.md section 2)
 CHANNEL_OF = (2, 1, 4, 3, 5, 6)
 
 FRAME_VECTORED: Final = 1          # FRAME_CONFIG 1, SUB_FRAME_VECTORED: BlueROV2, 6 thrusters
 FRAME_VECTORED_6DOF: Final = 2     # FRAME_CONFIG 2, SUB_FRAME_VECTORED_6DOF: BlueROV2 Heavy, 8 thrusters
 
-# AP_Motors6DOF factor tables (roll, pitch, yaw, throttle, forward, lateral), ardusub.md s. 3
+# AP_Motors6DOF factor tables (roll, pitch, yaw, throttle, forward, lateral), docs/ardusub.md s. 3
 _HZ = ((0, 0, 1, 0, -1, 1), (0, 0, -1, 0, -1, -1), (0, 0, -1, 0, 1, 1), (0, 0, 1, 0, 1, -1))
 MIX_FACTORS = {
     FRAME_VECTORED: _HZ + ((1, 0, 0, -1, 0, 0), (-1, 0, 0, -1, 0, 0)),
@@ -351,7 +351,7 @@ class Allocation:
 
     def manual_tables(self, gain: float) -> ManualTables:
         """The MANUAL_CONTROL values that produce each channel value at this pilot gain,
-        computed the way ArduSub computes them (float32, truncation; ardusub.md s. 1 and 8)."""
+        computed the way ArduSub computes them (float32, truncation; docs/ardusub.md s. 1, 8)."""
         if not 0.1 <= gain <= 1.0:
             raise ValueError(f"pilot gain must be within 0.1..1.0, got {gain}")
         g32 = float(_F32(gain))
@@ -995,7 +995,7 @@ class Allocation:
         without bound; where the TDE's margin lives, tens of rad/s, the gain stays small).
         y follows the target after saturation, not the raw request, so a saturated stretch
         leaves no lead behind it. tau_applied stays the prediction of what is really
-        delivered, lead included (equations.md: tau(t-L) is the wrench produced)."""
+        delivered, lead included (docs/equations.md section 6: tau(t-L) is the wrench produced)."""
         if pilot_gain is not None and self.command_mode == "manual_control" and \
                 (state.tables is None or pilot_gain != state.tables.gain):
             state = _replace(state, self.manual_tables(float(pilot_gain)))

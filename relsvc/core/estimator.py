@@ -162,7 +162,7 @@ class EstimatorParams:
     object_model: str = "wave"          # "wave" | "kf" | "kf4" | "poly" | "raw"
     L: float = 0.01                     # control period (= TdcGains.L) [s]
     # the inertia the twist filter predicts with (diagonal, 6: rigid body + added mass). The
-    # default is the BlueROV2 Heavy of Wu 2018 (shared/reference/bluerov2.md 1a: m 11.5 kg,
+    # default is the BlueROV2 Heavy of Wu 2018 (docs/bluerov2.md section 1a: m 11.5 kg,
     # I 0.16 kg m^2, added mass 5.5/12.7/14.57 kg, 0.12 kg m^2); None: the law's Mbar, which
     # the module docstring shows to be far too small for this filter.
     model_inertia: Sequence[float] | None = (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)

@@ -1,6 +1,6 @@
 """Lemma 1 of the paper: the vehicle's motion expressed in the moving object frame {C}.
 
-Equation numbers are the paper's, with the signs of ../shared/design/equations.md.
+Equation numbers are the paper's, with the signs of docs/equations.md (sections 2-4).
 Symbols: P = C_P_B/C (B's origin in C), R_CB, J = blkdiag(R_CB, R_CB), zeta, Cnu.
 
 The equations are written once, on plain floats (3-tuples, row-major 9-tuples: see so3.py),

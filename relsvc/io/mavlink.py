@@ -1,14 +1,14 @@
 """The daemon's MAVLink link to ArduSub: telemetry in, pilot input out.
 
-Decode and encode only, no control math (architecture.md). One I/O thread per link reads the
-transport, decodes with pymavlink's MAVLink 2 codec, stores the newest sample of each kind and
-does the protocol's housekeeping (1 Hz HEARTBEAT, message-interval requests with their
-COMMAND_ACKs, reconnects, the "is ArduSub ignoring us" check). The 100 Hz loop reads the newest
-samples as plain attributes (one reference assignment each, atomic under the GIL) and sends
-commands through non-blocking writes: a write that would block is dropped and counted, never
-waited for.
+Decode and encode only, no control math (that is relsvc/core's; tests/test_layering.py). One I/O
+thread per link reads the transport, decodes with pymavlink's MAVLink 2 codec, stores the newest
+sample of each kind and does the protocol's housekeeping (1 Hz HEARTBEAT, message-interval
+requests with their COMMAND_ACKs, reconnects, the "is ArduSub ignoring us" check). The 100 Hz
+loop reads the newest samples as plain attributes (one reference assignment each, atomic under
+the GIL) and sends commands through non-blocking writes: a write that would block is dropped and
+counted, never waited for.
 
-Facts from ../shared/reference/ardusub.md:
+Facts from docs/ardusub.md:
 - sec. 5 / 8: ArduSub's HEARTBEAT is type 12 (SUBMARINE), autopilot 3 (ARDUPILOTMEGA),
   component 1; base_mode bit 128 is "armed"; custom_mode is the mode number.
 - sec. 8: SET_MESSAGE_INTERVAL is accepted for ATTITUDE, ATTITUDE_QUATERNION,
