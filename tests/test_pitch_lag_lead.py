@@ -3,7 +3,7 @@ vehicle's side (sim/thrusters.py and sim/pilot.py, written independently): on sl
 wrench the simulated chain really delivers follows the request instead of lagging it by the
 0.08 s thrust lag; request noise is amplified by at most the designed 1 + lag / tau_f = 1.5;
 the lead never cuts a request the static inverse could meet; and closed loop it is what brings
-the full chain's pitch under issue 4's 1 deg (1.11 deg without it), also when the vehicle's
+the full chain's pitch under 1 deg (docs/control.md: 1.11 deg without it), also when the vehicle's
 real lag is half the modelled one."""
 import dataclasses
 

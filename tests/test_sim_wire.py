@@ -413,7 +413,7 @@ def test_noise_option_uses_the_sensor_models(make_sim):
         e = np.array(errs)
         assert len(e) > 20
         print(f"\nposition error with noise: std {e.std(axis=0)} m, mean {e.mean(axis=0)} m")
-        # issue 4's defaults: 0.05 m white + 0.05 m bias per axis
+        # sim/sensors.py's defaults: 0.05 m white + 0.05 m bias per axis
         assert 0.01 < np.sqrt((e ** 2).mean()) < 0.3
 
 
