@@ -130,7 +130,6 @@ class SimConfig:
     compid: int = 1
     gcs_sysid: int = 255            # SYSID_MYGCS / MAV_GCS_SYSID
     gcs_sysid_hi: int = 0           # MAV_GCS_SYSID_HI (4.7): > gcs_sysid makes the GCS ids a range
-    js_gain_default: float = 0.5    # JS_GAIN_DEFAULT: the PilotGain at boot
     js_thr_gain: float = 1.0        # JS_THR_GAIN
     fs_pilot_input: int = 2         # FS_PILOT_INPUT: 0 off, 1 warn, 2 disarm
     fs_pilot_timeout_s: float = 3.0  # FS_PILOT_TIMEOUT
@@ -302,7 +301,7 @@ class SimArduSub:
         # ArduSub's pilot-input rules, RC channels and failsafe (sim/pilot.py); no RC receiver,
         # as on a tethered ROV (sec. 8, SIM_RC_FAIL=1)
         self.pilot = Pilot(PilotParams(sysid_thismav=c.sysid, gcs_sysid=c.gcs_sysid,
-                                       js_gain_default=c.js_gain_default, js_thr_gain=c.js_thr_gain,
+                                       js_gain_default=c.plant.js_gain_default, js_thr_gain=c.js_thr_gain,
                                        fs_pilot_input=c.fs_pilot_input, fs_pilot_timeout_s=c.fs_pilot_timeout_s,
                                        gcs_sysid_hi=c.gcs_sysid_hi, rc_override_time_s=c.rc_override_time_s,
                                        rc_receiver=False))
@@ -643,7 +642,7 @@ class SimArduSub:
         return [("MAV_SYSID", c.sysid, i16), ("MAV_GCS_SYSID", c.gcs_sysid, i16),
                 ("MAV_GCS_SYSID_HI", c.gcs_sysid_hi, i16),
                 ("FRAME_CONFIG", 2 if c.frame == "vectored_6dof" else 1, i8),
-                ("JS_GAIN_DEFAULT", c.js_gain_default, f32), ("JS_THR_GAIN", c.js_thr_gain, f32),
+                ("JS_GAIN_DEFAULT", c.plant.js_gain_default, f32), ("JS_THR_GAIN", c.js_thr_gain, f32),
                 ("FS_PILOT_INPUT", c.fs_pilot_input, i8), ("FS_PILOT_TIMEOUT", c.fs_pilot_timeout_s, f32),
                 ("RC_OVERRIDE_TIME", c.rc_override_time_s, f32)]
 
@@ -994,7 +993,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(config/plants/, docs/plants.md); default the BlueROV2 Heavy")
     ap.add_argument("--plant-draw", metavar="SEED:INDEX",
                     help="with a family file as --plant: its plant INDEX drawn with SEED")
-    ap.add_argument("--gain", type=float, default=d.js_gain_default, help="JS_GAIN_DEFAULT (PilotGain at boot)")
+    ap.add_argument("--gain", type=float, default=None,
+                    help="JS_GAIN_DEFAULT (PilotGain at boot; default the plant's js_gain_default, 0.5)")
     ap.add_argument("--fs-pilot-input", type=int, choices=(0, 1, 2), default=d.fs_pilot_input)
     ap.add_argument("--fs-pilot-timeout", type=float, default=d.fs_pilot_timeout_s)
     ap.add_argument("--noise", action="store_true", help="telemetry and object pose through sim/sensors.py")
@@ -1019,6 +1019,8 @@ def plant_from_args(args) -> PlantSpec:
     """--plant [--plant-draw] and --frame: a --frame alone is the default plant on that frame;
     with a plant it must agree with the plant's."""
     plant = resolve_plant(args.plant, args.plant_draw)
+    if args.gain is not None:
+        plant = replace(plant, js_gain_default=args.gain)
     if args.frame is None or args.frame == plant.frame:
         return plant
     if args.plant is not None:
@@ -1029,7 +1031,6 @@ def plant_from_args(args) -> PlantSpec:
 def config_from_args(args) -> SimConfig:
     return SimConfig(listen=tuple(args.listen) if args.listen else SimConfig().listen, sysid=args.sysid,
                      gcs_sysid=args.gcs_sysid, gcs_sysid_hi=args.gcs_sysid_hi, plant=plant_from_args(args),
-                     js_gain_default=args.gain,
                      fs_pilot_input=args.fs_pilot_input, fs_pilot_timeout_s=args.fs_pilot_timeout,
                      noise=args.noise, seed=args.seed, hold_until_thrust=args.hold_until_thrust,
                      freeze_until_thrust=args.freeze_until_thrust,

@@ -64,6 +64,9 @@ class PlantSpec:
     dead_zone_us: float = _dead_zone(28.0)
     thrust_lag_s: float = num(0.08, min=0.0, max=1.0)               # first order; 0: none
     current_W_mps: tuple = vector(current_toward(0.2, 45.0), 3)     # water velocity in W (NED)
+    # the simulated autopilot's JS_GAIN_DEFAULT (its PilotGain at boot): MANUAL_CONTROL's full
+    # stick is this share of the thrusters' range (ArduSub's default 0.5; docs/ardusub.md sec. 1)
+    js_gain_default: float = num(0.5, min=0.1, max=1.0)
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -85,7 +88,7 @@ class PlantSpec:
                 dz = None
         return ChainSpec(frame=FRAMES[self.frame], voltage=self.battery_voltage_v, lag_s=self.thrust_lag_s,
                          thrust_curve=self.thrust_curve, max_thrust_N=self.max_thrust_N, dead_zone_us=dz,
-                         command_mode=command_mode, **switches)
+                         pilot_gain=self.js_gain_default, command_mode=command_mode, **switches)
 
     def to_dict(self) -> dict:
         """The `[plant]` table: plain TOML/JSON values (lists for vectors)."""
@@ -108,7 +111,7 @@ class PlantSpec:
         return (f"{self.frame}, m {self.m:.2f} kg, net buoyancy {self.B - self.W:+.2f} N, r_g z {self.r_g[2]:.3f} m, "
                 f"authority [{', '.join(f'{a:.2f}' for a in self.authority)}], {curve}, dead zone "
                 f"{self.dead_zone_us:.1f} us, lag {self.thrust_lag_s:.3f} s, current {math.hypot(cur[0], cur[1]):.2f} m/s "
-                f"toward {math.degrees(math.atan2(cur[1], cur[0])) % 360:.0f} deg")
+                f"toward {math.degrees(math.atan2(cur[1], cur[0])) % 360:.0f} deg, JS gain {self.js_gain_default:g}")
 
 
 PLANT_KEYS = tuple(f.name for f in dataclasses.fields(PlantSpec))

@@ -36,6 +36,9 @@ class Scenario:
     actuators: Any = None   # None: ideal actuation; thrusters.ChainSpec: pilot input -> mixing -> T200s
     # the body wrench acting on the plant is authority * the actuation's (per axis X Y Z K M N)
     authority: tuple = (1.0,) * 6
+    # the controller is told the pilot gain in force (ArduSub's PilotGain, as the daemon's
+    # vehicle.pilot_gain_policy "read" passes it on); False: it assumes its configured one
+    pilot_gain_read: bool = True
 
     @staticmethod
     def of_plant(plant: PlantSpec, *, actuated: bool, command_mode: str = "manual_control",
@@ -87,11 +90,13 @@ def run(scenario: Scenario, params: StepParams, tuner=None) -> RunLog:
     est_rows = []
     nu_last = None
     chain = None
+    gain = None
     if sc.actuators is not None:
         from .thrusters import build_chain
         if params.actuation is None:
             raise ValueError("an actuator-chain scenario needs StepParams.actuation (an Allocation)")
         chain = build_chain(sc.actuators, sc.plant_dt_s)
+        gain = float(sc.actuators.pilot_gain) if sc.pilot_gain_read else None
         n_sub = max(1, int(round(dt / sc.plant_dt_s)))
         h_sub = dt / n_sub
         sat = []
@@ -108,11 +113,12 @@ def run(scenario: Scenario, params: StepParams, tuner=None) -> RunLog:
         veh = VehicleState(plant.p_WB, plant.R_WB, plant.nu)
         Mbar = None if tuner is None else tuple(tuner.Mbar)
         if sensors is None:
-            state, o = step(params, state, StepInputs(t, veh, obj, Mbar=Mbar))
+            state, o = step(params, state, StepInputs(t, veh, obj, Mbar=Mbar, pilot_gain=gain))
             P, R_CB = o.rel.P, o.rel.R_CB
         else:
             att, pos, poses = sensors.step(t, veh.p_WB, veh.R_WB, veh.nu, obj.p_WC, obj.R_WC)
-            state, o = step(params, state, StepInputs(t, t=t, attitude=att, position=pos, poses=poses, Mbar=Mbar))
+            state, o = step(params, state, StepInputs(t, t=t, attitude=att, position=pos, poses=poses, Mbar=Mbar,
+                                                      pilot_gain=gain))
             # errors always against the TRUE object and vehicle, never the estimate
             R_CW = obj.R_WC.T
             P, R_CB = R_CW @ (veh.p_WB - obj.p_WC), R_CW @ veh.R_WB

@@ -116,6 +116,7 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
     command = "manual_control" if cfg is None else cfg.mavlink.command
     sc = Scenario.of_plant(world, actuated=chain in ACTUATED_CHAINS, command_mode=command,
                            duration_s=duration_s, control_dt_s=dt, sensing=sensing,
+                           pilot_gain_read=cfg is None or cfg.vehicle.pilot_gain_policy == "read",
                            **({} if obj is None else {"obj": obj}))
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
     if tune:
