@@ -267,7 +267,9 @@ def test_family_draws_are_reproducible_and_independent_of_other_indices():
 def test_family_draws_cover_the_promised_ranges():
     fam = load_family(FAMILY)
     nom = fam.nominal
-    assert nom == PlantSpec() and set(dict(fam.ranges)) == set(FAMILY_KEYS)
+    # the nominal Heavy, set up with the full joystick range (JS_GAIN_DEFAULT 1) as the README asks
+    assert nom == dataclasses.replace(PlantSpec(), js_gain_default=1.0) and set(dict(fam.ranges)) == set(FAMILY_KEYS)
+    assert all(fam.draw(1, i).js_gain_default == 1.0 for i in range(3))
     draws = [fam.draw(1, i) for i in range(200)]
     auth = np.array([p.authority for p in draws])
     assert auth.min() >= 0.33 and auth.max() <= 3.0

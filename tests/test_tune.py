@@ -180,3 +180,37 @@ def test_the_tune_procedure_flies_through_the_daemon_and_replays(tmp_path):
         r.close()
     res = replay(r.log_path)
     assert res["ticks"] > 100 and res["max_abs_diff"] == 0.0 and res["first_mismatch_tick"] is None, res
+
+
+def test_offline_tune_identifies_a_weak_vehicle_then_flies_it():
+    """A vehicle whose thrusters move it at 0.35 of the model's authority on every axis (M_eff
+    = M / 0.35): the configured Mbar and the estimator's model inertia are both the model's.
+    The tune's identification flight finds M_eff (within 25 % of the truth on every axis it
+    identifies), the estimator predicts with it, Remark 5 raises the scaled Mbar, and the
+    mission flies within 3x the nominal vehicle's error; untuned it does not."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    import table1
+    from sim.plant import PlantSpec
+    weak = replace(PlantSpec(), authority=(0.35,) * 6, js_gain_default=1.0)
+
+    def rmse(res):
+        return res["controllers"]["proposed"]["rmse_after_10s"]
+    nominal = rmse(table1.run_table("full", 25.0, plant=replace(PlantSpec(), js_gain_default=1.0),
+                                    controllers=("proposed",)))
+    untuned = rmse(table1.run_table("full", 25.0, plant=weak, controllers=("proposed",)))
+    res = table1.run_table("full", 25.0, plant=weak, controllers=("proposed",), tune=True)
+    ident = res["tune"]["identify"]
+    truth = [v / 0.35 for v in (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)]
+    found = [(m, t) for m, t in zip(ident["M_eff"], truth) if m is not None]
+    assert len(found) >= 4, ident
+    assert all(abs(m / t - 1) < 0.25 for m, t in found), (ident["M_eff"], truth)
+    configured = (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)             # [model] M, the estimator's until then
+    assert ident["model_inertia"] == [c if m is None else m for m, c in zip(ident["M_eff"], configured)]
+    got = rmse(res)
+    assert res["controllers"]["proposed"].get("diverged_s") is None
+    for axis, v in got.items():
+        assert v <= 3 * nominal[axis], (axis, got, nominal)
+    assert max(untuned[a] / nominal[a] for a in untuned) > 3, untuned
+    assert res["controllers"]["proposed"]["saturated_after_10s"] < 0.05

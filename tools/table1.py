@@ -92,6 +92,53 @@ def controller_params(chain: str, estimator: str | None, cfg=None) -> tuple[Step
     return p, 1.0 / cfg.controller.rate_hz
 
 
+IDENTIFY_S = 30.0        # the tune's identification flight, within its 3 minutes
+
+
+def tune_on_plant(sc, params: StepParams, cfg=None):
+    """`relsvc tune`'s procedure offline, on the scenario's vehicle: an identification flight
+    (IDENTIFY_S keeping station with the `excite` reference at the tuner's starting Mbar, 10 %
+    of the configured), then relsvc.identify on its log gives M_eff per axis. The estimator's
+    twist filter then predicts with M_eff instead of the configured [model] M, and the
+    configured Mbar is scaled by M_eff / M before Remark 5 raises it from 10 %: both were
+    chosen for the model vehicle, and a vehicle whose thrusters move it 3x harder or weaker
+    needs them 3x smaller or larger (docs/tune.md). An axis identify cannot tell keeps the
+    configured values. Returns (the done Tuner, StepParams with the identified model, the
+    identification's JSON or its error, with the model inertia flown)."""
+    import tempfile
+    from relsvc import config as config_mod
+    from relsvc.identify import IdentifyError, identify
+    from relsvc.tune import TuneSettings
+    from sim.runner import start_pose_in_C, tune as tune_offline
+    from tools.logrun import recorded_run
+    cfg = config_mod.load(None) if cfg is None else cfg
+    settings = TuneSettings()
+    g = params.gains
+    Mbar = np.array(g.floats[0], float)
+    P0, R0 = start_pose_in_C(sc)
+    ref = cfg.reference.build("excite", {"P_m": [float(v) for v in P0], "R_d": [[float(v) for v in r] for r in R0]})
+    flight = replace(params, reference=ref, gains=TdcGains(Mbar * settings.start_fraction, g.KD, g.KP, g.L))
+    M_cfg = np.array(cfg.model.M, float)
+    M_eff = M_cfg.copy()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "identify.mcap"
+        recorded_run(cfg, path, scenario=replace(sc, duration_s=IDENTIFY_S), params=flight)
+        try:
+            found = identify(path)
+            ident = found.to_json()
+            M_eff = np.array([m if m is not None else c for m, c in zip(found.M_eff, M_cfg)], float)
+        except IdentifyError as e:
+            ident = {"error": str(e)}
+    est = params.estimator
+    if est is not None:
+        est = replace(est, model_inertia=tuple(float(v) for v in M_eff))
+    scaled = replace(params, estimator=est, gains=TdcGains(Mbar * M_eff / M_cfg, g.KD, g.KP, g.L))
+    tuner = tune_offline(sc, scaled, replace(settings, max_s=settings.max_s - IDENTIFY_S),
+                         reference_config=cfg.reference)
+    ident["model_inertia"] = [float(v) for v in M_eff]
+    return tuner, scaled, ident
+
+
 def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | None = None, *,
               plant=None, cfg=None, obj=None, sensing_seed: int | None = None,
               controllers: tuple = ("proposed", "compared"), tune: bool = False) -> dict:
@@ -120,9 +167,9 @@ def run_table(chain: str = "ideal", duration_s: float = 120.0, estimator: str | 
                            **({} if obj is None else {"obj": obj}))
     result = {"duration_s": duration_s, "chain": chain, "controllers": {}}
     if tune:
-        from sim.runner import tune as tune_offline
-        tuner = tune_offline(sc, params, reference_config=None if cfg is None else cfg.reference)
+        tuner, params, ident = tune_on_plant(sc, params, cfg)
         result["tune"] = tuner.result()     # aborted (the plant diverged): flown with where it stood
+        result["tune"]["identify"] = ident
         g = params.gains
         params = replace(params, gains=TdcGains(np.array(tuner.Mbar, float), g.KD, g.KP, g.L))
     if params.estimator is not None:

@@ -655,6 +655,10 @@ class MavlinkLink:
         self.sys_status = None
         self.last_command: SentCommand | None = None
         self.statustexts: deque = deque(maxlen=32)      # (t_rx, severity, text)
+        # when the I/O thread last had everything it had been given handled (about to wait
+        # again): after a stall of this process the loop tells the vehicle's silence from its
+        # own backlog with it (service.safety_decision)
+        self.caught_up_t: float = -math.inf
         # counters
         self.received: dict = {}
         self.rejected: dict = {}
@@ -975,6 +979,7 @@ class MavlinkLink:
         tr = self._transport
         while not self._stop.is_set():
             now = self.clock()
+            self.caught_up_t = now
             with self._tx_lock:
                 tr.maintain(now)
             self._housekeeping(now)
