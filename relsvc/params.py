@@ -25,7 +25,9 @@ def actuation(cfg):
 
 
 def estimator(cfg) -> EstimatorParams:
-    return EstimatorParams(L=float(cfg.controller.L_s))
+    """The daemon's estimator: the wave object model, the twist filter predicting with the
+    configured vehicle's inertia ([model] M: rigid body plus added mass, the diagonal)."""
+    return EstimatorParams(L=float(cfg.controller.L_s), model_inertia=tuple(float(v) for v in cfg.model.M))
 
 
 def wrench_limits(alloc) -> tuple:

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from relsvc.core import estimator as E
+from relsvc.core.wave_model import fpf, wave_F, wave_Q
 from relsvc.core.samples import AttitudeSample, PoseSample, PositionSample
 from relsvc.core.so3 import R_to_quat, euler_to_R, exp_so3, log_so3, rotation_angle
+from sim.object_models import KF, POLY, KfParams, PolyParams, raw_estimator
 from sim.ocean import DriftingObject
 
 M = (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)      # the Wu BlueROV2's M diagonal (sim/vehicle.py)
@@ -70,7 +72,8 @@ def test_object_converges_to_the_true_motion(model, frame):
     # The wave model's period tracker needs about two wave periods (20 s) to settle from its
     # prior (0.74 deg at 10-20 s, 0.44 deg at 20-30 s): it is held to the bounds after that.
     settle = 20.0 if model == "wave" else 10.0
-    out, _ = feed(E.EstimatorParams(object_model=model, model_inertia=M), settle + 10.0, frame=frame)
+    offline = {"wave": None, "kf": KF, "poly": POLY}[model]     # wave: the core's, the others sim's
+    out, _ = feed(E.EstimatorParams(object_model=offline, model_inertia=M), settle + 10.0, frame=frame)
     err = errors(out, settle).max(axis=0)
     assert err[0] < 0.005 and err[1] < 0.02 and err[2] < 0.06
     assert err[3] < math.radians(0.6) and err[4] < 0.01 and err[5] < 0.06
@@ -79,7 +82,7 @@ def test_object_converges_to_the_true_motion(model, frame):
 
 
 def test_raw_mode_is_the_newest_sample_with_differences():
-    out, _ = feed(E.EstimatorParams.raw(), 5.0)
+    out, _ = feed(raw_estimator(), 5.0)
     t, e = out[-1]
     # no latency compensation: the pose is the newest sample's, measured e.pose_age_s ago
     m_late = OBJ.motion(t - e.pose_age_s)
@@ -96,7 +99,7 @@ def test_latency_compensation_beats_the_late_sample():
     # newest (50-120 ms old) sample taken as the present
     noise = (0.01, 0.5)
     est, _ = feed(E.EstimatorParams(model_inertia=M), 30.0, pose_noise=noise, seed=4)
-    raw, _ = feed(E.EstimatorParams.raw(), 30.0, pose_noise=noise, seed=4)
+    raw, _ = feed(raw_estimator(), 30.0, pose_noise=noise, seed=4)
     ee, er = errors(est, 5.0), errors(raw, 5.0)
     rms = lambda a: float(np.sqrt(np.mean(a ** 2)))           # noqa: E731
     # the object moves ~0.3 m/s: ~25 mm in the 85 ms mean age on top of the 17 mm (norm) of
@@ -270,12 +273,16 @@ def test_vehicle_filter_converges_with_late_samples(late):
 
 
 def test_params_are_checked():
-    for bad in (dict(object_model="x"), dict(vehicle_model="y"), dict(L=0.0), dict(jerk_m_s3=-1.0),
-                dict(model_inertia=(1.0, 2.0)), dict(output_tau_s=-1.0), dict(poly_order=5),
+    for bad in (dict(object_model="kf"), dict(vehicle_model="y"), dict(L=0.0), dict(pose_gate_floor_m=-1.0),
+                dict(model_inertia=(1.0, 2.0)), dict(output_tau_s=-1.0),
                 dict(max_coast_s=math.nan), dict(wave_damping=1.0), dict(wave_period_s=0.0),
                 dict(wave_track_tau_s=-1.0)):
         with pytest.raises(ValueError):
             E.EstimatorParams(**bad)
+    for make, bad in ((KfParams, dict(jerk_m_s3=-1.0)), (KfParams, dict(coast_accel_tau_s=0.0)),
+                      (PolyParams, dict(order=5)), (PolyParams, dict(window_s=math.inf))):
+        with pytest.raises(ValueError):
+            make(**bad)
 
 
 def _full(q):
@@ -298,7 +305,7 @@ def test_wave_model_transition_and_process_noise():
 
     rng = np.random.default_rng(0)
     for dt in (0.07, 0.5, 1.7):
-        F = np.array(E._wave_F(dt, w0, z))
+        F = np.array(wave_F(dt, w0, z))
         np.testing.assert_allclose(F, expm(A * dt), atol=1e-12)
         s = np.linspace(0.0, dt, 801)
         cols = np.array([expm(A * x) for x in s])
@@ -306,12 +313,12 @@ def test_wave_model_transition_and_process_noise():
         Q = np.trapezoid(qu * g[:, :, None] * g[:, None, :], s, axis=0)
         d = cols[:, :, 1]
         Q += np.trapezoid(qb * d[:, :, None] * d[:, None, :], s, axis=0)
-        np.testing.assert_allclose(_full(E._wave_Q(dt, w0, z, qu, qb)), Q, rtol=1e-5, atol=1e-14)
+        np.testing.assert_allclose(_full(wave_Q(dt, w0, z, qu, qb)), Q, rtol=1e-5, atol=1e-14)
         B = rng.standard_normal((4, 4))
         P = B @ B.T
         Pt = tuple(P[i, j] for i, j in ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3),
                                         (2, 2), (2, 3), (3, 3)))
-        np.testing.assert_allclose(_full(E._fpf(E._wave_F(dt, w0, z), Pt)), F @ P @ F.T, atol=1e-12)
+        np.testing.assert_allclose(_full(fpf(wave_F(dt, w0, z), Pt)), F @ P @ F.T, atol=1e-12)
 
 
 @pytest.mark.parametrize("wave_hz", [0.05, 0.2])

@@ -5,6 +5,7 @@ import numpy as np
 from relsvc.core.estimator import EstimatorParams
 from relsvc.core.samples import AttitudeSample, PositionSample
 from relsvc.core.step import StepInputs, StepParams, initial_state, step
+from sim.object_models import KF, raw_estimator
 from sim.runner import Scenario, run
 from sim.sensors import SensingConfig
 from sim.vehicle import VehicleParams
@@ -42,7 +43,7 @@ def test_sensing_chain_tracks_and_beats_the_compared_controller():
 def test_raw_estimator_is_much_noisier():
     sc = Scenario(duration_s=10.0, sensing=SensingConfig())
     kf = run(sc, _params()).metrics(0.01)
-    raw = run(sc, _params(est=EstimatorParams.raw())).metrics(0.01)
+    raw = run(sc, _params(est=raw_estimator())).metrics(0.01)
     # unfiltered telemetry differenced by the TDE: the issue's ~1700 N/s regime
     assert raw["mti_pos_N_per_s"] > 3.0 * kf["mti_pos_N_per_s"]
     assert raw["mti_pos_N_per_s"] > 1000.0
@@ -67,7 +68,7 @@ def test_wave_object_model_is_quieter_than_constant_acceleration():
     # 20 s of the mission (120 s: MTI 209 vs 468 N/s, w error 0.023 vs 0.048 rad/s): the
     # oscillator's angular velocity is less noisy and so is the force
     sc = Scenario(duration_s=20.0, sensing=SensingConfig())
-    wave = run(sc, _params(est=EstimatorParams(object_model="wave", model_inertia=M_DIAG)))
-    kf = run(sc, _params(est=EstimatorParams(object_model="kf", model_inertia=M_DIAG)))
+    wave = run(sc, _params(est=EstimatorParams(model_inertia=M_DIAG)))
+    kf = run(sc, _params(est=EstimatorParams(object_model=KF, model_inertia=M_DIAG)))
     assert wave.metrics(0.01)["mti_pos_N_per_s"] < 0.8 * kf.metrics(0.01)["mti_pos_N_per_s"]
     assert wave.estimator["angvel_rmse_rad_s"] < 0.8 * kf.estimator["angvel_rmse_rad_s"]

@@ -25,7 +25,7 @@ PAPER = {
 }
 CHAINS = ("ideal", "actuators", "sensing", "full")
 SENSED_CHAINS = ("sensing", "full")       # chains that see samples (sim/sensors.py) through the estimator
-ESTIMATORS = ("kf", "kf4", "wave", "poly", "raw")
+ESTIMATORS = ("kf", "wave", "poly", "raw")     # wave: the daemon's; the others sim/object_models.py
 
 
 def estimator_for(chain: str, kind: str):
@@ -36,10 +36,12 @@ def estimator_for(chain: str, kind: str):
     if chain not in SENSED_CHAINS:
         return None
     from relsvc.core.estimator import EstimatorParams
+    from sim.object_models import BY_NAME, raw_estimator
     from sim.vehicle import VehicleParams
     if kind == "raw":
-        return EstimatorParams.raw()
-    return EstimatorParams(object_model=kind, model_inertia=tuple(float(v) for v in np.diag(VehicleParams().M())))
+        return raw_estimator()
+    return EstimatorParams(object_model=None if kind == "wave" else BY_NAME[kind],
+                           model_inertia=tuple(float(v) for v in np.diag(VehicleParams().M())))
 ACTUATED_CHAINS = ("actuators", "full")   # chains that run the ArduSub actuator chain
 
 

@@ -17,7 +17,8 @@ import json
 import os
 import sys
 
-COMPILED = ("so3", "relative", "tdc", "trajectory", "allocation", "estimator")
+COMPILED = ("so3", "relative", "tdc", "trajectory", "allocation", "estimator_params", "sample_checks",
+            "vehicle_filter", "wave_model", "estimator")
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
