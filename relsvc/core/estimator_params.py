@@ -106,7 +106,7 @@ class EstimatorParams:
     wave_track_tau_s: float = 4.0       # the slow mean the period tracker measures deviations from
     wave_period_range_s: Sequence[float] = (3.0, 30.0)
     # output stage: the pose handed to the law follows the filter's with this time constant
-    # while its velocity is the pose's own derivative (see _follow); 0 disables it
+    # while its velocity is the pose's own derivative (estimator._follow); 0 disables it
     output_tau_s: float = 0.45
     output_tau_pos_s: float | None = 0.0    # the same for the position; None: output_tau_s
     # validity
@@ -117,9 +117,9 @@ class EstimatorParams:
     stale_after_s: float = 0.25         # pose_stale when the newest pose is older
     max_coast_s: float = 2.0            # the prediction stops advancing (pose_lost) after this
     history_s: float = 0.6
-    # the pose gate (estimator._gate): a pose whose innovation against the object model's prediction has
-    # d2 = |e_p|^2 / S_p + |e_R|^2 / S_R beyond pose_gate (chi-square, 6 degrees of freedom:
-    # 1e-6 of consistent poses lie beyond 36) is an outlier, counted and not fused. S adds to
+    # the pose gate (estimator._gate): a pose whose innovation against the object model's
+    # prediction has d2 = |e_p|^2 / S_p + |e_R|^2 / S_R beyond pose_gate (chi-square, 6 degrees
+    # of freedom: 1e-6 of consistent poses lie beyond 36) is an outlier, counted and not fused. S adds to
     # the model's predicted variance and the pose noise what neither models: the vehicle's
     # attitude error times the range and the latency's residue (pose_gate_floor_m /
     # pose_gate_floor_deg, 1 sigma). 0: no gate.
