@@ -295,11 +295,10 @@ def _follow(out: Out | None, t: float, p_f: V3, v_f: V3, R_f: M9, w_f: V3, tau: 
     """The output stage. A filter corrects its pose in jumps at each measurement, and its
     velocity is not the derivative of the pose it reports; the law (eq. 27) then sees a
     velocity error that is not the rate of its position error, and with KP = 9, KD = 12 a slow
-    velocity error e_v leaves KD/KP e_v = 1.33 s * e_v of position error. With noise-free 15 Hz
-    poses the CA filter's angular-velocity lag alone gave 17/12/23 mm (x/y/z) this way while
-    its pose was within 3 mm. So the law gets a pose that is integrated from the velocity it
-    also gets (forward Euler at the tick, as the law's own discretisation), steered to the
-    filter's pose with time constant tau:
+    velocity error e_v leaves KD/KP e_v = 1.33 s * e_v of position error (what it cost:
+    docs/estimator.md, "The output stage"). So the law gets a pose that is integrated from the
+    velocity it also gets (forward Euler at the tick, as the law's own discretisation), steered
+    to the filter's pose with time constant tau:
         p_o(t) = p_o(t-dt) + dt v_o(t-dt),   v_o(t) = v_f(t) + (p_f(t) - p_o(t)) / tau
         R_o(t) = exp(dt w_o(t-dt)) R_o(t-dt), w_o(t) = w_f(t) + log(R_f(t) R_o(t)^T) / tau
     """

@@ -145,7 +145,7 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
         if nd is not None and tdc_state.primed:
             # eq. (25) with the estimator's acceleration over the last period instead of the
             # backward difference of a noisy twist: nu(t-L) re-estimated as nu(t) - L nu_dot
-            # (see estimator.py for why and for the numbers)
+            # (docs/estimator.md for why and for the numbers)
             L = params.gains.L
             tdc_state = TdcState(tdc_state.tau_prev, (nu[0] - L * nd[0], nu[1] - L * nd[1], nu[2] - L * nd[2],
                                                       nu[3] - L * nd[3], nu[4] - L * nd[4], nu[5] - L * nd[5]),

@@ -156,9 +156,8 @@ def _kf_scalar(nu: list[float], H: list[float], P: list[P3], i: int, innov: floa
     stamp. The correction of H has acted on nu since then (nu_dot = (tau - H) / M_e), so nu also
     moves by -g dH: without that term the correction of a late sample feeds back like a delayed
     loop, and the rotational axes' fast H (rot_bandwidth_rad_s 120) made the loop diverge once
-    samples were 20 ms old (--chain full, telemetry latency_s 0.01 / 0.02 s: pitch 0.59 deg /
-    diverged; with it 0.65 / 0.61 deg, x/y/z within 0.2 mm). The same correction is carried into
-    the stored history (_carry_back)."""
+    samples were 20 ms old (docs/estimator.md). The same correction is carried into the stored
+    history (_carry_back)."""
     pnn, pnh, phh = P[i]
     S = pnn + r
     k1, k2 = pnn / S, pnh / S
