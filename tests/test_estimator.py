@@ -339,3 +339,27 @@ def test_wave_period_stays_without_a_wave(monkeypatch):
     _, st = feed(prm, 60.0, pose_noise=(0.01, 0.5), seed=5)
     assert 2 * math.pi / st.obj.w0r == pytest.approx(8.0, rel=1e-12)
     assert 2 * math.pi / st.obj.w0 == pytest.approx(8.0, rel=1e-12)
+
+
+def test_the_daemon_filter_predicts_with_the_configured_inertia():
+    # relsvc/params.py hands the configuration's [model] M to the twist filter: the default
+    # config gives the same inertia as before (the Wu BlueROV2), a vehicle twice as heavy half
+    # the model acceleration (tau - H) / M_e for the same wrench
+    from relsvc import config as C
+    from relsvc.params import estimator
+    assert estimator(C.Config()).model_inertia == M
+    heavy = tuple(2.0 * m for m in M)
+    prm2 = estimator(C.loads("[model]\nM = [" + ", ".join(map(str, heavy)) + "]\n"))
+    assert prm2.model_inertia == heavy
+    tau = (6.0, -3.0, 2.0, 0.1, 0.2, -0.3)
+    nu_dot = []
+    for prm in (estimator(C.Config()), prm2):
+        st = E.initial_state(prm)
+        for k in range(3):
+            t = 0.01 * k
+            att = [AttitudeSample(t, t, R_to_quat(R_WB), np.zeros(3))]
+            pos = [PositionSample(t, t, P_WB, np.zeros(3))]
+            st, e = E.update(prm, st, t, att, pos, (), tau, M)
+        nu_dot.append(np.array(e.nu_dot))
+    assert np.all(np.abs(nu_dot[0]) > 0.0)
+    np.testing.assert_allclose(nu_dot[1], 0.5 * nu_dot[0], rtol=0.05)
