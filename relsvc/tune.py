@@ -7,6 +7,11 @@ and the loop limit-cycles; a too small one tracks sluggishly but stays stable. S
 vehicle keeps station relative to the object with a small excitation on every axis (the
 `excite` reference):
 
+0. first an identification flight (`identify_s`, at the starting Mbar below): relsvc.identify
+   on its log gives the vehicle's M_eff per axis, the estimator's twist filter predicts with
+   it from then on (StepInputs.model_inertia), and the configured Mbar is scaled by
+   M_eff / [model] M (identified_start): the procedure below then works on the vehicle's
+   scale, not the model's;
 1. every axis starts at `start_fraction` (10 %) of the configured Mbar;
 2. each stage flies `settle_s`, then measures each axis' tracking error (RMS of the
    controller's own error in {C}, eq. 27's Cx_e) over `measure_s`;
@@ -33,7 +38,7 @@ every tick's Mbar and the replay repeats the procedure bit for bit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -51,6 +56,15 @@ class TuneSettings:
     settle_s: float = 2.0           # each stage: after a change of Mbar, before measuring
     measure_s: float = 6.0          # ... then the error is measured this long (whole excitation periods)
     max_s: float = 170.0            # the whole procedure (under 3 minutes with the approach)
+    # first, an identification flight this long at the starting Mbar (relsvc.identify: M_eff,
+    # identified_start); the Tuner itself then has max_s - identify_s. 0: none
+    identify_s: float = 30.0
+
+    def remark5(self) -> "TuneSettings":
+        """The settings of the Tuner that follows the identification flight."""
+        if self.identify_s >= self.max_s:
+            raise ValueError(f"tune.identify_s: {self.identify_s!r} leaves no time of max_s {self.max_s!r}")
+        return replace(self, max_s=self.max_s - self.identify_s, identify_s=0.0)
 
     def __post_init__(self) -> None:
         checks = (("start_fraction", 0 < self.start_fraction <= 1), ("raise_factor", self.raise_factor > 1),
@@ -58,7 +72,8 @@ class TuneSettings:
                   ("worsen_max", self.worsen_max >= 0), ("satisfied", 0 < self.satisfied <= 1),
                   ("sign_score", self.sign_score > 0),
                   ("approach_s", self.approach_s >= 0), ("settle_s", self.settle_s >= 0),
-                  ("measure_s", self.measure_s > 0), ("max_s", self.max_s > 0))
+                  ("measure_s", self.measure_s > 0), ("max_s", self.max_s > 0),
+                  ("identify_s", self.identify_s >= 0))
         for name, ok in checks:
             if not ok:
                 raise ValueError(f"tune.{name}: out of range ({getattr(self, name)!r})")
@@ -181,6 +196,16 @@ class Tuner:
                 "axes": {a: self.why[i] or "undecided" for i, a in enumerate(AXES)},
                 "stages": [{"Mbar": list(m), "rmse": list(r)} for m, r in self.history],
                 "elapsed_s": self._t, "aborted": self.aborted}
+
+
+def identified_start(configured_Mbar, configured_M, M_eff) -> tuple[tuple, tuple]:
+    """(the configured Mbar scaled to the vehicle, the twist filter's inertia) once its M_eff
+    is identified (None on an axis identify could not tell: the configured values stay). Both
+    configured values were chosen for the model vehicle [model] M; a vehicle whose thrusters
+    move it three times harder needs both three times smaller, so Remark 5 starts from its
+    start_fraction of Mbar * M_eff / M, and never past its ceiling of that."""
+    M = tuple(float(c) if m is None else float(m) for m, c in zip(M_eff, configured_M))
+    return tuple(float(b) * m / float(c) for b, m, c in zip(configured_Mbar, M, configured_M)), M
 
 
 def toml_fragment(Mbar) -> str:

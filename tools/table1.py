@@ -94,12 +94,9 @@ def controller_params(chain: str, estimator: str | None, cfg=None) -> tuple[Step
     return p, 1.0 / cfg.controller.rate_hz
 
 
-IDENTIFY_S = 30.0        # the tune's identification flight, within its 3 minutes
-
-
 def tune_on_plant(sc, params: StepParams, cfg=None):
     """`relsvc tune`'s procedure offline, on the scenario's vehicle: an identification flight
-    (IDENTIFY_S keeping station with the `excite` reference at the tuner's starting Mbar, 10 %
+    (TuneSettings.identify_s keeping station with the `excite` reference at the tuner's starting Mbar, 10 %
     of the configured), then relsvc.identify on its log gives M_eff per axis. The estimator's
     twist filter then predicts with M_eff instead of the configured [model] M, and the
     configured Mbar is scaled by M_eff / M before Remark 5 raises it from 10 %: both were
@@ -110,7 +107,7 @@ def tune_on_plant(sc, params: StepParams, cfg=None):
     import tempfile
     from relsvc import config as config_mod
     from relsvc.identify import IdentifyError, identify
-    from relsvc.tune import TuneSettings
+    from relsvc.tune import TuneSettings, identified_start
     from sim.runner import start_pose_in_C, tune as tune_offline
     from tools.logrun import recorded_run
     cfg = config_mod.load(None) if cfg is None else cfg
@@ -120,24 +117,23 @@ def tune_on_plant(sc, params: StepParams, cfg=None):
     P0, R0 = start_pose_in_C(sc)
     ref = cfg.reference.build("excite", {"P_m": [float(v) for v in P0], "R_d": [[float(v) for v in r] for r in R0]})
     flight = replace(params, reference=ref, gains=TdcGains(Mbar * settings.start_fraction, g.KD, g.KP, g.L))
-    M_cfg = np.array(cfg.model.M, float)
-    M_eff = M_cfg.copy()
+    M_eff = (None,) * 6
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "identify.mcap"
-        recorded_run(cfg, path, scenario=replace(sc, duration_s=IDENTIFY_S), params=flight)
+        recorded_run(cfg, path, scenario=replace(sc, duration_s=settings.identify_s), params=flight)
         try:
             found = identify(path)
-            ident = found.to_json()
-            M_eff = np.array([m if m is not None else c for m, c in zip(found.M_eff, M_cfg)], float)
+            ident, M_eff = found.to_json(), found.M_eff
         except IdentifyError as e:
             ident = {"error": str(e)}
+    start, model = identified_start(Mbar, cfg.model.M, M_eff)
     est = params.estimator
     if est is not None:
-        est = replace(est, model_inertia=tuple(float(v) for v in M_eff))
-    scaled = replace(params, estimator=est, gains=TdcGains(Mbar * M_eff / M_cfg, g.KD, g.KP, g.L))
-    tuner = tune_offline(sc, scaled, replace(settings, max_s=settings.max_s - IDENTIFY_S),
+        est = replace(est, model_inertia=model)
+    scaled = replace(params, estimator=est, gains=TdcGains(np.array(start, float), g.KD, g.KP, g.L))
+    tuner = tune_offline(sc, scaled, settings.remark5(),
                          reference_config=cfg.reference)
-    ident["model_inertia"] = [float(v) for v in M_eff]
+    ident["model_inertia"] = list(model)
     return tuner, scaled, ident
 
 

@@ -110,16 +110,21 @@ def vehicle_jumps(state: EstimatorState) -> tuple[int, int]:
 
 def update(params: EstimatorParams, state: EstimatorState, t: float, attitude: Sequence[Any] = (),
            position: Sequence[Any] = (), poses: Sequence[Any] = (), tau_prev: Sequence[float] = Z6,
-           Mbar: Sequence[float] = (10.0, 10.0, 10.0, 0.3, 0.3, 0.3)) -> tuple[EstimatorState, Estimate]:
+           Mbar: Sequence[float] = (10.0, 10.0, 10.0, 0.3, 0.3, 0.3),
+           model_inertia: Optional[Sequence[float]] = None) -> tuple[EstimatorState, Estimate]:
     """One tick at controller time t with the samples that arrived since the last tick.
 
     tau_prev is the wrench that acted over the last period (tau(t-L) of eq. 25: after
-    allocation and saturation), Mbar the law's diagonal inertia (eq. 12)."""
+    allocation and saturation), Mbar the law's diagonal inertia (eq. 12), model_inertia the
+    twist filter's inertia for this tick in place of params.model_inertia (None: that)."""
     prm = params
     counts, acc = state.counts, state.accepted      # copied on the first change only
     t = float(t)
     tau = v6(tau_prev)
-    Mb, qH = prm.model if prm.model_inertia is not None else twist_model(prm, Mbar)
+    if model_inertia is not None:
+        Mb, qH = twist_model(prm, model_inertia)
+    else:
+        Mb, qH = prm.model if prm.model_inertia is not None else twist_model(prm, Mbar)
     model = prm.object_model
     raw = model is not None and model.raw
     veh, hist, obj, t_pose = state.veh, state.hist, state.obj, state.t_pose

@@ -73,6 +73,10 @@ class StepInputs:
     # the diagonal of Mbar for this tick (the tune procedure's, relsvc/tune.py); None: the
     # configured gains'. An input, so that the log holds it and the replay repeats it.
     Mbar: tuple | None = None
+    # the inertia the estimator's twist filter predicts with for this tick (the tune
+    # procedure's identified M_eff, relsvc/tunehook.py); None: the configured [model] M. An
+    # input for the same reason as Mbar.
+    model_inertia: tuple | None = None
 
 
 @fast_init
@@ -137,7 +141,8 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
         t_now = inputs.t_ref if inputs.t is None else inputs.t
         est_state, est = estimator_update(params.estimator, state.estimator, t_now, inputs.attitude,
                                           inputs.position, inputs.poses, state.tdc.tau_prev,
-                                          params.gains.floats[0])     # Mbar's floats: no numpy per tick
+                                          params.gains.floats[0],     # Mbar's floats: no numpy per tick
+                                          inputs.model_inertia)
         if not est.ready:
             # no vehicle or object estimate yet: command nothing and keep the TDE unprimed
             return _at_rest(params, state, est_state, ref, est, None)
