@@ -874,7 +874,7 @@ class MissionMetrics:
         for r in ticks:
             s = r["state"]
             self.states[s] = self.states.get(s, 0) + 1
-        # engaged ticks that sent nothing: the holds after a stall of the daemon (Service._hold_late_tick)
+        # engaged ticks that sent nothing: the holds after a stall of the daemon (relsvc.safety.holds_late_tick)
         self.held += sum(1 for r in ticks if r["state"] == "engaged" and "commands" in r
                          and r["commands"].get("sent") is None)
         self.episodes.add(ticks)

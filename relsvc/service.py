@@ -50,6 +50,7 @@ from relsvc.core.estimator import vehicle_jumps
 from relsvc.core.views import raw
 from relsvc.osthread import ThreadSchedStat
 from relsvc.io.recorder import TOPIC_EVENT, event_record
+from relsvc.safety import NONFINITE, engage_blockers, engaged_tick, hand_back
 from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
@@ -117,18 +118,6 @@ def percentile_sorted(vals: list, q: float) -> float:
     lo = int(pos)
     hi = min(lo + 1, len(vals) - 1)
     return vals[lo] + (vals[hi] - vals[lo]) * (pos - lo)
-
-
-def holds_late_tick(lateness_s: float, period_s: float, inputs_old: bool, held_last: bool) -> bool:
-    """Whether an engaged tick holds (sends nothing, judges no age) rather than fail safe on
-    inputs that look older than their timeout. Only a tick that starts over a period late
-    holds, and never two in a row: the daemon itself was stopped (its computer stalled), and
-    the loop, above the MAVLink reader and zenoh in priority, runs before they have read what
-    arrived meanwhile. Its newest samples are then as old as the stop even though the vehicle
-    never stopped sending; the tick after it has them (measured: SIGSTOP of the daemon alone
-    for 300 ms failed safe on "telemetry 0.303 s old" every time). ArduSub keeps the last
-    command over one tick. Samples still old on the next tick: failsafe then."""
-    return inputs_old and lateness_s > period_s and not held_last
 
 
 class Service:
@@ -265,25 +254,15 @@ class Service:
 
     # -- commands ----------------------------------------------------------------------------
     def _engage_blockers(self, now: float, est) -> list[str]:
-        fs, st = self.cfg.failsafe, self.link.status
-        why = []
-        if st is None or not st.armed:
-            why.append("vehicle is not armed")
-        if st is None or st.mode not in fs.allowed_modes:
-            why.append(f"mode {None if st is None else st.mode} not in {list(fs.allowed_modes)}")
-        age = self._telemetry_age(now)
-        if age > fs.telemetry_timeout_s:
-            why.append(f"telemetry {age:.2f} s old (timeout {fs.telemetry_timeout_s} s)")
-        if est is None or not est.ready or est.pose_age_s > fs.object_timeout_s:
-            why.append("no fresh object estimate")
-        elif est.pose_fault:
-            why.append(est.pose_fault)
-        if self.link.input_ignored:
-            why.append(self.link.input_ignored)
-        if self._t_jump is not None and now - self._t_jump < fs.estimate_settle_s:
-            why.append(f"the vehicle's estimate jumped {now - self._t_jump:.2f} s ago (EKF reset or "
-                       f"glitch; consistent for {fs.estimate_settle_s} s first)")
-        return why
+        st = self.link.status
+        return engage_blockers(self.cfg.failsafe, armed=None if st is None else st.armed,
+                               autopilot_mode=None if st is None else st.mode,
+                               telemetry_age_s=self._telemetry_age(now),
+                               object_ready=est is not None and est.ready,
+                               object_age_s=math.inf if est is None else est.pose_age_s,
+                               pose_fault=None if est is None else est.pose_fault,
+                               input_ignored=self.link.input_ignored,
+                               since_jump_s=None if self._t_jump is None else now - self._t_jump)
 
     def _handle(self, now: float, cmd) -> None:
         est = None if self._last_out is None else self._last_out.estimate
@@ -301,7 +280,7 @@ class Service:
             self._engaged_now = True            # this tick starts from a reset state (logged)
             self._set_mode(now, ENGAGED, f"engage command #{cmd.id}")
         elif cmd.cmd == "disengage":
-            self._disengage(now, f"disengage command #{cmd.id}")
+            self.disengage(now, f"disengage command #{cmd.id}")
         elif cmd.cmd == "reference":
             if self.mode in (ENGAGED, FAILSAFE):
                 self._event(now, "command", f"reference #{cmd.id} refused: disengage first "
@@ -319,7 +298,9 @@ class Service:
         self.params = replace(self.params, reference=reference)
         self._event(now, "command", f"{what}: {kind}", kind=kind, params=params, **detail)
 
-    def _disengage(self, now: float, reason: str) -> None:
+    def disengage(self, now: float, reason: str) -> None:
+        """From the loop's thread (a tick, or an on_tick hook such as the tune procedure's):
+        hand the vehicle back, one neutral command if we were flying, then nothing."""
         if self.mode in (ENGAGED, FAILSAFE):
             # ArduSub keeps a pilot input until the next one or its timeout (RC_OVERRIDE_TIME,
             # FS_PILOT_TIMEOUT): going quiet would leave our last command acting
@@ -366,9 +347,10 @@ class Service:
         gain = self._pilot_gain(now)
         st = self.link.status
         # the pilot (or ArduSub's own failsafe) disarmed or changed mode: hand back at once
-        if self.mode in (ENGAGED, FAILSAFE) and (st is None or not st.armed or st.mode not in fs.allowed_modes):
-            self._disengage(now, "pilot disarmed" if st is not None and not st.armed else
-                            f"mode changed to {None if st is None else st.mode}")
+        if self.mode in (ENGAGED, FAILSAFE):
+            why = hand_back(fs, None if st is None else st.armed, None if st is None else st.mode)
+            if why is not None:
+                self.disengage(now, why)
         tel_age = self._telemetry_age(now)
         if self.mode == WAITING and st is not None and tel_age <= fs.telemetry_timeout_s:
             self._set_mode(now, READY, "telemetry fresh")
@@ -393,35 +375,29 @@ class Service:
             self._guard_event(now, out.guard)
         jumped = self._estimate_jumps(now)
 
-        hold = False
+        hold, sent_at, sent = False, None, None
         if self.mode == ENGAGED:
             est = out.estimate
-            tel_old = tel_age > fs.telemetry_timeout_s
-            obj_old = est is None or not est.ready or est.pose_age_s > fs.object_timeout_s
-            if jumped:
-                self._set_mode(now, FAILSAFE, jumped)
-            elif self._hold_late_tick(now - deadline, tel_old or obj_old):
-                hold = True
-            elif tel_old:
-                self._set_mode(now, FAILSAFE, f"telemetry {tel_age:.3f} s old (timeout {fs.telemetry_timeout_s} s)")
-            elif obj_old:
-                age = math.inf if est is None else est.pose_age_s
-                self._set_mode(now, FAILSAFE, f"object estimate {age:.3f} s old (timeout {fs.object_timeout_s} s)")
-            elif est.pose_fault:
-                self._set_mode(now, FAILSAFE, est.pose_fault)
-            elif out.rel is not None and (dist := math.hypot(*raw(out.rel, "P"))) > fs.max_relative_distance_m:
-                self._set_mode(now, FAILSAFE, f"object {dist:.1f} m away "
-                               f"(limit {fs.max_relative_distance_m} m)")
-            elif out.guard is not None and out.guard.neutral:
-                self._set_mode(now, FAILSAFE, self._guard_reason or "stability guard: neutral")
-
-        sent_at, sent = None, None
-        if self.mode == ENGAGED and out.commands is not None and not hold:
-            sent = self._command_of(out.commands)
-            if not _finite(sent):
-                self._nonfinite_blocked += 1
-                self._set_mode(now, FAILSAFE, "controller produced a non-finite command")
-                sent = None
+            cmd = None if out.commands is None else self._command_of(out.commands)
+            d = engaged_tick(fs, jump=jumped, lateness_s=now - deadline, period_s=self.period,
+                             held_last=self._held_last, telemetry_age_s=tel_age,
+                             object_ready=est is not None and est.ready,
+                             object_age_s=math.inf if est is None else est.pose_age_s,
+                             pose_fault=None if est is None else est.pose_fault,
+                             distance_m=None if out.rel is None else math.hypot(*raw(out.rel, "P")),
+                             guard_neutral=out.guard is not None and out.guard.neutral,
+                             guard_reason=self._guard_reason,
+                             command_finite=None if cmd is None else _finite(cmd))
+            self._held_last = d.held_last
+            hold = d.hold
+            if hold:
+                self._held_late += 1
+            elif d.failsafe is not None:
+                if d.cause == NONFINITE:
+                    self._nonfinite_blocked += 1
+                self._set_mode(now, FAILSAFE, d.failsafe)
+            elif cmd is not None:
+                sent = cmd
         if self.mode == FAILSAFE:
             sent = self._neutral()
             self._neutral_sent += 1
@@ -469,13 +445,6 @@ class Service:
         self._event(now, "estimate", text, jumps=dict(zip(("position", "attitude"), jumps)))
         return text
 
-    def _hold_late_tick(self, lateness: float, inputs_old: bool) -> bool:
-        hold = holds_late_tick(lateness, self.period, inputs_old, self._held_last)
-        self._held_last = hold
-        if hold:
-            self._held_late += 1
-        return hold
-
     def _manual(self) -> bool:
         return self.cfg.mavlink.command == "manual_control"
 
@@ -502,8 +471,24 @@ class Service:
         self._publish(TICK_TOPIC, rec)
 
     # -- the loop ----------------------------------------------------------------------------
+    @property
+    def last_out(self):
+        """The newest tick's StepOutputs (estimate, relative pose, terms, commands, guard), or
+        None before the first tick: read-only, for hooks and helpers that watch the loop."""
+        return self._last_out
+
     def stop(self) -> None:
+        """End the loop after the current tick (any thread)."""
         self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        """stop() was called (or a signal came)."""
+        return self._stop.is_set()
+
+    def wait_stopped(self, timeout: float | None = None) -> bool:
+        """Block until stop() is called, or timeout; whether it was."""
+        return self._stop.wait(timeout)
 
     def run(self, duration_s: float | None = None, on_tick=None) -> dict:
         """Tick on absolute deadlines until stop() (or a signal, or duration_s). Sleeps to just

@@ -36,7 +36,7 @@ class TuneHook:
         if t.done:
             return
         svc.Mbar_override = tuple(t.Mbar)
-        out = svc._last_out
+        out = svc.last_out
         if svc.mode == "engaged":
             if self.engaged_at is None:
                 self.engaged_at = now
@@ -45,7 +45,7 @@ class TuneHook:
                       None if out.guard is None else out.guard.score)
             svc.Mbar_override = tuple(t.Mbar)
             if t.done:
-                svc._disengage(now, "tune procedure done")     # one neutral command, then quiet
+                svc.disengage(now, "tune procedure done")     # one neutral command, then quiet
                 svc.stop()
             return
         if self._was_engaged:

@@ -120,7 +120,7 @@ class Rig:
         att, pos = svc.link.attitude, svc.link.position
         self.ticks.append((now, svc.mode, None if att is None or pos is None else min(att.t_rx, pos.t_rx)))
         self.position_rx.append((now, None if pos is None else pos.t_rx))
-        out = svc._last_out
+        out = svc.last_out
         est = None if out is None else out.estimate
         self.pose_ages.append(None if est is None else est.pose_age_s if est.ready else math.inf)
         if self.hook is not None:
@@ -149,8 +149,8 @@ class Rig:
 
     def ready(self, timeout: float = 30.0) -> None:
         wait_for(lambda: self.svc.mode == "ready", timeout, "state ready")
-        wait_for(lambda: self.svc._last_out is not None and self.svc._last_out.estimate is not None
-                 and self.svc._last_out.estimate.ready, timeout, "an object estimate")
+        wait_for(lambda: self.svc.last_out is not None and self.svc.last_out.estimate is not None
+                 and self.svc.last_out.estimate.ready, timeout, "an object estimate")
 
     def arm_and_engage(self, timeout: float = 30.0) -> None:
         self.ready(timeout)

@@ -134,7 +134,7 @@ def test_the_daemon_fails_safe_on_a_jump_and_engages_again_once_consistent(tmp_p
         wait_for(lambda: r.svc.status(time.monotonic())["vehicle_jumps"][kind] == 2, 30.0, "the jump back")
         seq = r.svc.seq
         wait_for(lambda: r.svc.seq - seq > 5, 30.0, "5 ticks")
-        est = r.svc._last_out.estimate
+        est = r.svc.last_out.estimate
         if kind == "position":
             gap = np.linalg.norm(np.asarray(raw(est, "p_WB")) - np.asarray(r.link.position.p_W))
             assert gap < 0.5, gap           # before: hundreds of metres, decaying with position_tau_s

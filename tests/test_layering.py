@@ -39,3 +39,9 @@ def test_sim_does_not_import_the_daemon_io():
     for f in sorted((ROOT / "sim").glob("*.py")):
         for mod in imported_modules(f):
             assert not mod.startswith("relsvc.io"), f"{f.name} imports {mod}"
+
+
+def test_the_safety_decisions_are_pure():
+    """relsvc/safety.py decides from values alone: no clock, no I/O, nothing of the daemon."""
+    mods = set(imported_modules(ROOT / "relsvc" / "safety.py"))
+    assert mods <= {"__future__", "dataclasses"}, mods

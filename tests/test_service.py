@@ -30,12 +30,12 @@ def test_engages_tracks_and_refuses_when_disarmed(rig):
     assert any("not armed" in m for _, _, m in rig.svc.events)
     rig.arm_and_engage()
     sent0 = rig.link.sent.get("MANUAL_CONTROL", 0)
-    e0 = np.linalg.norm(rig.svc._last_out.terms.Cx_e[:3])
+    e0 = np.linalg.norm(rig.svc.last_out.terms.Cx_e[:3])
     # 2.5 s of commands (at 100 Hz), however long this machine takes to send them
     wait_for(lambda: rig.link.sent.get("MANUAL_CONTROL", 0) - sent0 > 250 and rig.sim.stats["pilot_accepted"] > 250,
              60.0, "250 commands sent and accepted")
     assert rig.svc.mode == "engaged"
-    e1 = np.linalg.norm(rig.svc._last_out.terms.Cx_e[:3])
+    e1 = np.linalg.norm(rig.svc.last_out.terms.Cx_e[:3])
     assert e1 < 0.5 * e0 and e1 < 0.1, (e0, e1)
 
 
@@ -67,8 +67,8 @@ def test_a_late_tick_after_a_stall_of_the_daemon_holds_once_then_the_next_tick_j
     ages are the ones the test gives the ticks."""
     r = Rig(tmp_path, record=False, loop=False)
     try:
-        r.drive(lambda: r.svc.mode == "ready" and r.svc._last_out is not None
-                and r.svc._last_out.estimate is not None and r.svc._last_out.estimate.ready,
+        r.drive(lambda: r.svc.mode == "ready" and r.svc.last_out is not None
+                and r.svc.last_out.estimate is not None and r.svc.last_out.estimate.ready,
                 20.0, "ready with an object estimate")
         r.link.set_mode("MANUAL")
         r.link.arm()

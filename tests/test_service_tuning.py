@@ -151,15 +151,3 @@ def test_the_logged_sample_age_is_that_of_the_sample_the_tick_used(monkeypatch):
     rec, = Recorder.records
     assert rec["timing"]["sample_age_us"] == pytest.approx(4000.0, abs=1e-3)
     assert svc.figures.summary()["sample_age_p50_ms"] == pytest.approx(4.0, abs=1e-6)
-
-
-def test_only_a_late_tick_holds_on_old_inputs_and_never_two_in_a_row():
-    cfg = Config()
-    svc = service.Service(cfg, step_params(cfg), _Link(), None)
-    late, on_time = 0.07, 0.0002
-    assert not svc._hold_late_tick(on_time, True)       # on time: the ages are the truth
-    assert not svc._hold_late_tick(late, False)         # late, inputs fresh: nothing to hold for
-    assert svc._hold_late_tick(late, True)              # late after a stop: the readers catch up
-    assert not svc._hold_late_tick(late, True)          # ... for one tick only
-    assert svc._hold_late_tick(late, True)              # a new stop, a new hold
-    assert svc.status(0.0)["held_late_ticks"] == 2
