@@ -12,43 +12,14 @@ os.environ.setdefault("MAVLINK20", "1")     # before pymavlink is first imported
 # thread only competes with the loop (and would not inherit its scheduling: it starts at import)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from relsvc.osthread import os_thread_name, set_os_thread_name  # noqa: E402
-
-
-class StartupError(Exception):
-    """A start-up step of the daemon failed; str() is one line naming the key it is about."""
-
-
-def _startup(key: str, what, *args, **kw):
-    """what(*args, **kw), any failure turned into a StartupError naming `key`."""
-    try:
-        return what(*args, **kw)
-    except Exception as e:
-        logging.getLogger("relsvc.cli").debug("start-up step for %s failed", key, exc_info=True)
-        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise StartupError(f"{key}: {text}") from None
-
-
-def _close_all(*parts, prog: str = "relsvc run") -> None:
-    """Close what started, in the order given; a failing close does not stop the others."""
-    for p in parts:
-        if p is not None:
-            try:
-                p.close()
-            except Exception as e:
-                print(f"{prog}: closing {type(p).__name__}: {e}", file=sys.stderr)
+from relsvc.osthread import set_os_thread_name  # noqa: E402
 
 
 def _open_daemon(a, kind: str, prog: str):
-    """The daemon as `relsvc run` builds it from `a.config`: (cfg, service, close, rt text),
-    or None after one line naming the key of what failed (whatever had started is closed)."""
+    """The daemon of `a.config` as `relsvc run` (kind "run") and `relsvc tune` build it, or
+    None after one line naming the key of what failed (whatever had started is closed)."""
     from relsvc import config as config_mod
-    from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.live import LiveUnavailable, describe, live_for_config
-    from relsvc.io.recorder import TICK_SCHEMA, Recorder
-    from relsvc.io.zenoh import ZenohLink
-    from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, hold_cpu_latency, install_signal_handlers, tune_process
+    from relsvc.daemon import StartupError, build_daemon
 
     try:
         cfg = config_mod.load(a.config)
@@ -56,32 +27,17 @@ def _open_daemon(a, kind: str, prog: str):
     except (config_mod.ConfigError, OSError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return None
-    rt = tune_process(cfg.controller.realtime_priority, pin=cfg.controller.pin_loop)   # before the threads
-    rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
-    live = link = zlink = recorder = None
+    say = lambda line: print(f"{prog}: {line}", file=sys.stderr)    # noqa: E731
     try:
-        try:
-            live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, a.foxglove)
-        except LiveUnavailable as e:        # its message names the key (or --foxglove)
-            raise StartupError(str(e)) from None
-        for line in describe(live) if live is not None else ():
-            print(f"{prog}: {line}", file=sys.stderr)
-        link = _startup("mavlink.connection", lambda: MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start())
-        zlink = _startup("zenoh.listen" if cfg.zenoh.listen else "zenoh.connect",
-                         lambda: ZenohLink(cfg.zenoh, reference=cfg.reference,
-                                           max_distance_m=cfg.failsafe.max_relative_distance_m).open())
-        if cfg.log.enabled:
-            recorder = _startup("log.directory", Recorder.for_config, cfg, {TICK_TOPIC: TICK_SCHEMA},
-                                prefix="relsvc" if kind == "run" else f"relsvc-{kind}", metadata={"kind": kind})
-            print(f"{prog}: logging to {recorder.path}", file=sys.stderr)
-        service = _startup("controller", lambda: Service(cfg, step_params(cfg), link, zlink, recorder, live=live,
-                                                         log_clock=None if recorder is None else recorder.clock))
+        daemon = build_daemon(cfg, priority=cfg.controller.realtime_priority, foxglove=a.foxglove,
+                              log_prefix="relsvc" if kind == "run" else f"relsvc-{kind}",
+                              log_metadata={"kind": kind}, signals=True, say=say)
     except StartupError as e:
-        _close_all(live, zlink, link, recorder, prog=prog)
         print(f"{prog}: {e}", file=sys.stderr)
         return None
-    install_signal_handlers(service)
-    return cfg, service, lambda: _close_all(live, zlink, link, recorder, prog=prog), rt
+    if daemon.recorder is not None:
+        print(f"{prog}: logging to {daemon.recorder.path}", file=sys.stderr)
+    return daemon
 
 
 def _cmd_run(a) -> int:
@@ -89,19 +45,15 @@ def _cmd_run(a) -> int:
     line naming the key (exit 2): whatever had started is closed first, so the process ends."""
     # threads that libraries start unnamed inherit this name; the loop's own is set at its start
     set_os_thread_name("relsvc")
-    from relsvc.service import realtime_loop
-    opened = _open_daemon(a, "run", "relsvc run")
-    if opened is None:
+    daemon = _open_daemon(a, "run", "relsvc run")
+    if daemon is None:
         return 2
-    cfg, service, close, rt = opened
-    rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
+    cfg = daemon.cfg
+    rt = f"{daemon.scheduling}, loop thread {daemon.schedule_loop_thread()}"
     print(f"relsvc run: {cfg.mavlink.connection}, {rt}; engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}})", file=sys.stderr, flush=True)
-    try:
-        with os_thread_name("relsvc-loop"):     # this thread runs the loop (ps, top -H, tools/latetrace.py)
-            figures = service.run(duration_s=a.duration)
-    finally:
-        close()
+    with daemon:
+        figures = daemon.run(duration_s=a.duration)
     print(json.dumps({"loop": figures}), file=sys.stderr)
     return 0
 
@@ -109,14 +61,13 @@ def _cmd_run(a) -> int:
 def _cmd_tune(a) -> int:
     """Remark 5 on the vehicle, through the daemon's own path (relsvc/tune.py, tunehook.py)."""
     set_os_thread_name("relsvc")
-    from relsvc.service import realtime_loop
     from relsvc.tunehook import TuneHook
-    opened = _open_daemon(a, "tune", "relsvc tune")
-    if opened is None:
+    daemon = _open_daemon(a, "tune", "relsvc tune")
+    if daemon is None:
         return 2
-    cfg, service, close, rt = opened
+    cfg = daemon.cfg
     hook = TuneHook(cfg)
-    rt += f", loop thread {realtime_loop(cfg.controller.realtime_priority)}"
+    rt = f"{daemon.scheduling}, loop thread {daemon.schedule_loop_thread()}"
     print(f"relsvc tune: {cfg.mavlink.connection}, {rt}. The vehicle will keep station where it is "
           f"relative to the object, with a small excitation, while Mbar rises from "
           f"{hook.tuner.settings.start_fraction:.0%} of the configured values (at most "
@@ -128,12 +79,9 @@ def _cmd_tune(a) -> int:
         hook(svc, now)
         if hook.engaged_at is not None and svc.seq % 500 == 0:
             print(hook.tuner.progress(), file=sys.stderr, flush=True)
-    try:
-        with os_thread_name("relsvc-loop"):
-            service.run(duration_s=a.duration, on_tick=on_tick)
-    finally:
-        close()
-    return _report_tune(hook.tuner, None if service.recorder is None else service.recorder.path, a.json,
+    with daemon:
+        daemon.run(duration_s=a.duration, on_tick=on_tick)
+    return _report_tune(hook.tuner, None if daemon.recorder is None else daemon.recorder.path, a.json,
                         "relsvc tune")
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from relsvc import config as config_mod
 from relsvc.analysis import analyze, truth_log_path
-from relsvc.osthread import NamedThread, os_thread_name
+from relsvc.osthread import NamedThread
 
 
 
@@ -78,7 +78,7 @@ class Pilot(NamedThread):
 
     def _wait(self, pred, what: str, deadline: float) -> None:
         while not pred():
-            if time.monotonic() > deadline or self.service._stop.is_set():
+            if time.monotonic() > deadline or self.service.stopping:
                 raise TimeoutError(f"dry run: timed out waiting for {what}")
             time.sleep(0.02)
 
@@ -88,7 +88,7 @@ class Pilot(NamedThread):
         session = None
         try:
             self._wait(lambda: self.service.mode == "ready", "fresh telemetry", deadline)
-            out = lambda: self.service._last_out        # noqa: E731
+            out = lambda: self.service.last_out        # noqa: E731
             self._wait(lambda: out() is not None and out().estimate is not None and out().estimate.ready,
                        "an object estimate", deadline)
             self.link.set_mode("MANUAL")
@@ -118,7 +118,7 @@ class Pilot(NamedThread):
                 # closing a zenoh session holds the GIL for a while: not while the loop flies
                 # (measured: a 100 ms late tick right after the engage)
                 if self.engaged_at is not None:
-                    self.service._stop.wait()
+                    self.service.wait_stopped()
                 session.close()
             self.done.set()
 
@@ -180,13 +180,8 @@ def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, rea
     """One flight: a simulated vehicle process, the daemon in this one, engaged by the pilot
     helper, for duration_s engaged (or, with a `hook` on the loop's ticks, until it stops the
     loop); the metrics of its logs."""
-    from relsvc.io.live import describe, live_for_config
-    from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.recorder import TICK_SCHEMA, Recorder
-    from relsvc.io.zenoh import ZenohLink
-    from relsvc.params import step_params
-    from relsvc.service import (TICK_TOPIC, Service, hold_cpu_latency, loop_cpu_plan, normal_scheduling,
-                                realtime_loop, release_cpu_latency, try_realtime, tune_process)
+    from relsvc.daemon import build_daemon
+    from relsvc.service import loop_cpu_plan, normal_scheduling, release_cpu_latency, try_realtime
 
     mav_port, zenoh_port, daemon_port = free_port(), free_port(), free_port()
     cfg = loopback_config(base, mav_port, zenoh_port, daemon_port)
@@ -207,38 +202,25 @@ def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, rea
     truth_tmp = log_directory / f".truth-{os.getpid()}-{mav_port}.mcap"
     sim = start_sim(mav_port, zenoh_port, frame=cfg.vehicle.frame, noise=noise, seed=seed,
                     truth_log=str(truth_tmp), extra=sim_extra + plant_args)
-    # before any of our threads starts: they inherit the helpers' scheduling
-    rt = tune_process(prio, pin=cfg.controller.pin_loop) + f", simulator {sim_rt}"
-    # not by default: on this 2-vCPU VM polling idle CPUs made the hypervisor take them away
-    # for tens of ms (see hold_cpu_latency); on real hardware it is the usual real-time setting
-    rt += ", " + hold_cpu_latency(cfg.controller.cpu_dma_latency_us)
-    link = zlink = recorder = live = None
+
+    def sim_alive() -> None:
+        if sim.poll() is not None:
+            raise RuntimeError(f"dry run: the simulator exited: {sim.stderr.read()[-2000:]}")
+    daemon = None
     try:
-        live = live_for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, foxglove)
-        for line in describe(live) if live is not None and say is not None else ():
-            say(line)
-        link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
-        # the simulator opens its zenoh listener a moment after start: retry the connect
-        for attempt in range(50):
-            try:
-                zlink = ZenohLink(cfg.zenoh, reference=cfg.reference,
-                                  max_distance_m=cfg.failsafe.max_relative_distance_m).open()
-                break
-            except Exception:
-                if sim.poll() is not None:
-                    raise RuntimeError(f"dry run: the simulator exited: {sim.stderr.read()[-2000:]}")
-                time.sleep(0.1)
-        else:
-            raise RuntimeError("dry run: cannot reach the simulator's zenoh endpoint")
-        recorder = Recorder.for_config(cfg, {TICK_TOPIC: TICK_SCHEMA}, prefix=prefix,
-                                       directory=log_directory,
-                                       metadata={"kind": "dry-run", "seed": seed, "noise": noise,
-                                                 "plant": json.dumps(plant.to_dict())})
-        params = step_params(cfg)
-        service = Service(cfg, params, link, zlink, recorder, live=live, log_clock=recorder.clock)
-        pilot = Pilot(service, link, cfg, daemon_port)
+        # the simulator opens its zenoh listener a moment after it starts: the connect is
+        # retried. build_daemon tunes the process before any thread starts (they inherit it);
+        # its idle-latency request is off by default (see hold_cpu_latency: on this 2-vCPU VM
+        # polling idle CPUs made the hypervisor take them away for tens of ms)
+        daemon = build_daemon(cfg, priority=prio, foxglove=foxglove, record=True, log_directory=log_directory,
+                              log_prefix=prefix, log_metadata={"kind": "dry-run", "seed": seed, "noise": noise,
+                                                               "plant": json.dumps(plant.to_dict())},
+                              zenoh_wait_s=5.0, waiting=sim_alive, say=say)
+        service, recorder = daemon.service, daemon.recorder
+        rt = f"{daemon.scheduling}, simulator {sim_rt}"
+        pilot = Pilot(service, daemon.link, cfg, daemon_port)
         pilot.start()
-        rt += f", loop thread {realtime_loop(prio)}"         # after the pilot's thread started
+        rt += f", loop thread {daemon.schedule_loop_thread()}"         # after the pilot's thread started
         what = "the tune procedure" if duration_s is None else f"{duration_s:g} s"
         recorder.event("start", f"dry run: {what}, noise {noise}, seed {seed}, {rt}")
         cpu = {}
@@ -258,8 +240,7 @@ def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, rea
             if svc.mode == "ready" and pilot.engaged_at is not None and now - pilot.engaged_at > 0.5:
                 svc.stop()              # the pilot or a failsafe disengaged: the mission is over
         try:
-            with os_thread_name("relsvc-loop"):     # ps, top -H, tools/latetrace.py
-                service.run(on_tick=on_tick)
+            daemon.run(on_tick=on_tick)
         finally:
             normal_scheduling(cpus)     # the analysis below is no real-time work
             release_cpu_latency()
@@ -267,29 +248,22 @@ def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, rea
         if pilot.error:
             raise RuntimeError(pilot.error)
         try:
-            link.disarm()
+            daemon.link.disarm()
         except Exception:
             pass
         loop = service.figures.summary()
-        live_stats = None if live is None else live.stats()
+        live_stats = None if daemon.live is None else daemon.live.stats()
     finally:
-        if live is not None:
-            live.close()
-        release_cpu_latency()
-        if zlink is not None:
-            zlink.close()
-        if link is not None:
-            link.close()
-        if recorder is not None:
-            recorder.close()
+        if daemon is not None:
+            daemon.close()
         sim.terminate()
         try:
             sim.wait(5.0)
         except subprocess.TimeoutExpired:
             sim.kill()
             sim.wait()
-        if recorder is not None and truth_tmp.exists():
-            os.replace(truth_tmp, truth_log_path(recorder.path))
+        if daemon is not None and daemon.recorder is not None and truth_tmp.exists():
+            os.replace(truth_tmp, truth_log_path(daemon.recorder.path))
         truth_tmp.unlink(missing_ok=True)
     m = analyze(recorder.path)          # what `relsvc analyze LOG` prints, by the same code
     truth = truth_log_path(recorder.path)

@@ -13,11 +13,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from relsvc import config as config_mod  # noqa: E402
 from relsvc.dryrun import free_port, loopback_config  # noqa: E402
-from relsvc.io.mavlink import LinkSettings, MavlinkLink  # noqa: E402
-from relsvc.io.recorder import TICK_SCHEMA, Recorder  # noqa: E402
-from relsvc.io.zenoh import PosePublisher, ZenohLink, open_session  # noqa: E402
-from relsvc.params import step_params  # noqa: E402
-from relsvc.service import TICK_TOPIC, Service  # noqa: E402
+from relsvc.daemon import build_daemon  # noqa: E402
+from relsvc.io.zenoh import PosePublisher, open_session  # noqa: E402
 import sim.ardusub as sim_ardusub  # noqa: E402
 from tests.waits import poll  # noqa: E402
 
@@ -88,24 +85,22 @@ class Rig:
         self._closed = False
         self.side = SimSide(cfg, self.mav_port, self.sim_zenoh_port, sim_cfg)
         self.sim, self.zs = self.side.sim, self.side.zs
-        self.link = MavlinkLink(LinkSettings.from_config(cfg.mavlink)).start()
-        self.zlink = wait_for(self._open_zenoh, 30.0, "the daemon's zenoh session")
-        self.recorder = None
+        # the daemon as `relsvc run` builds it, the process left as it is (no real-time
+        # tuning of the test process), recorded in tmp_path when `record`
+        try:
+            self.daemon = build_daemon(cfg, record=record, log_directory=tmp_path, log_prefix="rig",
+                                       zenoh_wait_s=30.0)
+        except BaseException:
+            self.side.close()
+            raise
+        self.svc, self.link, self.zlink = self.daemon.service, self.daemon.link, self.daemon.zlink
+        self.recorder = self.daemon.recorder
         if record:
-            self.log_path = tmp_path / "rig.mcap"
-            self.recorder = Recorder(self.log_path, topics={TICK_TOPIC: TICK_SCHEMA}, config=cfg.to_dict())
-        self.svc = Service(cfg, step_params(cfg), self.link, self.zlink, self.recorder)
+            self.log_path = self.recorder.path
         self.thread = None
         if loop:        # else the test drives svc.tick itself, on a clock it chooses (drive())
-            self.thread = threading.Thread(target=self.svc.run, kwargs={"on_tick": self._on_tick}, daemon=True)
+            self.thread = threading.Thread(target=self.daemon.run, kwargs={"on_tick": self._on_tick}, daemon=True)
             self.thread.start()
-
-    def _open_zenoh(self):
-        try:
-            return ZenohLink(self.cfg.zenoh, reference=self.cfg.reference,
-                             max_distance_m=self.cfg.failsafe.max_relative_distance_m).open()
-        except Exception:
-            return None
 
     @property
     def poses_on(self) -> bool:
@@ -167,8 +162,5 @@ class Rig:
         self.svc.stop()
         if self.thread is not None:
             self.thread.join(5.0)
-        self.zlink.close()
-        self.link.close()
-        if self.recorder is not None:
-            self.recorder.close()
+        self.daemon.close()
         self.side.close()
