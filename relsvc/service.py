@@ -2,8 +2,8 @@
 
 One tick, on absolute deadlines (t0 + k * period; a late tick never makes the next one early):
 read the newest samples (the MAVLink reader thread and the zenoh callback only store them),
-take queued commands, run `core.step` (estimator -> TDC -> allocation), decide, send, and hand
-the tick record to the recorder's queue. Nothing here blocks on I/O: the link's sends are
+take queued commands, run `core.step` (estimator -> TDC -> allocation), decide (the pure rules of
+relsvc/safety.py), send, and hand the tick record to the recorder's queue. Nothing here blocks on I/O: the link's sends are
 non-blocking (a send that would block is dropped and counted), the recorder's queue drops when
 full (counted), and the status is published by zenoh's own thread from the dict handed over.
 

@@ -1,5 +1,6 @@
 """A test rig on loopback: the simulated ArduSub (in-process, its own thread), a recognition
-module publishing the object's pose on zenoh, and the daemon's real links and loop."""
+module publishing the object's pose on zenoh, and the daemon as relsvc/daemon.py builds it for
+`relsvc run` (real links, recorder and loop; the test process's scheduling left alone)."""
 from __future__ import annotations
 
 import json
