@@ -20,16 +20,25 @@ JUMP, TELEMETRY, OBJECT, POSE_FAULT, DISTANCE, GUARD, NONFINITE = (
     "jump", "telemetry", "object", "pose_fault", "distance", "guard", "nonfinite")
 
 
-def holds_late_tick(lateness_s: float, period_s: float, inputs_old: bool, held_last: bool) -> bool:
+def holds_late_tick(lateness_s: float, period_s: float, inputs_old: bool, hold_since: float | None,
+                    now: float, caught_up_t: float, max_hold_s: float) -> bool:
     """Whether an engaged tick holds (sends nothing, judges no age) rather than fail safe on
-    inputs that look older than their timeout. Only a tick that starts over a period late
-    holds, and never two in a row: the daemon itself was stopped (its computer stalled), and
-    the loop, above the MAVLink reader and zenoh in priority, runs before they have read what
-    arrived meanwhile. Its newest samples are then as old as the stop even though the vehicle
-    never stopped sending; the tick after it has them (measured: SIGSTOP of the daemon alone
-    for 300 ms failed safe on "telemetry 0.303 s old" every time). ArduSub keeps the last
-    command over one tick. Samples still old on the next tick: failsafe then."""
-    return inputs_old and lateness_s > period_s and not held_last
+    inputs that look older than their timeout. A hold starts on a tick that starts over a
+    period late: the daemon itself was stopped (its computer stalled), and the loop, above the
+    MAVLink reader and zenoh in priority, runs before they have read what arrived meanwhile.
+    Its newest samples are then as old as the stop even though the vehicle never stopped
+    sending (measured: SIGSTOP of the daemon alone for 300 ms failed safe on "telemetry 0.303 s
+    old" every time). The hold goes on while the MAVLink reader has not had everything it was
+    given handled since the hold began (`caught_up_t` < `hold_since`: it is still reading the
+    stall's backlog, which took longer than a tick on a loaded machine), and never longer than
+    `max_hold_s` (the telemetry timeout: a failsafe at most that much later than without the
+    stall). Once the reader has caught up, old inputs are the vehicle's: failsafe. ArduSub
+    keeps the last command meanwhile."""
+    if not inputs_old:
+        return False
+    if hold_since is None:
+        return lateness_s > period_s
+    return caught_up_t < hold_since and now - hold_since < max_hold_s
 
 
 def hand_back(fs, armed: bool | None, autopilot_mode: str | None) -> str | None:
@@ -73,16 +82,17 @@ def engage_blockers(fs, *, armed: bool | None, autopilot_mode: str | None, telem
 @dataclass(frozen=True)
 class TickDecision:
     """What an engaged tick does: hold (send nothing this tick), fail safe with `failsafe` as
-    the reason (`cause` one of this module's constants), or neither (fly on). held_last is the
-    hold-once memory for the next tick (unchanged when the rule was not asked: a jump)."""
+    the reason (`cause` one of this module's constants), or neither (fly on). hold_since is when
+    the hold in progress began, for the next tick (None: none; unchanged when the rule was not
+    asked: a jump)."""
     hold: bool
     failsafe: str | None
     cause: str | None
-    held_last: bool
+    hold_since: float | None
 
 
-def engaged_tick(fs, *, jump: str | None, lateness_s: float, period_s: float, held_last: bool,
-                 telemetry_age_s: float, object_ready: bool, object_age_s: float,
+def engaged_tick(fs, *, jump: str | None, now: float, lateness_s: float, period_s: float,
+                 hold_since: float | None, caught_up_t: float, telemetry_age_s: float, object_ready: bool, object_age_s: float,
                  pose_fault: str | None, distance_m: float | None, guard_neutral: bool,
                  guard_reason: str | None, command_finite: bool | None) -> TickDecision:
     """The decision of an engaged tick, first match wins: a jump of the vehicle's estimate
@@ -90,27 +100,27 @@ def engaged_tick(fs, *, jump: str | None, lateness_s: float, period_s: float, he
     estimate older than their timeouts, a pose fault, the object farther than the limit
     (distance_m None: no relative pose), the stability guard's neutral (`guard_reason`, its
     message), a non-finite command (command_finite None: the step gave none)."""
-    def failsafe(reason: str, cause: str, held: bool) -> TickDecision:
-        return TickDecision(False, reason, cause, held)
+    def failsafe(reason: str, cause: str, since: float | None = None) -> TickDecision:
+        return TickDecision(False, reason, cause, since)
 
     if jump:
-        return failsafe(jump, JUMP, held_last)
+        return failsafe(jump, JUMP, hold_since)
     tel_old = telemetry_age_s > fs.telemetry_timeout_s
     obj_old = not object_ready or object_age_s > fs.object_timeout_s
-    if holds_late_tick(lateness_s, period_s, tel_old or obj_old, held_last):
-        return TickDecision(True, None, None, True)
+    if holds_late_tick(lateness_s, period_s, tel_old or obj_old, hold_since, now, caught_up_t,
+                       fs.telemetry_timeout_s):
+        return TickDecision(True, None, None, now if hold_since is None else hold_since)
     if tel_old:
         return failsafe(f"telemetry {telemetry_age_s:.3f} s old (timeout {fs.telemetry_timeout_s} s)",
-                        TELEMETRY, False)
+                        TELEMETRY)
     if obj_old:
-        return failsafe(f"object estimate {object_age_s:.3f} s old (timeout {fs.object_timeout_s} s)",
-                        OBJECT, False)
+        return failsafe(f"object estimate {object_age_s:.3f} s old (timeout {fs.object_timeout_s} s)", OBJECT)
     if pose_fault:
-        return failsafe(pose_fault, POSE_FAULT, False)
+        return failsafe(pose_fault, POSE_FAULT)
     if distance_m is not None and distance_m > fs.max_relative_distance_m:
-        return failsafe(f"object {distance_m:.1f} m away (limit {fs.max_relative_distance_m} m)", DISTANCE, False)
+        return failsafe(f"object {distance_m:.1f} m away (limit {fs.max_relative_distance_m} m)", DISTANCE)
     if guard_neutral:
-        return failsafe(guard_reason or "stability guard: neutral", GUARD, False)
+        return failsafe(guard_reason or "stability guard: neutral", GUARD)
     if command_finite is False:
-        return failsafe("controller produced a non-finite command", NONFINITE, False)
-    return TickDecision(False, None, None, False)
+        return failsafe("controller produced a non-finite command", NONFINITE)
+    return TickDecision(False, None, None, None)

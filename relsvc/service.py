@@ -156,7 +156,7 @@ class Service:
         self._neutral_sent = 0
         self._nonfinite_blocked = 0
         self._held_late = 0                         # late ticks that held instead of judging ages
-        self._held_last = False                     # ... and whether the tick before was one
+        self._hold_since: float | None = None       # ... and when the hold in progress began
         self.errors = 0                             # ticks that raised (logged, counted)
         self._summary = None                        # (seq, loop figures) for the status
         self._engaged_now = False                   # an engage was accepted in this tick
@@ -379,8 +379,9 @@ class Service:
         if self.mode == ENGAGED:
             est = out.estimate
             cmd = None if out.commands is None else self._command_of(out.commands)
-            d = engaged_tick(fs, jump=jumped, lateness_s=now - deadline, period_s=self.period,
-                             held_last=self._held_last, telemetry_age_s=tel_age,
+            d = engaged_tick(fs, jump=jumped, now=now, lateness_s=now - deadline, period_s=self.period,
+                             hold_since=self._hold_since, caught_up_t=self.link.caught_up_t,
+                             telemetry_age_s=tel_age,
                              object_ready=est is not None and est.ready,
                              object_age_s=math.inf if est is None else est.pose_age_s,
                              pose_fault=None if est is None else est.pose_fault,
@@ -388,7 +389,7 @@ class Service:
                              guard_neutral=out.guard is not None and out.guard.neutral,
                              guard_reason=self._guard_reason,
                              command_finite=None if cmd is None else _finite(cmd))
-            self._held_last = d.held_last
+            self._hold_since = d.hold_since
             hold = d.hold
             if hold:
                 self._held_late += 1

@@ -78,7 +78,8 @@ def test_a_pose_fault_is_only_named_for_a_fresh_estimate():
 
 
 # -- an engaged tick --------------------------------------------------------------------------
-CALM = dict(jump=None, lateness_s=0.0002, period_s=PERIOD, held_last=False, telemetry_age_s=0.02,
+CALM = dict(jump=None, now=100.0, lateness_s=0.0002, period_s=PERIOD, hold_since=None, caught_up_t=99.995,
+            telemetry_age_s=0.02,
             object_ready=True, object_age_s=0.05, pose_fault=None, distance_m=3.0, guard_neutral=False,
             guard_reason=None, command_finite=True)
 
@@ -88,8 +89,8 @@ def tick(**change):
 
 
 def test_a_calm_tick_flies_on():
-    assert tick() == S.TickDecision(False, None, None, False)
-    assert tick(distance_m=None, command_finite=None) == S.TickDecision(False, None, None, False)
+    assert tick() == S.TickDecision(False, None, None, None)
+    assert tick(distance_m=None, command_finite=None) == S.TickDecision(False, None, None, None)
     assert tick(distance_m=15.0).failsafe is None       # at the limit, not beyond
 
 
@@ -121,32 +122,47 @@ def test_the_first_reason_wins():
         assert tick(**{key: everything[key] for key in order[k:]}).cause == cause
 
 
-def test_a_late_tick_holds_on_old_inputs_once_and_never_two_in_a_row():
+def test_a_late_tick_holds_on_old_inputs_until_the_reader_has_caught_up():
     late, on_time = 0.07, 0.0002
     assert tick(lateness_s=on_time, telemetry_age_s=0.3).cause == S.TELEMETRY   # on time: ages are the truth
-    assert tick(lateness_s=late) == S.TickDecision(False, None, None, False)   # late, fresh: nothing to hold for
+    assert tick(lateness_s=late) == S.TickDecision(False, None, None, None)    # late, fresh: nothing to hold for
     assert tick(lateness_s=PERIOD, telemetry_age_s=0.3).cause == S.TELEMETRY   # exactly a period: not a stall
-    held = False
-    seq = []
-    for lateness, tel_age in [(late, 0.3), (late, 0.3), (late, 0.3), (on_time, 0.02), (late, 0.3)]:
-        d = tick(lateness_s=lateness, telemetry_age_s=tel_age, held_last=held)
-        held = d.held_last
-        seq.append("hold" if d.hold else d.cause or "fly")
-    # a stall holds; the next late tick with old inputs fails safe; a new stall holds again
-    assert seq == ["hold", S.TELEMETRY, "hold", "fly", "hold"]
+
+    def episode(steps):
+        """steps: (now, lateness, telemetry age, when the reader last caught up)."""
+        since, seq = None, []
+        for now, lateness, tel_age, caught_up in steps:
+            d = tick(now=now, lateness_s=lateness, telemetry_age_s=tel_age, hold_since=since, caught_up_t=caught_up)
+            since = d.hold_since
+            seq.append("hold" if d.hold else d.cause or "fly")
+        return seq
+    # a stall at 100.0: the reader still reads its backlog for two ticks, then has it: fresh
+    assert episode([(100.0, late, 0.3, 99.6), (100.01, on_time, 0.31, 99.6), (100.02, on_time, 0.32, 99.6),
+                    (100.03, on_time, 0.02, 100.025)]) == ["hold", "hold", "hold", "fly"]
+    # the reader caught up and the telemetry is still old: the vehicle went quiet, failsafe
+    assert episode([(100.0, late, 0.3, 99.6), (100.01, on_time, 0.31, 100.005)]) == ["hold", S.TELEMETRY]
+    # a reader that never catches up: the hold ends at the telemetry timeout (0.2 s)
+    steps = [(100.0 + 0.01 * k, late if k == 0 else on_time, 0.3 + 0.01 * k, 99.6) for k in range(25)]
+    seq = episode(steps)
+    assert seq[:20] == ["hold"] * 20 and seq[20] == S.TELEMETRY
+    # a hold that ended on fresh inputs leaves none behind: a new stall holds again
+    assert episode([(100.0, late, 0.3, 99.6), (100.01, on_time, 0.02, 100.005), (100.5, late, 0.3, 100.1)]) \
+        == ["hold", "fly", "hold"]
     # an old object estimate after a stall holds as old telemetry does
-    assert tick(lateness_s=late, object_age_s=1.5) == S.TickDecision(True, None, None, True)
-    assert tick(lateness_s=late, object_age_s=1.5, held_last=True).cause == S.OBJECT
+    assert tick(lateness_s=late, object_age_s=1.5) == S.TickDecision(True, None, None, 100.0)
+    assert tick(lateness_s=on_time, object_age_s=1.5, hold_since=99.99, caught_up_t=99.995).cause == S.OBJECT
 
 
 def test_a_jump_fails_safe_even_on_a_late_tick_and_leaves_the_hold_memory_alone():
-    for held in (False, True):
-        d = tick(jump="jumped", lateness_s=0.07, telemetry_age_s=0.3, held_last=held)
-        assert (d.hold, d.cause, d.held_last) == (False, S.JUMP, held)
+    for since in (None, 99.99):
+        d = tick(jump="jumped", lateness_s=0.07, telemetry_age_s=0.3, hold_since=since)
+        assert (d.hold, d.cause, d.hold_since) == (False, S.JUMP, since)
 
 
 def test_the_pure_rule_itself():
-    assert S.holds_late_tick(0.07, PERIOD, True, False)
-    assert not S.holds_late_tick(0.07, PERIOD, True, True)
-    assert not S.holds_late_tick(0.07, PERIOD, False, False)
-    assert not S.holds_late_tick(0.005, PERIOD, True, False)
+    assert S.holds_late_tick(0.07, PERIOD, True, None, 100.0, 99.6, 0.2)           # a stall starts a hold
+    assert not S.holds_late_tick(0.07, PERIOD, False, None, 100.0, 99.6, 0.2)      # fresh inputs: none
+    assert not S.holds_late_tick(0.005, PERIOD, True, None, 100.0, 99.6, 0.2)      # not late: none
+    assert S.holds_late_tick(0.0, PERIOD, True, 100.0, 100.05, 99.9, 0.2)          # reader behind: goes on
+    assert not S.holds_late_tick(0.0, PERIOD, True, 100.0, 100.05, 100.01, 0.2)    # reader caught up: ends
+    assert not S.holds_late_tick(0.0, PERIOD, True, 100.0, 100.2, 99.9, 0.2)       # bounded by max_hold_s

@@ -31,12 +31,14 @@ def test_engages_tracks_and_refuses_when_disarmed(rig):
     rig.arm_and_engage()
     sent0 = rig.link.sent.get("MANUAL_CONTROL", 0)
     e0 = np.linalg.norm(rig.svc.last_out.terms.Cx_e[:3])
-    # 2.5 s of commands (at 100 Hz), however long this machine takes to send them
-    wait_for(lambda: rig.link.sent.get("MANUAL_CONTROL", 0) - sent0 > 250 and rig.sim.stats["pilot_accepted"] > 250,
-             60.0, "250 commands sent and accepted")
+    # at least 2.5 s of commands (at 100 Hz), however long this machine takes to send them, and
+    # the error then halved and under 0.1 m: a loaded machine's late ticks may take longer to get
+    # there (the error at a fixed count of commands was 0.10-0.11 m on a busy machine)
+    def err():
+        return float(np.linalg.norm(rig.svc.last_out.terms.Cx_e[:3]))
+    wait_for(lambda: rig.link.sent.get("MANUAL_CONTROL", 0) - sent0 > 250 and rig.sim.stats["pilot_accepted"] > 250
+             and err() < 0.5 * e0 and err() < 0.1, 60.0, f"tracking: error below 0.1 m and half of {e0:.3f} m")
     assert rig.svc.mode == "engaged"
-    e1 = np.linalg.norm(rig.svc.last_out.terms.Cx_e[:3])
-    assert e1 < 0.5 * e0 and e1 < 0.1, (e0, e1)
 
 
 def test_vehicle_killed_means_failsafe_within_one_tick_of_the_timeout(rig):
@@ -58,12 +60,12 @@ def test_vehicle_killed_means_failsafe_within_one_tick_of_the_timeout(rig):
     assert "telemetry" in rig.svc.reason
 
 
-def test_a_late_tick_after_a_stall_of_the_daemon_holds_once_then_the_next_tick_judges(tmp_path):
+def test_a_late_tick_after_a_stall_of_the_daemon_holds_until_the_reader_has_the_backlog(tmp_path):
     """The loop driven by the test on a clock it sets (no loop thread): a tick that starts 340 ms
     late sees telemetry 350 ms old (the MAVLink reader has not caught up after a stall of the
     daemon) and holds instead of failing safe; the next on-time tick, with the backlog read,
-    goes on engaged. A second late tick with old inputs right after a hold fails safe: never
-    two holds in a row. No assertion depends on this machine's speed: the lateness and the
+    goes on engaged. A second stall holds while the MAVLink reader has not caught up since it
+    began, but never longer than the telemetry timeout. No assertion depends on this machine's speed: the lateness and the
     ages are the ones the test gives the ticks."""
     r = Rig(tmp_path, record=False, loop=False)
     try:
@@ -91,8 +93,11 @@ def test_a_late_tick_after_a_stall_of_the_daemon_holds_once_then_the_next_tick_j
         assert r.link.sent.get("MANUAL_CONTROL", 0) > held_sent
         t = time.monotonic()
         r.svc.tick(t + 0.35, t + 0.01)                 # late and old: holds
-        r.svc.tick(t + 0.36, t + 0.02)                 # late and old again: no second hold
-        assert r.svc._held_late == 2
+        # on this clock the reader last caught up before the hold began: still reading its backlog
+        r.svc.tick(t + 0.36, t + 0.36)
+        assert r.svc._held_late == 3 and r.svc.mode == "engaged", r.svc.reason
+        r.svc.tick(t + 0.56, t + 0.56)                 # never longer than the telemetry timeout
+        assert r.svc._held_late == 3
         assert r.svc.mode == "failsafe" and "telemetry" in r.svc.reason, r.svc.reason
     finally:
         r.close()
