@@ -20,48 +20,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, Iterator
 
 import numpy as np
 
+from relsvc.logs.reader import LogReader, TopicReader, read_topics, without_gc
+from relsvc.logs.topics import (SIM_STALL_TOPIC, STALL_REPORT_KEY, TICK_TOPIC, TOPIC_EVENT, TOPIC_RECORDER,
+                                TRUTH_TOPIC, truth_log_path)
 
-TICK_TOPIC = "/relsvc/tick"
-TRUTH_TOPIC = "/sim/truth"
-EVENT_TOPIC = "/relsvc/event"
-RECORDER_TOPIC = "/relsvc/recorder"
 AXES = ("X", "Y", "Z", "K", "M", "N")
 
-TRUTH_SCHEMA = {
-    "title": "relsvc.SimTruth",
-    "description": "The simulator's true vehicle and object state (dry runs only); daemon monotonic clock",
-    "type": "object",
-    "properties": {
-        "t_ns": {"type": "integer"},
-        "p_WB": {"type": "array"}, "q_WB": {"type": "array"}, "nu": {"type": "array"},
-        "p_WC": {"type": "array"}, "q_WC": {"type": "array"},
-        "lag_us": {"type": "number", "description": "how late the simulator computed this step (wall - sim time)"},
-    },
-    "required": ["t_ns", "p_WB", "q_WB", "p_WC", "q_WC"],
-}
-
-SIM_STALL_TOPIC = "/sim/stall"
-SIM_STALL_SCHEMA = {
-    "title": "relsvc.SimStall",
-    "description": "A wake-up of the simulator's loop later than its truth log's stall_report_s (dry "
-                   "runs only); daemon monotonic clock",
-    "type": "object",
-    "properties": {
-        "t_ns": {"type": "integer", "description": "when the simulator's loop was due"},
-        "late_us": {"type": "number", "description": "how late it woke"},
-        "ran_us": {"type": ["number", "null"], "description": "its loop thread's time on a CPU meanwhile"},
-        "waited_us": {"type": ["number", "null"],
-                      "description": "its loop thread's time runnable but not run meanwhile (preempted)"},
-    },
-    "required": ["t_ns", "late_us"],
-}
-# the truth log's metadata key saying that its simulator reported its stalls, and above what
-STALL_REPORT_KEY = "stall_report_s"
 PAUSE_SLACK_S = 3e-3        # a simulator's stall may begin (or end) this much off its report (_misses_in_pauses)
 PAUSE_WAKEUPS = 8           # the loop thread's wake-ups in the tick record around a pause, at most
 SATURATION_WARN = 0.2       # a larger share of engaged ticks saturated on an axis is flagged
@@ -91,144 +59,17 @@ class LogData:
         return str(self.config.get("controller", {}).get("variant", "?"))
 
 
-def _json_loads():
-    """orjson when installed (4-5x faster on these float-heavy records, and exact: it parses
-    a float's shortest repr back to the same double), else the standard library's."""
-    try:
-        import orjson
-        return orjson.loads
-    except ImportError:
-        import json
-        return json.loads
-
-
-def _decompress(chunk) -> bytes:
-    import zlib
-    if chunk.compression == "zstd":
-        import zstandard
-        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
-        import lz4.frame
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
-    else:
-        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
-    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise ValueError("chunk CRC mismatch (damaged data)")
-    return data
-
-
-def _read_topics(path: Path, want: tuple) -> tuple[dict, bool | None, str | None]:
-    """The decoded JSON messages of the wanted topics, in file order, and (complete, error)
-    with LogReader's meaning. Same records as LogReader.messages, read faster: mcap's
-    StreamReader hands over whole chunks (CRC checked), and their records are walked with
-    struct offsets, decoding only the wanted messages; per record that is a few microseconds
-    instead of tens (a 10-minute log has 240 000 records).
-
-    The decoded records are millions of small objects without cycles: with the cyclic
-    collector on, its passes over the growing heap cost more than the decoding itself (a
-    10-minute log: 14 s of 18 s), so it is off while reading and restored after."""
-    return _without_gc(_TopicReader(want).read)(path)
-
-
-class _TopicReader:
-    def __init__(self, want: tuple):
-        import struct
-        self.loads = _json_loads()
-        self.want = want
-        self.channels: dict[int, str | None] = {}
-        self.u16 = struct.Struct("<H").unpack_from
-        self.u32 = struct.Struct("<I").unpack_from
-        self.u64 = struct.Struct("<Q").unpack_from
-        self.complete: bool | None = None
-        self.error: str | None = None
-
-    def channel(self, cid: int, topic: str, enc: str) -> None:
-        self.channels[cid] = topic if (topic in self.want and enc == "json") else None
-
-    def message(self, cid: int, payload, out: list) -> None:
-        topic = self.channels.get(cid)
-        if topic is not None:
-            try:
-                out.append((topic, self.loads(payload)))
-            except ValueError:
-                pass                # cannot happen with our writer; not data either way
-
-    def chunk(self, data: bytes, out: list) -> None:
-        u16, u32, u64 = self.u16, self.u32, self.u64
-        pos, n = 0, len(data)
-        while pos < n:
-            op = data[pos]
-            (ln,) = u64(data, pos + 1)
-            body, pos = pos + 9, pos + 9 + ln
-            if pos > n:
-                raise ValueError("record runs past the end of its chunk")
-            if op == 0x05:              # Message: channel u16, sequence u32, 2 x time u64, data
-                self.message(u16(data, body)[0], data[body + 22:pos], out)
-            elif op == 0x04:            # Channel: id u16, schema u16, topic, encoding, metadata
-                (tl,) = u32(data, body + 4)
-                (el,) = u32(data, body + 8 + tl)
-                self.channel(u16(data, body)[0], data[body + 8:body + 8 + tl].decode(),
-                             data[body + 12 + tl:body + 12 + tl + el].decode())
-
-    def records(self, path: Path) -> Iterator[tuple[str, Any]]:
-        """(topic, decoded message) in file order, a chunk's worth at a time; then
-        self.complete and self.error say how the read ended."""
-        from mcap.stream_reader import StreamReader
-        with open(path, "rb") as f:
-            it = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=1 << 28).records
-            while True:
-                out: list = []
-                end = False
-                try:
-                    rec = next(it)
-                    name = type(rec).__name__
-                    if name == "Chunk":
-                        self.chunk(_decompress(rec), out)
-                    elif name == "Channel":
-                        self.channel(rec.id, rec.topic, rec.message_encoding)
-                    elif name == "Message":
-                        self.message(rec.channel_id, rec.data, out)
-                    elif name == "Footer":
-                        self.complete, self.error = True, None
-                except StopIteration:
-                    end = True
-                except Exception as e:  # EndOfFile, CRC, zstd, struct errors: torn or damaged
-                    self.complete = False
-                    self.error = (f"log ends early (killed writer or damaged file): {type(e).__name__} "
-                                  f"at byte {f.tell()}: {e}")
-                    end = True
-                yield from out      # what a torn chunk held before its tear, too
-                if end:
-                    return
-
-    def read(self, path: Path):
-        got: dict[str, list] = {t: [] for t in self.want}
-        for topic, d in self.records(path):
-            got[topic].append(d)
-        return got, self.complete, self.error
-
-
-def truth_log_path(path: str | Path) -> Path:
-    """Where a dry run's simulator recorded the true state for the log at `path`: beside it,
-    <stem>.truth.mcap (the daemon's own log never holds the truth: it cannot know it)."""
-    p = Path(path)
-    return p.with_name(p.stem + ".truth.mcap")
-
-
 def load(path: str | Path) -> LogData:
-    """Read a log (raises relsvc.io.recorder.LogError with a clear message if it cannot), with
+    """Read a log (raises relsvc.logs.reader.LogError with a clear message if it cannot), with
     the truth from its own /sim/truth topic or else from the sibling truth_log_path(path)."""
-    from relsvc.io.recorder import LogReader
     reader = LogReader(path)        # refuses what it cannot read: not MCAP, not relsvc, too new
-    want = (TICK_TOPIC, TRUTH_TOPIC, EVENT_TOPIC, RECORDER_TOPIC)
-    out, complete, error = _read_topics(Path(path), want)
+    want = (TICK_TOPIC, TRUTH_TOPIC, TOPIC_EVENT, TOPIC_RECORDER)
+    out, complete, error = read_topics(Path(path), want)
     sibling = truth_log_path(path)
     stalls = None
     if not out[TRUTH_TOPIC] and sibling.exists() and sibling != Path(path):
         sim_meta = LogReader(sibling).metadata
-        got = _read_topics(sibling, (TRUTH_TOPIC, SIM_STALL_TOPIC))[0]
+        got = read_topics(sibling, (TRUTH_TOPIC, SIM_STALL_TOPIC))[0]
         out[TRUTH_TOPIC] = got[TRUTH_TOPIC]
         if STALL_REPORT_KEY in sim_meta:
             stalls = [r for r in got[SIM_STALL_TOPIC] if isinstance(r, dict) and
@@ -236,7 +77,7 @@ def load(path: str | Path) -> LogData:
     out = {k: [r for r in v if isinstance(r, dict)] for k, v in out.items()}
     # a record without the fields every tick has is damage, not data
     ticks = [r for r in out[TICK_TOPIC] if "t_ns" in r and "state" in r and "deadline_ns" in r]
-    return LogData(Path(path), ticks, out[TRUTH_TOPIC], out[EVENT_TOPIC], out[RECORDER_TOPIC],
+    return LogData(Path(path), ticks, out[TRUTH_TOPIC], out[TOPIC_EVENT], out[TOPIC_RECORDER],
                    reader.config, reader.metadata, reader.schema_version, complete, error,
                    label=Path(path).stem, sim_stalls=stalls)
 
@@ -344,7 +185,7 @@ class TruthColumns:
         return out
 
 
-def _truth_arrays(truth: list) -> dict | None:
+def truth_arrays(truth: list) -> dict | None:
     tc = TruthColumns()
     for r in truth:
         tc.add(r)
@@ -378,7 +219,7 @@ def truth_at(tr: dict, t: np.ndarray) -> dict:
 
 # -- columns ------------------------------------------------------------------------------------
 
-def _col(rows, get, n: int) -> np.ndarray:
+def column(rows, get, n: int) -> np.ndarray:
     """A float array (len(rows), n) of get(row), a list of n numbers or a 3x3 nested list
     (n = 9); None (a non-finite value in the log, or a missing field) -> NaN. Flattened with
     itertools and np.fromiter: several times faster than np.array on nested lists."""
@@ -410,15 +251,15 @@ def tracking_columns(eng: list, tr: dict | None) -> dict:
     n = len(eng)
     t = np.array([r["t_ns"] for r in eng], float) * 1e-9
     cols = {"t": t,
-            "P_d": _col(eng, lambda r: r["reference"]["P_d"], 3),
-            "R_d": _col(eng, lambda r: r["reference"]["R_d"], 9).reshape(n, 3, 3),
-            "tau_req": _col(eng, lambda r: r["tau_req"], 6),
-            "tau_applied": _col(eng, lambda r: r.get("tau_applied"), 6)}
+            "P_d": column(eng, lambda r: r["reference"]["P_d"], 3),
+            "R_d": column(eng, lambda r: r["reference"]["R_d"], 9).reshape(n, 3, 3),
+            "tau_req": column(eng, lambda r: r["tau_req"], 6),
+            "tau_applied": column(eng, lambda r: r.get("tau_applied"), 6)}
     if tr is not None:
         cols.update(truth_at(tr, t))
     else:
-        cols["P"] = _col(eng, lambda r: r["error_C"]["P"], 3)
-        cols["R_CB"] = _col(eng, lambda r: r["error_C"]["R_CB"], 9).reshape(n, 3, 3)
+        cols["P"] = column(eng, lambda r: r["error_C"]["P"], 3)
+        cols["R_CB"] = column(eng, lambda r: r["error_C"]["R_CB"], 9).reshape(n, 3, 3)
     return cols
 
 
@@ -443,7 +284,7 @@ def _ms(v, scale=1e-3):
     return None if v is None else v * scale
 
 
-def _period_s(ticks: list) -> float:
+def period_s(ticks: list) -> float:
     return _period_of(np.array([r["deadline_ns"] for r in ticks], np.int64)) if len(ticks) >= 2 else 0.01
 
 
@@ -484,7 +325,7 @@ def failsafe_episodes(ticks: list) -> list:
     tick), ticks, duration, the cause the daemon gave and what ended it."""
     ep = _Episodes()
     ep.add(ticks)
-    return ep.result(_period_s(ticks))
+    return ep.result(period_s(ticks))
 
 
 class _GuardActions:
@@ -548,7 +389,7 @@ def _loop_columns(ticks: list) -> dict:
             "ts": np.array([r["t_ns"] for r in ticks], np.int64)}
 
 
-def _loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dict:
+def loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dict:
     c = _Columns()
     if ticks:
         c.add(**_loop_columns(ticks))
@@ -621,14 +462,14 @@ class _EstimatorFigures:
 
     def _innovations(self, ready: list) -> None:
         cur = {"t": np.array([r["t_ns"] for r in ready], float) * 1e-9,
-               "p_WC": _col(ready, lambda r: r["estimate"]["p_WC"], 3),
-               "v_WC": _col(ready, lambda r: r["estimate"]["v_WC"], 3),
-               "p_WB": _col(ready, lambda r: r["estimate"]["p_WB"], 3),
-               "R_WB": quats_to_R(_col(ready, lambda r: r["estimate"]["q_WB"], 4)),
-               "nu": _col(ready, lambda r: r["estimate"]["nu"], 6)}
+               "p_WC": column(ready, lambda r: r["estimate"]["p_WC"], 3),
+               "v_WC": column(ready, lambda r: r["estimate"]["v_WC"], 3),
+               "p_WB": column(ready, lambda r: r["estimate"]["p_WB"], 3),
+               "R_WB": quats_to_R(column(ready, lambda r: r["estimate"]["q_WB"], 4)),
+               "nu": column(ready, lambda r: r["estimate"]["nu"], 6)}
         if self.tr is not None:
             tt = truth_at(self.tr, cur["t"])
-            R_WC = quats_to_R(_col(ready, lambda r: r["estimate"]["q_WC"], 4))
+            R_WC = quats_to_R(column(ready, lambda r: r["estimate"]["q_WC"], 4))
             P_hat = _mT_v(R_WC, cur["p_WB"] - cur["p_WC"])
             self.c.add(ev=np.linalg.norm(cur["p_WB"] - tt["p_WB"], axis=1),
                        eo=np.linalg.norm(cur["p_WC"] - tt["p_WC"], axis=1),
@@ -765,25 +606,6 @@ def _innov(d: np.ndarray) -> dict:
             "norm_max": float(n.max())}
 
 
-def _without_gc(f):
-    """Run f with the cyclic garbage collector off: the analysis builds hundreds of thousands
-    of short lists without cycles, and the collector's passes over a heap that holds a block
-    of decoded ticks cost as much as the work (reference counting still frees everything)."""
-    import functools
-    import gc
-
-    @functools.wraps(f)
-    def wrapper(*a, **kw):
-        enabled = gc.isenabled()
-        gc.disable()
-        try:
-            return f(*a, **kw)
-        finally:
-            if enabled:
-                gc.enable()
-    return wrapper
-
-
 class _Table1Sums:
     """relsvc.core.metrics.table1_metrics over samples given in blocks, from running sums (a
     2-hour log's per-tick errors would be ~100 MB of columns). For a log read in one block the
@@ -846,7 +668,7 @@ class NothingToMeasure(ValueError):
 class MissionMetrics:
     """Table 1's record M over the engaged ticks plus the operator's figures, from ticks fed in
     order in blocks of any size (add), so that a log of any length is measured with the memory
-    of its few numeric columns, never of its decoded records. `tr`: _truth_arrays' truth, or
+    of its few numeric columns, never of its decoded records. `tr`: truth_arrays' truth, or
     None; sim_stalls: a dry run's simulator's late wake-ups, to tell the machine's pauses from
     the daemon's misses."""
 
@@ -959,12 +781,12 @@ class MissionMetrics:
         return m
 
 
-@_without_gc
+@without_gc
 def mission_metrics(ticks: list, truth: list | None = None, events: list | None = None,
                     recorder: list | None = None, sim_stalls: list | None = None) -> dict:
     """Table 1's record M over the engaged ticks plus the operator's figures (sim_stalls: a dry
     run's simulator's late wake-ups, to tell the machine's pauses from the daemon's misses)."""
-    mm = MissionMetrics(_truth_arrays(truth or []), sim_stalls)
+    mm = MissionMetrics(truth_arrays(truth or []), sim_stalls)
     mm.add(ticks)
     return mm.result(events, recorder)
 
@@ -991,13 +813,12 @@ class LogSide:
 
 def read_side(path: str | Path, truth: bool = True) -> LogSide:
     """The first pass over a log (raises LogError as load does): everything but the ticks."""
-    from relsvc.io.recorder import LogReader
     reader = LogReader(path)
     p = Path(path)
-    got = {EVENT_TOPIC: [], RECORDER_TOPIC: []}
+    got = {TOPIC_EVENT: [], TOPIC_RECORDER: []}
     tc = TruthColumns()
-    want = (TRUTH_TOPIC, EVENT_TOPIC, RECORDER_TOPIC) if truth else (EVENT_TOPIC, RECORDER_TOPIC)
-    for topic, d in _TopicReader(want).records(p):
+    want = (TRUTH_TOPIC, TOPIC_EVENT, TOPIC_RECORDER) if truth else (TOPIC_EVENT, TOPIC_RECORDER)
+    for topic, d in TopicReader(want).records(p):
         if topic == TRUTH_TOPIC:
             tc.add(d)
         elif isinstance(d, dict):
@@ -1007,7 +828,7 @@ def read_side(path: str | Path, truth: bool = True) -> LogSide:
     if truth and not tc.t_ns and sibling.exists() and sibling != p:
         sim_meta = LogReader(sibling).metadata
         raw_stalls = []
-        for topic, d in _TopicReader((TRUTH_TOPIC, SIM_STALL_TOPIC)).records(sibling):
+        for topic, d in TopicReader((TRUTH_TOPIC, SIM_STALL_TOPIC)).records(sibling):
             if topic == TRUTH_TOPIC:
                 tc.add(d)
             else:
@@ -1015,15 +836,15 @@ def read_side(path: str | Path, truth: bool = True) -> LogSide:
         if STALL_REPORT_KEY in sim_meta:
             stalls = [r for r in raw_stalls if isinstance(r, dict) and
                       isinstance(r.get("t_ns"), int) and isinstance(r.get("late_us"), (int, float))]
-    return LogSide(reader.config, reader.metadata, got[EVENT_TOPIC], got[RECORDER_TOPIC],
+    return LogSide(reader.config, reader.metadata, got[TOPIC_EVENT], got[TOPIC_RECORDER],
                    tc.arrays() if truth else None, stalls)
 
 
-def tick_blocks(path: str | Path, reader: "_TopicReader | None" = None, size: int | None = None) -> Iterator[list]:
+def tick_blocks(path: str | Path, reader: "TopicReader | None" = None, size: int | None = None) -> Iterator[list]:
     """The log's tick records in file order, `size` at a time (a record without the fields
     every tick has is damage, not data, and left out). After the last block, `reader`'s
     complete and error say how the read ended."""
-    rd = _TopicReader((TICK_TOPIC,)) if reader is None else reader
+    rd = TopicReader((TICK_TOPIC,)) if reader is None else reader
     size = BLOCK if size is None else size
     block: list = []
     for _, d in rd.records(Path(path)):
@@ -1039,14 +860,14 @@ def tick_blocks(path: str | Path, reader: "_TopicReader | None" = None, size: in
         yield block
 
 
-@_without_gc
+@without_gc
 def analyze(path: str | Path) -> dict:
     """One log's metrics, with where it came from and whether it was torn. Two passes, each
     streaming: the events and the truth, then the ticks, BLOCK at a time (peak memory: the
     truth's and the metrics' numeric columns, not the log's records)."""
     side = read_side(path)
     mm = MissionMetrics(side.truth, side.sim_stalls)
-    rd = _TopicReader((TICK_TOPIC,))
+    rd = TopicReader((TICK_TOPIC,))
     for block in tick_blocks(path, rd):
         mm.add(block)
     block = None                    # noqa: F841 (the last block's records, freed before the sums)
@@ -1137,71 +958,3 @@ def format_report(m: dict) -> str:
     if rc and rc.get("dropped"):
         lines.append(f"  recorder dropped {rc['dropped']} records: {rc['dropped_by_topic']}")
     return "\n".join(lines)
-
-
-# -- command line -------------------------------------------------------------------------------
-
-def main(argv=None, prog: str = "analyze") -> int:
-    """`analyze LOG [LOG ...] [--json] [--plots DIR]`: the metrics of each log; exit status 2
-    if a log could not be read or measured (the others are still reported)."""
-    import argparse
-    import json
-    import sys
-    from relsvc.io.recorder import LogError
-    ap = argparse.ArgumentParser(prog=prog, description="Mission metrics (the paper's Table 1 and the "
-                                 "operator's figures) from relsvc MCAP logs.")
-    ap.add_argument("logs", nargs="+", metavar="LOG")
-    ap.add_argument("--json", action="store_true", help="one JSON object per log, one per line")
-    ap.add_argument("--plots", metavar="DIR", help="write the paper's Figures 4-9 (and Table 1 for two "
-                    "or more logs) as PNG files into DIR")
-    a = ap.parse_args(argv)
-    status = 0
-    datas, metrics = [], []
-    for path in a.logs:
-        d = None
-        try:
-            if a.plots:         # the figures need every tick: the whole log in memory
-                d = load(path)
-                m = mission_metrics(d.ticks, d.truth, d.events, d.recorder, d.sim_stalls)
-                m["log"], m["controller"], m["complete"] = str(d.path), d.controller, d.complete
-                if d.complete is False:
-                    m["read_error"] = d.error
-            else:
-                m = analyze(path)
-        except LogError as e:
-            print(f"{prog}: {e}", file=sys.stderr)
-            status = 2
-            continue
-        except ValueError as e:
-            # still tell the operator what the daemon was doing: states and its last events
-            print(f"{prog}: {path}: {e}{getattr(e, 'context', '')}", file=sys.stderr)
-            status = 2
-            continue
-        except Exception as e:      # damaged content a reader let through: say so, no traceback
-            print(f"{prog}: {path}: cannot analyse this log ({type(e).__name__}: {e})", file=sys.stderr)
-            status = 2
-            continue
-        if m["complete"] is False:
-            print(f"{prog}: {path}: partial read, analysed up to the last complete chunk "
-                  f"({m['loop']['ticks']} ticks; {m['read_error']})", file=sys.stderr)
-        # the plots' data, or what Table 1's labels need of it
-        datas.append(d if d is not None else SimpleNamespace(controller=m["controller"], label=Path(path).stem,
-                                                             path=Path(path)))
-        metrics.append(m)
-        print(json.dumps(m) if a.json else format_report(m), flush=True)
-    if len(metrics) >= 2 and not a.json:
-        from relsvc.plots import _labels, table1_text
-        print("\n" + table1_text(metrics, _labels(datas)))
-    if a.plots and datas:
-        from relsvc.plots import PlotsUnavailable, plot_logs
-        try:
-            files = plot_logs(datas, metrics, a.plots)
-        except PlotsUnavailable as e:
-            print(f"{prog}: {e}", file=sys.stderr)
-            return 2
-        print(f"{prog}: wrote {', '.join(str(f) for f in files)}", file=sys.stderr)
-    return status
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

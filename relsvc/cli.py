@@ -45,7 +45,7 @@ def _open_daemon(a, kind: str, prog: str):
     from relsvc import config as config_mod
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
     from relsvc.io.live import LiveUnavailable, describe, live_for_config
-    from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.logs import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
     from relsvc.service import TICK_TOPIC, Service, hold_cpu_latency, install_signal_handlers, tune_process
@@ -189,9 +189,8 @@ def _cmd_sim(a, rest) -> int:
     pub = PosePublisher(session, key=a.pose_key, fmt=a.pose_format)
     truth_log = None
     if a.truth_log:
-        from relsvc.analysis import (SIM_STALL_SCHEMA, SIM_STALL_TOPIC, STALL_REPORT_KEY, TRUTH_SCHEMA,
-                                     TRUTH_TOPIC)
-        from relsvc.io.recorder import Recorder
+        from relsvc.logs import (SIM_STALL_SCHEMA, SIM_STALL_TOPIC, STALL_REPORT_KEY, TRUTH_SCHEMA, TRUTH_TOPIC,
+                                 Recorder)
         truth_log = Recorder(a.truth_log, {TRUTH_TOPIC: TRUTH_SCHEMA, SIM_STALL_TOPIC: SIM_STALL_SCHEMA},
                              metadata={"kind": "sim-truth", STALL_REPORT_KEY: repr(sim_ardusub.STALL_REPORT_S)})
         if a.truth_log_cpus:
@@ -331,7 +330,7 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if argv and argv[0] == "analyze":
-        from relsvc.analysis import main as analyze_main
+        from relsvc.analyze_cli import main as analyze_main
         return analyze_main(argv[1:], prog="relsvc analyze")
     if argv and argv[0] == "campaign":
         from relsvc.campaign import main as campaign_main

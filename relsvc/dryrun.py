@@ -24,7 +24,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from relsvc import config as config_mod
-from relsvc.analysis import analyze, truth_log_path
+from relsvc.analysis import analyze
+from relsvc.logs import truth_log_path
 from relsvc.osthread import NamedThread, os_thread_name
 
 
@@ -182,7 +183,7 @@ def _fly(base, duration_s: float | None, *, log_dir, noise: bool, seed: int, rea
     loop); the metrics of its logs."""
     from relsvc.io.live import describe, live_for_config
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.logs import TICK_SCHEMA, Recorder
     from relsvc.io.zenoh import ZenohLink
     from relsvc.params import step_params
     from relsvc.service import (TICK_TOPIC, Service, hold_cpu_latency, loop_cpu_plan, normal_scheduling,

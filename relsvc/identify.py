@@ -601,7 +601,7 @@ def main(argv=None, prog: str = "identify") -> int:
     import argparse
     import json
     import sys
-    from relsvc.io.recorder import LogError
+    from relsvc.logs import LogError
     ap = argparse.ArgumentParser(prog=prog, description="Identify the vehicle's effective inertia M_eff "
                                  "per axis and its thrust lag from a log of an engaged run, and recommend "
                                  "Mbar and vehicle.thrust_lag_s (printed as a TOML fragment).")

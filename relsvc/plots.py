@@ -52,16 +52,16 @@ def series(d: A.LogData) -> dict:
     eng = A.engaged_ticks(d.ticks)
     if not eng:
         raise ValueError(f"{d.path}: no engaged tick to plot")
-    tr = A._truth_arrays(d.truth)
+    tr = A.truth_arrays(d.truth)
     c = A.tracking_columns(eng, tr)
     if tr is None:
         # no truth: the controller's own estimate of vehicle and object in W
         n = len(eng)
         est = [r.get("estimate") or {} for r in eng]
-        c["p_WB"] = A._col(est, lambda e: e.get("p_WB"), 3)
-        c["p_WC"] = A._col(est, lambda e: e.get("p_WC"), 3)
-        q = A._col(est, lambda e: e.get("q_WC"), 4)
-        qb = A._col(est, lambda e: e.get("q_WB"), 4)
+        c["p_WB"] = A.column(est, lambda e: e.get("p_WB"), 3)
+        c["p_WC"] = A.column(est, lambda e: e.get("p_WC"), 3)
+        q = A.column(est, lambda e: e.get("q_WC"), 4)
+        qb = A.column(est, lambda e: e.get("q_WB"), 4)
         c["R_WC"] = A.quats_to_R(np.where(np.isfinite(q), q, [1.0, 0, 0, 0]))
         c["R_WB"] = A.quats_to_R(np.where(np.isfinite(qb), qb, [1.0, 0, 0, 0]))
         assert c["p_WB"].shape == (n, 3)
@@ -75,7 +75,8 @@ def series(d: A.LogData) -> dict:
     return s
 
 
-def _labels(datas) -> list[str]:
+def log_labels(datas) -> list[str]:
+    """A legend label per log: its controller variant, or its file name where two share one."""
     ctl = [d.controller for d in datas]
     if len(set(ctl)) == len(ctl):
         return ctl
@@ -253,7 +254,7 @@ def plot_logs(datas: list, metrics: list, outdir: str | Path) -> list[Path]:
     plt = _plt()
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
-    labels = _labels(datas)
+    labels = log_labels(datas)
     S = [series(d) for d in datas]
     files = []
     for name, f in (("fig4_paths_W.png", fig_paths_W), ("fig5_paths_C.png", fig_paths_C),

@@ -11,7 +11,7 @@ every tick is replayed in order, doing what the daemon did around step:
   tick in the engaged state after one that was not, or as the reference clock `t_ref`
   restarting while engaged (a new engage while engaged); disengaged_state is idempotent, so
   a log whose engage tick also says reset is replayed the same;
-- the logged inputs are decoded (relsvc.records: bit for bit) and stepped.
+- the logged inputs are decoded (relsvc.logs.encode: bit for bit) and stepped.
 The outputs are compared with the logged ones: the wrench requested and applied, the
 commands (MANUAL_CONTROL, RC override, motor PWMs, saturation flags), and the reference, the
 errors in {C} and the estimate. A log written by this version replays with max_abs_diff 0.
@@ -33,23 +33,23 @@ import numpy as np
 
 from relsvc import config as config_mod
 from relsvc.core.step import disengaged_state, initial_state, step
-from relsvc.records import decode
-from relsvc.tickrecord import tick_record, timing_record
+from relsvc.logs.encode import decode_record
+from relsvc.logs.tickrecord import tick_record, timing_record
 
 COMPARED = ("tau_req", "tau_applied", "commands", "reference", "error_C", "estimate", "guard")
 NOT_OUTPUTS = {"sent", "sent_ok"}       # what the daemon did with the commands, not step's output
 
 
-def _plain(x):
+def plain(x):
     """Numpy and tuples to JSON-shaped lists, as the recorder writes them."""
     if isinstance(x, np.ndarray):
         return x.tolist()
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
+        return [plain(v) for v in x]
     if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
+        return {k: plain(v) for k, v in x.items()}
     return x
 
 
@@ -99,7 +99,7 @@ def _reference_events(events: list) -> list:
     return sorted(out, key=lambda x: x[0])
 
 
-def _drive(ticks, events: list, cfg, on_tick) -> None:
+def drive(ticks, events: list, cfg, on_tick) -> None:
     """Step every tick of `ticks` (an iterable, in log order) with the configuration `cfg`,
     doing what the daemon did around step (`events`: the log's, for its reference commands);
     on_tick(k, record, inputs, outputs) after each."""
@@ -115,7 +115,7 @@ def _drive(ticks, events: list, cfg, on_tick) -> None:
             params = replace(params, reference=cfg.reference.build(kind, overrides or None))
             ie += 1
         try:
-            inputs = decode(r["inputs"])
+            inputs = decode_record(r["inputs"])
             engage = (prev is not None and r["state"] == "engaged"
                       and (prev[0] != "engaged" or inputs.t_ref < prev[1]))
             if r.get("reset") or engage:
@@ -156,13 +156,15 @@ def replay(path, *, data=None) -> dict:
     per-field maxima and whether the log was torn. The log is read twice, streaming (its
     events, then its ticks BLOCK at a time): memory does not grow with its length. `data`
     (an analysis.LogData already loaded) is replayed instead of reading `path`."""
-    from relsvc.analysis import TICK_TOPIC, _TopicReader, read_side, tick_blocks
+    from relsvc.analysis import read_side, tick_blocks
+    from relsvc.logs.reader import TopicReader
+    from relsvc.logs.topics import TICK_TOPIC
     rd = None
     if data is not None:
         config, events, ticks = data.config, data.events, data.ticks
     else:
         side = read_side(path, truth=False)
-        rd = _TopicReader((TICK_TOPIC,))
+        rd = TopicReader((TICK_TOPIC,))
         config, events = side.config, side.events
         ticks = (r for block in tick_blocks(path, rd) for r in block)
     cfg = config_mod.from_dict(log_config(config))
@@ -171,7 +173,7 @@ def replay(path, *, data=None) -> dict:
     seq = {"last": None, "gaps": 0}
 
     def on_tick(k, r, inputs, out):
-        rec = _plain(_replayed_record(r, inputs, out))
+        rec = plain(_replayed_record(r, inputs, out))
         worst = 0.0
         for f in COMPARED:
             if f not in r and f not in rec:
@@ -193,7 +195,7 @@ def replay(path, *, data=None) -> dict:
             seq["last"] = b
             yield r
 
-    _drive(counted(ticks), events, cfg, on_tick)
+    drive(counted(ticks), events, cfg, on_tick)
     res["fields"] = fields
     complete, error = (data.complete, data.error) if rd is None else (rd.complete, rd.error)
     res["complete"] = complete
@@ -231,7 +233,7 @@ def what_if(path, cfg, *, data=None) -> dict:
             rows["saturated"][0].append(c["saturated"])
             rows["saturated"][1].append(out.commands.saturated)
 
-    _drive(d.ticks, d.events, cfg, on_tick)
+    drive(d.ticks, d.events, cfg, on_tick)
     names = {"tau_req": AXES, "tau_applied": AXES, "manual": ("x", "y", "z", "r", "s", "t")}
     res = {"ticks": len(rows["tau_req"][0]), "open_loop": True}
     for key, (a, b) in rows.items():
@@ -306,7 +308,7 @@ def main(argv=None, prog: str = "replay") -> int:
                     help="change one configuration key, e.g. controller.KD=[10,10,10,10,10,10] (repeatable)")
     a = ap.parse_args(argv)
     from relsvc.analysis import load
-    from relsvc.io.recorder import LogError
+    from relsvc.logs import LogError
     try:
         if a.config or a.set:       # open loop: every engaged tick's outputs, in memory
             d = load(a.log)

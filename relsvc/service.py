@@ -49,8 +49,7 @@ from relsvc.core.step import StepInputs, StepParams, disengaged_state, initial_s
 from relsvc.core.estimator import vehicle_jumps
 from relsvc.core.views import raw
 from relsvc.osthread import ThreadSchedStat
-from relsvc.io.recorder import TOPIC_EVENT, event_record
-from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record
+from relsvc.logs import TICK_TOPIC, TOPIC_EVENT, event_record, tick_record, timing_record
 
 log = logging.getLogger("relsvc.service")
 

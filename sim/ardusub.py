@@ -46,7 +46,7 @@ What it does, and where each behaviour comes from:
   the vehicle with the moving object at its starting relative pose until the motors first turn;
   `freeze_until_thrust` holds vehicle and object still (the object's clock at 0) until the
   motors first turn: at engage, the offline runner's initial conditions exactly.
-- The true state goes to `truth_sink(record)` at 100 Hz (dry runs; relsvc.analysis TRUTH_SCHEMA),
+- The true state goes to `truth_sink(record)` at 100 Hz (dry runs; relsvc.logs TRUTH_SCHEMA),
   and each wake-up of its loop later than STALL_REPORT_S to `stall_sink(record)` (SIM_STALL_SCHEMA):
   a witness on another CPU, so that the analysis can tell a daemon's missed deadline from a
   pause of the whole machine.

@@ -14,7 +14,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from relsvc import config as config_mod  # noqa: E402
 from relsvc.dryrun import free_port, loopback_config  # noqa: E402
 from relsvc.io.mavlink import LinkSettings, MavlinkLink  # noqa: E402
-from relsvc.io.recorder import TICK_SCHEMA, Recorder  # noqa: E402
+from relsvc.logs import TICK_SCHEMA, Recorder  # noqa: E402
 from relsvc.io.zenoh import PosePublisher, ZenohLink, open_session  # noqa: E402
 from relsvc.params import step_params  # noqa: E402
 from relsvc.service import TICK_TOPIC, Service  # noqa: E402

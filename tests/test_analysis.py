@@ -10,7 +10,8 @@ import pytest
 
 from relsvc import analysis as A
 from relsvc.core.so3 import R_to_quat, euler_to_R
-from relsvc.io.recorder import TICK_SCHEMA, Recorder
+from relsvc.analyze_cli import main as analyze_main
+from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, TOPIC_EVENT, TRUTH_SCHEMA, TRUTH_TOPIC, LogReader, Recorder
 
 DT_NS = 10_000_000
 I3 = np.eye(3).tolist()
@@ -38,14 +39,14 @@ def tick(k, *, state="engaged", P=(0.0, -5.0, -1.0), P_d=(0.0, -5.0, -1.0), R_CB
 
 
 def write_log(path, ticks, truth=(), events=(), config=None, chunk_size=1 << 20):
-    with Recorder(path, topics={A.TICK_TOPIC: TICK_SCHEMA, A.TRUTH_TOPIC: A.TRUTH_SCHEMA},
+    with Recorder(path, topics={TICK_TOPIC: TICK_SCHEMA, TRUTH_TOPIC: TRUTH_SCHEMA},
                   config=config or {}, chunk_size=chunk_size, queue_size=1 << 20) as rec:
         for e in events:
             rec.event(e["kind"], e.get("message", ""), e.get("detail"), t_ns=e["t_ns"])
         for r in ticks:
-            rec.record(A.TICK_TOPIC, r, r["t_ns"])
+            rec.record(TICK_TOPIC, r, r["t_ns"])
         for r in truth:
-            rec.record(A.TRUTH_TOPIC, r, r["t_ns"])
+            rec.record(TRUTH_TOPIC, r, r["t_ns"])
     return path
 
 
@@ -252,7 +253,7 @@ def test_vectorised_metrics_equal_the_per_tick_reference_and_the_runner(offline_
 
 def test_cli_json_equals_mission_metrics(offline_log, capsys):
     path, _ = offline_log
-    assert A.main([str(path), "--json"]) == 0
+    assert analyze_main([str(path), "--json"]) == 0
     got = json.loads(capsys.readouterr().out.strip())
     d = A.load(path)
     want = json.loads(json.dumps(A.mission_metrics(d.ticks, d.truth, d.events, d.recorder)))
@@ -262,7 +263,7 @@ def test_cli_json_equals_mission_metrics(offline_log, capsys):
 
 
 def _run_cli(args, capsys):
-    rc = A.main([str(a) for a in args])
+    rc = analyze_main([str(a) for a in args])
     cap = capsys.readouterr()
     assert "Traceback" not in cap.err + cap.out
     return rc, cap.out, cap.err
@@ -324,7 +325,7 @@ def test_damaged_and_foreign_files_give_clear_errors(offline_log, tmp_path, caps
     rc, out, err = _run_cli([other], capsys)
     assert rc == 2 and "not a relsvc log" in err
     # a log from a newer relsvc
-    from relsvc.io import recorder as rmod
+    from relsvc.logs import writer as rmod      # the version the writer writes
     newer = tmp_path / "newer.mcap"
     old = rmod.SCHEMA_VERSION
     rmod.SCHEMA_VERSION = old + 1
@@ -387,20 +388,19 @@ def test_missing_matplotlib_is_said_clearly(offline_log, tmp_path, capsys, monke
 def test_fast_reader_reads_what_the_log_reader_reads(tmp_path, compression):
     """analysis.load walks chunks itself (speed); it must yield exactly LogReader's records,
     for every compression the configuration allows, whole and torn."""
-    from relsvc.io.recorder import LogReader
     p = tmp_path / f"{compression}.mcap"
-    with Recorder(p, topics={A.TICK_TOPIC: TICK_SCHEMA}, compression=compression, chunk_size=8192) as rec:
+    with Recorder(p, topics={TICK_TOPIC: TICK_SCHEMA}, compression=compression, chunk_size=8192) as rec:
         for k in range(300):
-            rec.record(A.TICK_TOPIC, tick(k, tau=(k * 0.1, 1e-300, -0.0, math.pi, 1 / 3, 2.0 ** 60)), k * DT_NS)
+            rec.record(TICK_TOPIC, tick(k, tau=(k * 0.1, 1e-300, -0.0, math.pi, 1 / 3, 2.0 ** 60)), k * DT_NS)
             rec.event("note", f"tick {k}", {"k": k}, t_ns=k * DT_NS)
     d = A.load(p)
     r = LogReader(p)
-    assert d.ticks == r.read(A.TICK_TOPIC) and len(d.ticks) == 300
-    assert d.events == r.read(A.EVENT_TOPIC) and d.complete is True
+    assert d.ticks == r.read(TICK_TOPIC) and len(d.ticks) == 300
+    assert d.events == r.read(TOPIC_EVENT) and d.complete is True
     cut = tmp_path / f"{compression}-cut.mcap"
     cut.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
     d, r = A.load(cut), LogReader(cut)
-    assert d.ticks == r.read(A.TICK_TOPIC) and 0 < len(d.ticks) < 300
+    assert d.ticks == r.read(TICK_TOPIC) and 0 < len(d.ticks) < 300
     assert d.complete is False and r.complete is False
 
 
@@ -435,43 +435,43 @@ def _stall(t_s: float, late_ms: float, waited_ms: float = 0.0) -> dict:
 def test_missed_deadlines_in_a_pause_of_the_whole_machine_are_counted_apart():
     # the loop woke 42 ms late: 4 deadlines skipped; the simulator stopped over the same time
     ticks = _ticks_with_a_miss(42.0, 0.3)
-    lp = A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])
+    lp = A.loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])
     assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 4
     # ... even with the pause charged as CPU time to the daemon, or as waiting to the
     # simulator (queued behind one of our threads when it began): no steal time is counted
     charged = _ticks_with_a_miss(42.0, 0.3, cpu_us_at_miss=40e3)
-    assert A._loop_figures(charged, 0.01, [_stall(1.5011, 40.9, 38.0)])["deadline_misses_paused"] == 4
+    assert A.loop_figures(charged, 0.01, [_stall(1.5011, 40.9, 38.0)])["deadline_misses_paused"] == 4
     # ... and with the late tick's compute after the pause slow (the telemetry's backlog)
     backlog = _ticks_with_a_miss(42.0, 5.0)
-    assert A._loop_figures(backlog, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
+    assert A.loop_figures(backlog, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
     # no simulator's report, or one of another time: the daemon's own
-    assert A._loop_figures(ticks, 0.01, [])["deadline_misses_paused"] == 0
-    assert A._loop_figures(ticks, 0.01, [_stall(1.3, 40.0)])["deadline_misses_paused"] == 0
+    assert A.loop_figures(ticks, 0.01, [])["deadline_misses_paused"] == 0
+    assert A.loop_figures(ticks, 0.01, [_stall(1.3, 40.0)])["deadline_misses_paused"] == 0
     # a stall of the first 20 ms explains the deadlines in it (1.51, 1.52 s), not the later two
-    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0)])["deadline_misses_paused"] == 2
+    assert A.loop_figures(ticks, 0.01, [_stall(1.5011, 20.0)])["deadline_misses_paused"] == 2
     # the loop's thread was woken over and over (blocked on the GIL a helper held: every
     # 0.5 ms): this machine's own doing
     gil = _ticks_with_a_miss(42.0, 0.3, wakeups_at_miss=80)
-    assert A._loop_figures(gil, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
+    assert A.loop_figures(gil, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
     # ... while time runnable is charged to it by the pause itself
     queued = _ticks_with_a_miss(42.0, 0.3, waited_ms_at_miss=25.0)
-    assert A._loop_figures(queued, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
+    assert A.loop_figures(queued, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
     # two reports that together cover the time count as one stall
-    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 20.0), _stall(1.5211, 20.9)])["deadline_misses_paused"] == 4
+    assert A.loop_figures(ticks, 0.01, [_stall(1.5011, 20.0), _stall(1.5211, 20.9)])["deadline_misses_paused"] == 4
     # a simulator that never reported stalls (old truth log, a real vehicle): not known
-    assert A._loop_figures(ticks, 0.01, None)["deadline_misses_paused"] is None
+    assert A.loop_figures(ticks, 0.01, None)["deadline_misses_paused"] is None
     # a log without the loop's scheduling figures cannot tell
     for r in ticks:
         del r["timing"]["loop_wakeups"]
-    assert A._loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
+    assert A.loop_figures(ticks, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
     # on time, then 42 ms of compute: the stall of the simulator explains the deadlines it
     # covers; a hold of the GIL over that compute (the next record's wake-ups) none of them
     slow = _ticks_with_a_miss(0.01, 42.0)
-    lp = A._loop_figures(slow, 0.01, [_stall(1.5011, 20.0)])
+    lp = A.loop_figures(slow, 0.01, [_stall(1.5011, 20.0)])
     assert lp["deadline_misses"] == 4 and lp["deadline_misses_paused"] == 2
     held = _ticks_with_a_miss(0.01, 42.0, wakeups_after=80)
-    assert A._loop_figures(held, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
-    assert A._loop_figures(slow, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
+    assert A.loop_figures(held, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 0
+    assert A.loop_figures(slow, 0.01, [_stall(1.5011, 40.9)])["deadline_misses_paused"] == 4
 
 
 def test_daemon_cpu_from_the_per_tick_figure():
@@ -479,10 +479,10 @@ def test_daemon_cpu_from_the_per_tick_figure():
     # 1 ms of CPU per 10 ms, and 1 ms over the 50 ms of the late tick's interval
     span = (ticks[-1]["t_ns"] - ticks[0]["t_ns"]) * 1e-9
     want = 100 * 1e-3 * (len(ticks) - 1) / span
-    assert A._loop_figures(ticks, 0.01)["cpu_percent"] == pytest.approx(want, rel=1e-9)
+    assert A.loop_figures(ticks, 0.01)["cpu_percent"] == pytest.approx(want, rel=1e-9)
     # a record the recorder dropped takes its interval with it, not the others'
     holed = ticks[:30] + ticks[31:]
-    assert A._loop_figures(holed, 0.01)["cpu_percent"] == pytest.approx(want, rel=1e-2)
+    assert A.loop_figures(holed, 0.01)["cpu_percent"] == pytest.approx(want, rel=1e-2)
     for r in ticks:
         del r["timing"]["cpu_us"]          # the offline runner measures none
-    assert A._loop_figures(ticks, 0.01)["cpu_percent"] is None
+    assert A.loop_figures(ticks, 0.01)["cpu_percent"] is None

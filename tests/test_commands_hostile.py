@@ -11,7 +11,7 @@ import pytest
 
 from relsvc import config as C
 from relsvc.dryrun import free_port
-from relsvc.io.recorder import LogReader
+from relsvc.logs import LogReader
 from relsvc.io.zenoh import CommandLimiter, ZenohLink, open_session
 from relsvc.service import NEUTRAL_MANUAL
 from tests.rig import Rig, wait_for

@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from relsvc.io.recorder import LogError, LogReader
+from relsvc.logs import LogError, LogReader
 from relsvc.io.zenoh import open_session
 from tests.rig import SimSide, rig_config, send_command, wait_for
 
@@ -97,10 +97,9 @@ def truth_states(sim_log) -> list:
 def sim_beside_a_daemon_log(tmp_path):
     """`relsvc sim` writing its truth log beside a one-tick daemon log (where a dry run puts
     it, so that relsvc.analysis.load finds it): (the process, the daemon log's path)."""
-    from relsvc.analysis import truth_log_path
+    from relsvc.logs import truth_log_path
     from relsvc.dryrun import free_port, start_sim
-    from relsvc.io.recorder import Recorder
-    from relsvc.tickrecord import TICK_TOPIC
+    from relsvc.logs import TICK_TOPIC, Recorder
     daemon_log = tmp_path / "dry-run-x.mcap"
     with Recorder(daemon_log, {TICK_TOPIC: {"title": "tick", "type": "object"}}) as rec:
         rec.record(TICK_TOPIC, {"seq": 0, "t_ns": 1, "deadline_ns": 1, "state": "ready"}, 1)
@@ -212,8 +211,9 @@ def test_a_bad_config_names_the_bad_key(tmp_path):
 def test_the_simulators_truth_log_is_found_beside_the_daemons(tmp_path):
     """`relsvc sim --truth-log` (what a dry run starts) records the true state at 100 Hz in its
     own closed log; relsvc.analysis.load reads it for the daemon's log it sits beside."""
-    from relsvc.analysis import load, truth_log_path
-    from relsvc.analysis import truth_log_path as _truth_path
+    from relsvc.analysis import load
+    from relsvc.logs import truth_log_path
+    from relsvc.logs import truth_log_path as _truth_path
     sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
     try:
         wait_for(lambda: len(truth_states(_truth_path(daemon_log))) > 150, 60.0, "150 true states on disk")
@@ -275,10 +275,10 @@ def test_a_pause_of_the_whole_machine_is_told_from_the_daemons_own_misses(tmp_pa
         sim.send_signal(signal.SIGTERM)
         assert sim.wait(10.0) == 0, sim.stderr.read()
     log, = sorted(log_dir.glob("*.mcap"))
-    os.replace(truth, A.truth_log_path(log))
+    os.replace(truth, truth_log_path(log))
     d = A.load(log)
     assert d.sim_stalls is not None and max(r["late_us"] for r in d.sim_stalls) > 120e3, d.sim_stalls
-    lp = A._loop_figures(d.ticks, 0.01, d.sim_stalls)
+    lp = A.loop_figures(d.ticks, 0.01, d.sim_stalls)
     paused = lp["deadline_misses_paused"]
     late = [(r["deadline_ns"], r["timing"]) for r in d.ticks if (r.get("timing") or {}).get("lateness_us", 0) > 20e3]
     assert paused >= 12, (lp, late, [r for r in d.sim_stalls if r["late_us"] > 20e3])    # the pause of both
@@ -329,7 +329,7 @@ def test_the_simulated_vehicle_moves_on_through_a_stall_of_its_process(tmp_path)
     a 300 ms hole in its time."""
     from relsvc import analysis as A
     sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
-    on_disk = lambda: truth_states(A.truth_log_path(daemon_log))  # noqa: E731
+    on_disk = lambda: truth_states(truth_log_path(daemon_log))  # noqa: E731
     try:
         wait_for(lambda: len(on_disk()) > 100, 60.0, "the simulator running (100 true states on disk)")
         stop_for([sim.pid], 0.3)

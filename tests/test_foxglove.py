@@ -14,9 +14,9 @@ from mcap.reader import make_reader
 
 from relsvc import analysis as A
 from relsvc import config as C
-from relsvc import foxglove as F
 from relsvc import replay as R
-from relsvc.io.recorder import TOPIC_EVENT, LogReader, Recorder
+from relsvc.logs import TOPIC_EVENT, LogReader, Recorder
+from relsvc.logs import foxglove as F
 from relsvc.logclock import STEP_REPORT_NS, LogClock
 from relsvc.dryrun import free_port
 

@@ -208,10 +208,10 @@ def test_a_log_without_guard_config_replays_with_the_guard_off(tmp_path):
 
 def _rewrite_config(src, dst, cfg):
     """A copy of a log (a real MCAP written and read back) with another stored configuration."""
-    from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, Recorder
     d = A.load(src)
-    with Recorder(dst, topics={A.TICK_TOPIC: TICK_SCHEMA}, config=cfg, queue_size=1 << 20) as rec:
+    with Recorder(dst, topics={TICK_TOPIC: TICK_SCHEMA}, config=cfg, queue_size=1 << 20) as rec:
         for e in d.events:
             rec.event(e["kind"], e.get("message", ""), e.get("detail"), t_ns=e["t_ns"])
         for r in d.ticks:
-            rec.record(A.TICK_TOPIC, r, r["t_ns"])
+            rec.record(TICK_TOPIC, r, r["t_ns"])

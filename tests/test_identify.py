@@ -20,8 +20,7 @@ from relsvc import config as config_mod
 from relsvc.core.samples import AttitudeSample, PositionSample
 from relsvc.core.step import StepInputs
 from relsvc.identify import IdentifyError, _allocation, _segments, _Wrench, identify
-from relsvc.io.recorder import TICK_SCHEMA, Recorder
-from relsvc.tickrecord import TICK_TOPIC, timing_record
+from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, Recorder, timing_record
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tools"))

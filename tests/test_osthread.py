@@ -32,7 +32,7 @@ def test_named_thread_carries_its_name_truncated_to_15_bytes():
 
 @linux
 def test_the_daemon_threads_are_named(tmp_path):
-    from relsvc.io.recorder import Recorder
+    from relsvc.logs import Recorder
     with Recorder(tmp_path / "r.mcap") as rec:
         # the thread names itself when it starts running
         assert poll(lambda: os_name(rec._thread.native_id) == "relsvc-recorder")

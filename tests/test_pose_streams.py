@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from relsvc.core import estimator as E
-from relsvc.io.recorder import LogReader
+from relsvc.logs import LogReader
 from relsvc.io.zenoh import PosePublisher
 from relsvc.service import NEUTRAL_MANUAL
 from tests.rig import Rig, wait_for

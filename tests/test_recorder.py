@@ -1,4 +1,4 @@
-"""relsvc.io.recorder: MCAP files written on a thread, read back, torn, corrupted and recovered."""
+"""relsvc.logs (writer and reader): MCAP files written on a thread, read back, torn, corrupted and recovered."""
 import json
 import math
 import os
@@ -16,9 +16,9 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from relsvc.core.so3 import quat_to_R
-from relsvc.io import recorder as rec
-from relsvc.io.recorder import (FRAME_B, FRAME_ENU, FRAME_W, TICK_SCHEMA, TOPIC_RECORDER, TOPIC_TF,
-                                LogError, LogReader, Recorder, frame_transform, recover)
+from relsvc.logs import writer as rec
+from relsvc.logs import TICK_SCHEMA, TOPIC_RECORDER, LogError, LogReader, Recorder, recover
+from relsvc.logs.foxglove import FRAME_B, FRAME_ENU, FRAME_W, Q_ENU_NED, TOPIC_TF, frame_transform
 
 
 def validate(obj, schema, path="$"):
@@ -145,7 +145,7 @@ def test_frame_transform_convention():
     np.testing.assert_allclose(qrot((r["x"], r["y"], r["z"], r["w"]), x_B) + [4, 5, 6],
                                quat_to_R(q) @ x_B + [4, 5, 6], atol=1e-12)
     # the fixed enu -> world (NED) frame: north is ENU y, down is ENU -z
-    qe = rec._Q_ENU_NED
+    qe = Q_ENU_NED
     e = (qe[1], qe[2], qe[3], qe[0])
     np.testing.assert_allclose(qrot(e, [1, 0, 0]), [0, 1, 0], atol=1e-12)
     np.testing.assert_allclose(qrot(e, [0, 1, 0]), [1, 0, 0], atol=1e-12)
@@ -356,7 +356,7 @@ def test_refuses_logs_it_cannot_read(tmp_path):
 
 CHILD = textwrap.dedent("""
     import sys, time
-    from relsvc.io.recorder import Recorder, TICK_SCHEMA
+    from relsvc.logs import Recorder, TICK_SCHEMA
     r = Recorder(sys.argv[1], {"/relsvc/tick": TICK_SCHEMA}, flush_interval_s=1.0)
     t0 = time.monotonic()
     i = 0
@@ -478,7 +478,7 @@ def test_dataclass_records_with_nonfinite_values(tmp_path):
     """The service logs the controller's input dataclasses; a NaN inside one is written as null
     (counted), not lost as unencodable."""
     from relsvc.core.samples import PoseSample
-    from relsvc.records import decode
+    from relsvc.logs.encode import decode_record as decode
     p = tmp_path / "dc.mcap"
     good = PoseSample(1.5, 1.6, "body", np.array([1.0, 2.0, 0.1]), np.array([1.0, 0, 0, 0]))
     bad = PoseSample(1.5, 1.6, "body", np.array([np.nan, 2.0, 3.0]), np.array([1.0, 0, 0, 0]))

@@ -1,4 +1,4 @@
-"""relsvc.io.recorder.encode: the fast (orjson) path writes what the json module writes, value
+"""relsvc.logs.encode.encode: the fast (orjson) path writes what the json module writes, value
 for value and bit for bit, and says the same about non-finite numbers."""
 import json
 import math
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from relsvc.core.samples import AttitudeSample, PoseSample
-from relsvc.io import recorder as rec
+from relsvc.logs import encode as rec
 
 pytestmark = pytest.mark.skipif(rec.orjson is None, reason="orjson not installed")
 
@@ -63,16 +63,16 @@ def test_fast_path_writes_what_json_writes(data):
 def test_fast_path_taken_for_daemon_like_records_and_not_for_nan():
     tick = {"seq": 1, "state": "engaged", "inputs": {"_": None}, "est": {"p": rng.normal(size=3), "age": None},
             "pose": pose, "attitude": (att,)}
-    assert rec._encode_fast(tick) is not None
-    assert rec._encode_fast({"x": math.nan}) is None
-    assert rec._encode_fast({"pose": CASES[5]["pose"]}) is None
+    assert rec.encode_fast(tick) is not None
+    assert rec.encode_fast({"x": math.nan}) is None
+    assert rec.encode_fast({"pose": CASES[5]["pose"]}) is None
 
 
 def test_dataclasses_encode_as_records_encode_walks_them():
-    """The recorder's one-level dataclass encoding gives relsvc.records.encode's tree (which the
+    """The recorder's one-level dataclass encoding gives encode_record's tree (which the
     replay decodes), with orjson and with the json module."""
     from relsvc.core.step import StepInputs
-    from relsvc.records import encode as encode_record
+    from relsvc.logs.encode import encode_record
     inputs = StepInputs(t_ref=1.25, t=10.5, attitude=(att,), position=(), poses=(pose, pose),
                         pilot_gain=None)
     data = {"inputs": inputs, "x": [att, {"k": pose}], "g": np.float64(0.5)}

@@ -7,7 +7,8 @@ from relsvc.core.relative import ObjectMotion
 from relsvc.core.samples import PoseSample
 from relsvc.core.so3 import exp_so3
 from relsvc.core.step import StepInputs, StepParams, VehicleState, initial_state, step
-from relsvc.records import decode, encode
+from relsvc.logs.encode import decode_record as decode
+from relsvc.logs.encode import encode_record as encode
 from sim.ocean import DriftingObject
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from relsvc import analysis as A
 from relsvc import replay as R
-from relsvc.io.recorder import TICK_SCHEMA, Recorder
+from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, TRUTH_SCHEMA, TRUTH_TOPIC, Recorder
 
 GOLDEN = Path(__file__).parent / "data" / "golden.mcap"
 
@@ -41,7 +41,7 @@ def rewrite(src, dst, edit_tick=None, drop_event=None, chunk_size=1 << 20):
     """Copy a log record by record through the Recorder (a real MCAP written and read back),
     optionally changing one tick or dropping events."""
     d = A.load(src)
-    with Recorder(dst, topics={A.TICK_TOPIC: TICK_SCHEMA, A.TRUTH_TOPIC: A.TRUTH_SCHEMA}, config=d.config,
+    with Recorder(dst, topics={TICK_TOPIC: TICK_SCHEMA, TRUTH_TOPIC: TRUTH_SCHEMA}, config=d.config,
                   queue_size=1 << 20, chunk_size=chunk_size) as rec:
         for e in d.events:
             if drop_event is not None and drop_event(e):
@@ -50,9 +50,9 @@ def rewrite(src, dst, edit_tick=None, drop_event=None, chunk_size=1 << 20):
         for k, r in enumerate(d.ticks):
             if edit_tick is not None:
                 r = edit_tick(k, r)
-            rec.record(A.TICK_TOPIC, r, r["t_ns"])
+            rec.record(TICK_TOPIC, r, r["t_ns"])
         for r in d.truth:
-            rec.record(A.TRUTH_TOPIC, r, r["t_ns"])
+            rec.record(TRUTH_TOPIC, r, r["t_ns"])
     return dst
 
 
@@ -164,7 +164,7 @@ def test_what_if_known_answer_for_the_proportional_gain(fresh, tmp_path):
     the estimate is the logged one, so eq. (26) is linear in KP there: doubling KP changes the
     requested wrench by Mbar KP e_x exactly, which the replay must report."""
     from relsvc import config as config_mod
-    from relsvc.records import decode
+    from relsvc.logs.encode import decode_record as decode
     d = A.load(fresh)
     i = [r["state"] for r in d.ticks].index("engaged")
     r = d.ticks[i]
@@ -177,7 +177,7 @@ def test_what_if_known_answer_for_the_proportional_gain(fresh, tmp_path):
         if k == i:
             got["tau"] = out.tau_req
             got["x_e"] = np.array(rec["error_C"]["Cx_e"])
-    R._drive(d.ticks, d.events, cfg2, on_tick)
+    R.drive(d.ticks, d.events, cfg2, on_tick)
     assert decode(r["inputs"]).t_ref == 0.0
     # the wrench is J^T-mapped from C to B: compare through the logged relative attitude
     from relsvc.core.relative import J_of
@@ -188,14 +188,14 @@ def test_what_if_known_answer_for_the_proportional_gain(fresh, tmp_path):
 
 
 def test_record_builder_matches_the_daemons_record(fresh):
-    """relsvc.tickrecord builds the same record as Service._record (until the daemon calls it
+    """relsvc.logs.tickrecord builds the same record as Service._record (until the daemon calls it
     itself), on real step outputs."""
     from relsvc import config as config_mod
     from relsvc.core.step import initial_state, step
     from relsvc.logclock import LogClock
     from relsvc.params import step_params
-    from relsvc.records import decode
-    from relsvc.tickrecord import tick_record, timing_record
+    from relsvc.logs.encode import decode_record as decode
+    from relsvc.logs import tick_record, timing_record
     service = pytest.importorskip("relsvc.service")
 
     class FakeRecorder:
@@ -230,5 +230,5 @@ def test_record_builder_matches_the_daemons_record(fresh):
                            reason="x", reset=False, inputs=inputs, out=out, sent=(1, 2), sent_ok=True,
                            timing=timing_record(now, deadline, t_comp, sent_at, Att.t, 4.2e-4, (1e-5, 2)))
         (topic, theirs, log_time), = svc.recorder.records
-        assert topic == A.TICK_TOPIC and log_time == int(now * 1e9) + 7    # the log clock's mapping
-        assert json.dumps(R._plain(theirs), default=str) == json.dumps(R._plain(mine), default=str)
+        assert topic == TICK_TOPIC and log_time == int(now * 1e9) + 7    # the log clock's mapping
+        assert json.dumps(R.plain(theirs), default=str) == json.dumps(R.plain(mine), default=str)

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from relsvc.io.recorder import LogReader
+from relsvc.logs import LogReader
 from relsvc.io.zenoh import encode_pose_stamped
 from relsvc.service import NEUTRAL_MANUAL, LoopFigures
 from tests.rig import Rig, wait_for

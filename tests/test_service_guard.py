@@ -4,7 +4,7 @@ names the axis and the oscillation, and every action is an event in the status a
 import time
 from dataclasses import replace
 
-from relsvc.io.recorder import LogReader
+from relsvc.logs import LogReader
 from relsvc.service import NEUTRAL_MANUAL
 from tests.rig import Rig, wait_for
 

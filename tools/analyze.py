@@ -9,7 +9,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from relsvc.analysis import main  # noqa: E402
+from relsvc.analyze_cli import main  # noqa: E402
 
 if __name__ == "__main__":
     raise SystemExit(main(prog="analyze.py"))

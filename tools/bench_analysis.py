@@ -31,7 +31,8 @@ def write_long_log(path: Path, n: int, golden: Path = GOLDEN) -> None:
     from mcap.writer import CompressionType, Writer
 
     from relsvc import analysis as A
-    from relsvc.io import recorder as R
+    from relsvc.logs import topics as T
+    from relsvc.logs.foxglove import FRAME_TRANSFORM_SCHEMA, TOPIC_TF, frame_transform
     d = A.load(golden)
     eng = [r for r in d.ticks if r["state"] == "engaged"]
     # the tick without its leading seq/t_ns/deadline_ns, so each record is one format + concat
@@ -41,24 +42,24 @@ def write_long_log(path: Path, n: int, golden: Path = GOLDEN) -> None:
         bodies.append(json.dumps(rest, separators=(",", ":"))[1:].encode())
     truth = [json.dumps({k: v for k, v in t.items() if k != "t_ns"}, separators=(",", ":"))[1:].encode()
              for t in d.truth]
-    tf = json.dumps(R.frame_transform(0, "world", "body", (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0)))[1:].encode()
+    tf = json.dumps(frame_transform(0, "world", "body", (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0)))[1:].encode()
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
         w.start(profile="", library="benchmark")
-        w.add_metadata(R.METADATA_NAME, {"schema_version": str(R.SCHEMA_VERSION), "software_version": "bench",
+        w.add_metadata(T.METADATA_NAME, {"schema_version": str(T.SCHEMA_VERSION), "software_version": "bench",
                                          "config": json.dumps(d.config)})
         ch = {}
-        for topic, schema in ((A.TICK_TOPIC, R.TICK_SCHEMA), (A.TRUTH_TOPIC, A.TRUTH_SCHEMA),
-                              (R.TOPIC_TF, R.FRAME_TRANSFORM_SCHEMA)):
+        for topic, schema in ((T.TICK_TOPIC, T.TICK_SCHEMA), (T.TRUTH_TOPIC, T.TRUTH_SCHEMA),
+                              (TOPIC_TF, FRAME_TRANSFORM_SCHEMA)):
             sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             ch[topic] = w.register_channel(topic, "json", sid)
         for k in range(n):
             t = k * 10_000_000
-            w.add_message(ch[A.TICK_TOPIC], t, b'{"seq":%d,"t_ns":%d,"deadline_ns":%d,' % (k, t, t)
+            w.add_message(ch[T.TICK_TOPIC], t, b'{"seq":%d,"t_ns":%d,"deadline_ns":%d,' % (k, t, t)
                           + bodies[k % len(bodies)], t)
-            w.add_message(ch[A.TRUTH_TOPIC], t, b'{"t_ns":%d,' % (t + 3_000_000) + truth[k % len(truth)], t)
-            w.add_message(ch[R.TOPIC_TF], t, b'{"seq":%d,' % k + tf, t)
-            w.add_message(ch[R.TOPIC_TF], t, b'{"seq":%d,' % k + tf, t)
+            w.add_message(ch[T.TRUTH_TOPIC], t, b'{"t_ns":%d,' % (t + 3_000_000) + truth[k % len(truth)], t)
+            w.add_message(ch[TOPIC_TF], t, b'{"seq":%d,' % k + tf, t)
+            w.add_message(ch[TOPIC_TF], t, b'{"seq":%d,' % k + tf, t)
         w.finish()
 
 

@@ -389,7 +389,7 @@ def report(a: dict) -> str:
 
 def main(argv=None, prog: str = "latetrace.py") -> int:
     import argparse
-    from relsvc.analysis import _period_s, load
+    from relsvc.analysis import load, period_s
     ap = argparse.ArgumentParser(prog=prog, description="Run a dry run (or COMMAND) under the kernel's "
                                  "scheduler trace and say, for every late tick, whether this machine or the "
                                  "one below it (the hypervisor) held it up. Needs root and tracefs.")
@@ -413,7 +413,7 @@ def main(argv=None, prog: str = "latetrace.py") -> int:
             print(f"{prog}: the command printed no log path", file=sys.stderr)
             return 2
     d = load(log)
-    out = attribute(parse(trace_path.read_text()), d.ticks, tid, _period_s(d.ticks), a.threshold_ms * 1e-3)
+    out = attribute(parse(trace_path.read_text()), d.ticks, tid, period_s(d.ticks), a.threshold_ms * 1e-3)
     out.update(trace=str(trace_path), log=str(log), tid=tid)
     if result:
         out["run"] = result         # the command's own record (a dry run's metrics)

@@ -5,7 +5,7 @@
 sensors -> the daemon's estimator -> TDC -> ArduSub allocation -> the simulated pilot input,
 mixer and T200s) with exactly the StepParams the daemon would run for `cfg`
 (relsvc.params.step_params), and writes every tick with the daemon's own record builder
-(relsvc.tickrecord), the run's configuration in the metadata, the simulator's truth on
+(relsvc.logs.tickrecord), the run's configuration in the metadata, the simulator's truth on
 /sim/truth and the events a daemon would log. So `relsvc analyze` and `relsvc replay` read it
 as they read a daemon's log, and tests get real logs without sockets or a clock.
 
@@ -37,10 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from relsvc.core.so3 import R_to_quat  # noqa: E402
 from relsvc.core.step import disengaged_state  # noqa: E402
 from relsvc.core.step import step as core_step  # noqa: E402
-from relsvc.tickrecord import TICK_TOPIC, tick_record, timing_record  # noqa: E402
+from relsvc.logs import TICK_TOPIC, TRUTH_TOPIC, tick_record, timing_record  # noqa: E402
 from sim import runner  # noqa: E402
 
-TRUTH_TOPIC = "/sim/truth"
 NEUTRAL_MANUAL = (0, 0, 500, 0, 0, 0)
 NEUTRAL_RC = (1500,) * 6 + (65535, 65535)
 
@@ -129,9 +128,8 @@ def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int 
     (t_s, kind, overrides), applied while ready (so before `engage_at_s`). `params`: other
     StepParams than the daemon's for `cfg` (e.g. without the estimator, for a scenario whose
     controller sees the truth). Returns (RunLog, Path)."""
-    from relsvc.analysis import TRUTH_SCHEMA
-    from relsvc.foxglove import FoxgloveView
-    from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.logs import TICK_SCHEMA, TRUTH_SCHEMA, Recorder
+    from relsvc.logs.foxglove import FoxgloveView
     from relsvc.logclock import LogClock
     from relsvc.params import step_params
 

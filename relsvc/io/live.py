@@ -12,7 +12,7 @@ subscribed, appends it to a bounded deque and returns (no lock, no wake-up); a f
 the record and counts it (`stats()`, in the daemon's status). `kick()` after the tick wakes the
 sender thread when something is queued, so its work runs in the loop's idle time, as the
 recorder's writer does. The sender encodes each record exactly as the recorder does
-(relsvc.io.recorder.encode) and derives the same Foxglove messages (relsvc.foxglove), so a
+(relsvc.logs.encode) and derives the same Foxglove messages (relsvc.logs.foxglove), so a
 client sees the log's messages, the ticks decimated.
 """
 from __future__ import annotations
@@ -23,8 +23,9 @@ import json
 import logging
 import threading
 
-from relsvc.foxglove import TOPICS as FOXGLOVE_TOPICS
-from relsvc.foxglove import FoxgloveView
+from relsvc.logs.foxglove import TOPICS as FOXGLOVE_TOPICS
+from relsvc.logs.foxglove import FoxgloveView
+from relsvc.logs.topics import TICK_TOPIC
 from relsvc.osthread import NamedThread
 
 log = logging.getLogger(__name__)
@@ -56,7 +57,7 @@ class LiveView:
             import foxglove
         except ImportError:
             raise LiveUnavailable(f"the live view needs the foxglove-sdk package: {INSTALL_HINT}") from None
-        from relsvc.io.recorder import BUILTIN_TOPICS
+        from relsvc.logs.writer import BUILTIN_TOPICS
         self._foxglove = foxglove
         self._ctx = foxglove.Context()
         try:
@@ -92,7 +93,7 @@ class LiveView:
         """Queue a record for the clients (the recorder's signature); False when not taken.
         Tick records: one in `every`, while a client is subscribed. The rest (events: rare)
         always, so that the view knows of every reference command."""
-        if topic == "/relsvc/tick" and (not self._wanted or data.get("seq", 0) % self._every):
+        if topic == TICK_TOPIC and (not self._wanted or data.get("seq", 0) % self._every):
             return False
         if len(self._q) >= self._maxsize:
             self._dropped += 1
@@ -110,7 +111,7 @@ class LiveView:
 
     # -- the sender thread ---------------------------------------------------------------------
     def _send(self, topic: str, t: int, data) -> None:
-        from relsvc.io.recorder import encode
+        from relsvc.logs.encode import encode
         ch = self._channels.get(topic)
         if ch is None or not ch.has_sinks():
             return

@@ -461,7 +461,7 @@ def open_session(cfg: ZenohConfig) -> "zenoh.Session":
 
 
 def _status_json(d: dict) -> bytes:
-    from relsvc.io.recorder import encode      # the same JSON rules as the log (NaN -> null)
+    from relsvc.logs.encode import encode      # the same JSON rules as the log (NaN -> null)
     return encode(d)[0]
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 
 from relsvc.core.so3 import quat_of9, r9
+from relsvc.logs.topics import TICK_TOPIC, TOPIC_EVENT
 
 FRAME_W, FRAME_B, FRAME_C, FRAME_ENU, FRAME_REF = "world", "body", "object", "enu", "reference"
 TOPIC_TF = "/tf"
@@ -192,7 +193,7 @@ class FoxgloveView:
         """(topic, message) pairs to write beside the record `data` of `topic` at log time t_ns."""
         if not isinstance(data, dict):
             return []
-        if topic == "/relsvc/event":
+        if topic == TOPIC_EVENT:
             d = data.get("detail")
             if data.get("kind") == "command" and isinstance(d, dict) and isinstance(d.get("kind"), str):
                 try:            # an accepted reference command: the daemon flies it from now
@@ -201,7 +202,7 @@ class FoxgloveView:
                 except Exception:   # the daemon built it, so it builds here: nothing to draw otherwise
                     pass
             return []
-        if topic != "/relsvc/tick" or not isinstance(data.get("seq"), int):
+        if topic != TICK_TOPIC or not isinstance(data.get("seq"), int):
             return []
         out = []
         if self._last_scene is None or t_ns - self._last_scene >= self._scene_ns:

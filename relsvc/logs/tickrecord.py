@@ -1,4 +1,5 @@
-"""The tick record of the MCAP log ("/relsvc/tick"), built in one place for every writer.
+"""The tick record of the MCAP log ("/relsvc/tick"), built in one place for every writer, and
+the event record ("/relsvc/event").
 
 The daemon (relsvc/service.py) and the offline runner's recorder (tools/logrun.py) describe a
 tick with the same function, so the analysis and the replay read one format whoever wrote the
@@ -7,7 +8,7 @@ and compare it field by field with the logged one.
 
 A record: seq, t_ns, deadline_ns, state, reason, reset (the controller state was replaced by
 `disengaged_state` before this tick's step), inputs (the StepInputs given to step; encoded by
-the recorder's writer thread with relsvc.records.encode), reference, tau_req, tau_applied,
+the recorder's writer thread with relsvc.logs.encode), reference, tau_req, tau_applied,
 timing, and when present error_C (the controller's view), commands, estimate, guard (the
 stability guard's scores and Mbar factors, its action on the tick it acted). The vectors
 are the law's own float tuples (views.raw: no numpy array is made for the log), matrices as
@@ -19,8 +20,6 @@ import math
 
 from relsvc.core.so3 import quat_of9, r9
 from relsvc.core.views import raw
-
-TICK_TOPIC = "/relsvc/tick"
 
 
 def timing_record(now: float, deadline: float, t_computed: float, sent_at: float | None,
@@ -48,7 +47,7 @@ def _rows(R):
 
 def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: str, reset: bool,
                 inputs, out, sent, sent_ok: bool, timing: dict) -> dict:
-    """The tick record (what Foxglove's 3D view shows is derived from it: relsvc/foxglove.py)."""
+    """The tick record (what Foxglove's 3D view shows is derived from it: relsvc/logs/foxglove.py)."""
     ref = out.ref
     rec = {"seq": seq, "t_ns": t_ns, "deadline_ns": deadline_ns, "state": state,
            "reason": reason, "reset": reset, "inputs": inputs,
@@ -81,3 +80,11 @@ def tick_record(*, seq: int, t_ns: int, deadline_ns: int, state: str, reason: st
                      q_WC=quat_of9(r9(raw(obj, "R_WC"))), v_WC=raw(obj, "v_WC"), w_WC=raw(obj, "w_WC"))
         rec["estimate"] = e
     return rec
+
+
+def event_record(kind: str, message: str, detail: dict | None, t_ns: int) -> dict:
+    """The /relsvc/event record: t_ns on the monotonic clock, as the ticks'."""
+    d = {"t_ns": int(t_ns), "kind": kind, "message": message}
+    if detail:
+        d["detail"] = detail
+    return d
