@@ -59,6 +59,17 @@ class LogData:
         return str(self.config.get("controller", {}).get("variant", "?"))
 
 
+def _is_tick(r) -> bool:
+    """A tick record has these fields; one without them is damage, not data."""
+    return isinstance(r, dict) and "t_ns" in r and "state" in r and "deadline_ns" in r
+
+
+def _stall_records(records: list) -> list:
+    """The simulator's stall records that have what the analysis reads of them."""
+    return [r for r in records if isinstance(r, dict) and
+            isinstance(r.get("t_ns"), int) and isinstance(r.get("late_us"), (int, float))]
+
+
 def load(path: str | Path) -> LogData:
     """Read a log (raises relsvc.logs.reader.LogError with a clear message if it cannot), with
     the truth from its own /sim/truth topic or else from the sibling truth_log_path(path)."""
@@ -72,11 +83,10 @@ def load(path: str | Path) -> LogData:
         got = read_topics(sibling, (TRUTH_TOPIC, SIM_STALL_TOPIC))[0]
         out[TRUTH_TOPIC] = got[TRUTH_TOPIC]
         if STALL_REPORT_KEY in sim_meta:
-            stalls = [r for r in got[SIM_STALL_TOPIC] if isinstance(r, dict) and
-                      isinstance(r.get("t_ns"), int) and isinstance(r.get("late_us"), (int, float))]
+            stalls = _stall_records(got[SIM_STALL_TOPIC])
     out = {k: [r for r in v if isinstance(r, dict)] for k, v in out.items()}
     # a record without the fields every tick has is damage, not data
-    ticks = [r for r in out[TICK_TOPIC] if "t_ns" in r and "state" in r and "deadline_ns" in r]
+    ticks = [r for r in out[TICK_TOPIC] if _is_tick(r)]
     return LogData(Path(path), ticks, out[TRUTH_TOPIC], out[TOPIC_EVENT], out[TOPIC_RECORDER],
                    reader.config, reader.metadata, reader.schema_version, complete, error,
                    label=Path(path).stem, sim_stalls=stalls)
@@ -794,10 +804,6 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
 BLOCK = 256         # ticks decoded at a time by analyze() and the replay (~8 kB each, decoded)
 
 
-def _is_tick(r) -> bool:
-    return isinstance(r, dict) and "t_ns" in r and "state" in r and "deadline_ns" in r
-
-
 @dataclass
 class LogSide:
     """What a log holds besides its ticks, read in a first pass (analyze, replay): events,
@@ -834,8 +840,7 @@ def read_side(path: str | Path, truth: bool = True) -> LogSide:
             else:
                 raw_stalls.append(d)
         if STALL_REPORT_KEY in sim_meta:
-            stalls = [r for r in raw_stalls if isinstance(r, dict) and
-                      isinstance(r.get("t_ns"), int) and isinstance(r.get("late_us"), (int, float))]
+            stalls = _stall_records(raw_stalls)
     return LogSide(reader.config, reader.metadata, got[TOPIC_EVENT], got[TOPIC_RECORDER],
                    tc.arrays() if truth else None, stalls)
 

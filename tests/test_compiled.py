@@ -1,6 +1,6 @@
 """The compiled core (setup.py, mypyc) against its own Python source.
 
-The golden-log replay (test_replay.py) already holds the compiled law to a log the interpreted
+The golden-log replay (tests/logs/test_replay.py) already holds the compiled law to a log the interpreted
 one wrote; here: the build really compiled what relsvc.core.COMPILED names, the source still
 type-checks (mypyc compiles from the annotations, and miscompiles code whose type errors are
 ignored), a closed-loop run gives the same numbers to the last digit in both forms, and an

@@ -218,8 +218,8 @@ def test_command_line_on_a_recorded_log_and_trace(tmp_path, capsys):
     Recorder, read back by the analysis loader) and a trace file."""
     import json
 
-    from tests.test_analysis import tick as log_tick
-    from tests.test_analysis import write_log
+    from tests.logs.test_analysis import tick as log_tick
+    from tests.logs.test_analysis import write_log
     # ticks every 10 ms from 1.000 s; the one due at 1.020 starts 12 ms late (timer), so 1.030
     # is skipped
     ticks = [log_tick(k, t_ns=round((1.0 + 0.01 * k) * 1e9)) for k in range(2)]

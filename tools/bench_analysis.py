@@ -1,13 +1,15 @@
 #!/usr/bin/env python3
 """Benchmark: `relsvc analyze` and `relsvc replay` on long logs, peak memory and time.
 
-    tools/bench_analysis.py --minutes 10 120 [--replay] [--keep DIR]
+    tools/bench_analysis.py --minutes 10 120 [--replay] [--load] [--keep DIR]
 
 For each length, a log is synthesised from the golden log's real engaged ticks and truth,
 cycled (write_long_log: the Recorder's layout, with two /tf transforms per tick as a dry run
 writes), then analysed (and replayed) in a child process each, whose peak RSS (ru_maxrss)
 and wall time are printed as JSON. A replay of a cycled log diverges where the cycle wraps
-(the controller state does not): it measures the streaming, not the bits.
+(the controller state does not): it measures the streaming, not the bits. --load also times
+load() and mission_metrics() on the whole log in memory (what `analyze --plots` does), each
+apart, with the JSON decoder in use (orjson reads ~4x faster than the standard library's).
 """
 from __future__ import annotations
 
@@ -71,6 +73,18 @@ if {what!r} == "analyze":
     from relsvc.analysis import analyze
     r = analyze({path!r})
     out = {{"engaged_s": r["engaged_s"], "ticks": r["loop"]["ticks"]}}
+elif {what!r} == "load":
+    from relsvc import analysis as A
+    d = A.load({path!r})
+    t1 = time.perf_counter()
+    m = A.mission_metrics(d.ticks, d.truth, d.events, d.recorder)
+    out = {{"engaged_s": m["engaged_s"], "ticks": len(d.ticks), "complete": d.complete,
+           "read_s": round(t1 - t0, 2), "metrics_s": round(time.perf_counter() - t1, 2)}}
+    try:
+        import orjson  # noqa: F401
+        out["decoder"] = "orjson"
+    except ImportError:
+        out["decoder"] = "json"
 else:
     from relsvc.replay import replay
     r = replay({path!r})
@@ -95,6 +109,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, nargs="+", default=[10.0, 120.0])
     ap.add_argument("--replay", action="store_true", help="also replay each log")
+    ap.add_argument("--load", action="store_true", help="also time load() + mission_metrics() apart")
     ap.add_argument("--keep", metavar="DIR", help="write the logs there (default: a temporary directory)")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
@@ -107,6 +122,8 @@ def main(argv=None) -> int:
                 write_long_log(path, int(minutes * 6000))
             res = {"minutes": minutes, "log_mb": round(path.stat().st_size / 1e6, 1),
                    "written_s": round(time.perf_counter() - t0, 1), "analyze": measure(path, "analyze")}
+            if a.load:
+                res["load"] = measure(path, "load")
             if a.replay:
                 res["replay"] = measure(path, "replay")
             print(json.dumps(res), flush=True)

@@ -4,7 +4,7 @@ sensors and ArduSub chain, the daemon's StepParams, record builder and log forma
 100 Hz with the daemon's behaviour around the controller: ready (reset every tick, nothing
 sent), a reference command at 0.3 s (petal with a 4.5 m amplitude), engage at 0.6 s.
 
-tests/test_replay.py replays it bit for bit. Changing the controller's numerics on purpose
+tests/logs/test_replay.py replays it bit for bit. Changing the controller's numerics on purpose
 (core/, params.py, the estimator or the allocation) changes what the replay computes from the
 same inputs; then regenerate with `.venv/bin/python tests/data/make_golden.py` and say so in
 the commit."""

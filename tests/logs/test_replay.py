@@ -12,7 +12,7 @@ from relsvc import analysis as A
 from relsvc import replay as R
 from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, TRUTH_SCHEMA, TRUTH_TOPIC, Recorder
 
-GOLDEN = Path(__file__).parent / "data" / "golden.mcap"
+GOLDEN = Path(__file__).parents[1] / "data" / "golden.mcap"
 
 
 def _make_golden():

@@ -84,3 +84,16 @@ def test_memory_grows_by_columns_not_records(tmp_path):
     # the columns: ~0.5 kB per tick (its truth, timing, tracking errors, estimator figures);
     # a decoded tick record alone is ~10 kB of Python objects
     assert per_tick < 1500, f"{per_tick:.0f} bytes per tick"
+
+
+def test_a_cycled_long_log_is_read_whole(tmp_path):
+    """tools/bench_analysis.py's synthetic log (the golden run's engaged ticks, cycled) reads
+    back as what it was written: every tick, a complete file, n / 100 Hz engaged."""
+    p = tmp_path / "cycled.mcap"
+    n = 3000
+    write_long_log(p, n, GOLDEN)
+    d = A.load(p)
+    assert len(d.ticks) == n and d.complete is True
+    assert [r["seq"] for r in d.ticks] == list(range(n))
+    m = A.mission_metrics(d.ticks, d.truth, d.events, d.recorder)
+    assert m["engaged_s"] == pytest.approx(n / 100.0)

@@ -401,64 +401,6 @@ def test_sigkill_leaves_a_log_readable_up_to_its_last_second(tmp_path):
     assert recover(p, out)["messages"] >= len(seqs)
 
 
-@pytest.mark.benchmark
-def test_reading_speed(tmp_path):
-    """Figures for issue 6 (a 10-minute log should analyse in seconds); no assertion on time."""
-    p = tmp_path / "big.mcap"
-    n = 6000
-    t0 = time.perf_counter()
-    with Recorder(p, {"/relsvc/tick": TICK_SCHEMA}, queue_size=n + 10) as r:
-        for i in range(n):
-            r.record("/relsvc/tick", tick(i, estimate={"v": list(range(12))}))
-        t1 = time.perf_counter()
-    t2 = time.perf_counter()
-    got = len(LogReader(p).read("/relsvc/tick"))
-    t3 = time.perf_counter()
-    assert got == n
-    print(f"\n{n} ticks: record() {(t1 - t0) / n * 1e6:.1f} us each, close {t2 - t1:.2f} s, "
-          f"file {p.stat().st_size / n:.0f} B/tick, read {n / (t3 - t2):.0f} ticks/s")
-
-
-@pytest.mark.benchmark
-def test_loop_lateness_figures(tmp_path):
-    """Benchmark, printed not asserted: how late a 100 Hz sleeper wakes while the recorder
-    writes a ~1 KB tick and two transforms per tick, with Python's default GIL switch interval
-    and with 0.5 ms (what the service should set)."""
-    rng = np.random.default_rng(0)
-
-    def run(recorder, n=150):
-        late, cost = [], []
-        t0 = time.monotonic() + 0.01
-        for k in range(n):
-            dl = t0 + k * 0.01
-            while (d := dl - time.monotonic()) > 0:
-                time.sleep(d)
-            late.append(time.monotonic() - dl)
-            if recorder is not None:
-                tk = tick(k, estimate={"x": rng.standard_normal(40).tolist()})
-                a = time.perf_counter()
-                recorder.record("/relsvc/tick", tk)
-                recorder.record_tf(time.time_ns(), FRAME_W, FRAME_B, [1, 2, 3], [1, 0, 0, 0])
-                recorder.record_tf(time.time_ns(), FRAME_W, "object", [1, 2, 3], [1, 0, 0, 0])
-                cost.append(time.perf_counter() - a)
-        late = np.array(late) * 1e3
-        s = f"late p50 {np.percentile(late, 50):.3f} p99 {np.percentile(late, 99):.3f} max {late.max():.3f} ms"
-        if cost:
-            s += f"; 3 record() calls p50 {np.percentile(cost, 50) * 1e6:.0f} us p99 {np.percentile(cost, 99) * 1e6:.0f} us"
-        return s
-
-    old = sys.getswitchinterval()
-    try:
-        lines = [f"no recorder:                 {run(None)}"]
-        for sw in (old, 0.0005):
-            sys.setswitchinterval(sw)
-            with Recorder(tmp_path / f"b{sw}.mcap", {"/relsvc/tick": TICK_SCHEMA}, flush_interval_s=0.5) as r:
-                lines.append(f"recorder, switch {sw * 1e3:.1f} ms: {run(r)}")
-    finally:
-        sys.setswitchinterval(old)
-    print("\n" + "\n".join(lines))
-
-
 def test_configuration_round_trips_through_the_log(tmp_path):
     """Replay (issue 6) rebuilds the run's Config from the log's metadata."""
     from relsvc import config as C
