@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from relsvc.logs import LogError, LogReader
+from relsvc.logs import LogError, LogReader, truth_log_path
 from relsvc.io.zenoh import open_session
 from tests.rig import SimSide, rig_config, send_command, wait_for
 
@@ -97,7 +97,6 @@ def truth_states(sim_log) -> list:
 def sim_beside_a_daemon_log(tmp_path):
     """`relsvc sim` writing its truth log beside a one-tick daemon log (where a dry run puts
     it, so that relsvc.analysis.load finds it): (the process, the daemon log's path)."""
-    from relsvc.logs import truth_log_path
     from relsvc.dryrun import free_port, start_sim
     from relsvc.logs import TICK_TOPIC, Recorder
     daemon_log = tmp_path / "dry-run-x.mcap"
@@ -212,11 +211,9 @@ def test_the_simulators_truth_log_is_found_beside_the_daemons(tmp_path):
     """`relsvc sim --truth-log` (what a dry run starts) records the true state at 100 Hz in its
     own closed log; relsvc.analysis.load reads it for the daemon's log it sits beside."""
     from relsvc.analysis import load
-    from relsvc.logs import truth_log_path
-    from relsvc.logs import truth_log_path as _truth_path
     sim, daemon_log = sim_beside_a_daemon_log(tmp_path)
     try:
-        wait_for(lambda: len(truth_states(_truth_path(daemon_log))) > 150, 60.0, "150 true states on disk")
+        wait_for(lambda: len(truth_states(truth_log_path(daemon_log))) > 150, 60.0, "150 true states on disk")
     finally:
         sim.send_signal(signal.SIGTERM)
         assert sim.wait(30) == 0, sim.stderr.read()
