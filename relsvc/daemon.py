@@ -50,7 +50,7 @@ class Daemon:
     service: Any                    # relsvc.service.Service
     link: Any                       # relsvc.io.mavlink.MavlinkLink
     zlink: Any                      # relsvc.io.zenoh.ZenohLink
-    recorder: Any                   # relsvc.io.recorder.Recorder, or None (not recording)
+    recorder: Any                   # relsvc.logs.Recorder, or None (not recording)
     live: Any                       # relsvc.io.live.LiveView, or None (no live view)
     priority: int | None            # the loop's priority; None: the process was left as it was
     scheduling: str                 # what was done to the process ("" when nothing)
@@ -102,9 +102,9 @@ def build_daemon(cfg, *, priority: int | None = None, foxglove: str | None = Non
     docstring for each parameter; StartupError (one line naming the key) if a part fails."""
     from relsvc.io.live import LiveUnavailable, describe, live_for_config
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
-    from relsvc.io.recorder import TICK_SCHEMA, Recorder
+    from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, Recorder
     from relsvc.params import step_params
-    from relsvc.service import TICK_TOPIC, Service, hold_cpu_latency, install_signal_handlers, tune_process
+    from relsvc.service import Service, hold_cpu_latency, install_signal_handlers, tune_process
 
     scheduling = ""
     if priority is not None:

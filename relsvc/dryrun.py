@@ -24,7 +24,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from relsvc import config as config_mod
-from relsvc.analysis import analyze, truth_log_path
+from relsvc.analysis import analyze
+from relsvc.logs import truth_log_path
 from relsvc.osthread import NamedThread
 
 

@@ -12,7 +12,7 @@ import pytest
 from relsvc import config as C
 from relsvc.daemon import StartupError, build_daemon
 from relsvc.dryrun import free_port
-from relsvc.io.recorder import LogReader
+from relsvc.logs import LogReader
 from tests.waits import poll
 
 

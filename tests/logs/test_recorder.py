@@ -1,4 +1,4 @@
-"""relsvc.io.recorder: MCAP files written on a thread, read back, torn, corrupted and recovered."""
+"""relsvc.logs (writer and reader): MCAP files written on a thread, read back, torn, corrupted and recovered."""
 import json
 import math
 import os
@@ -16,9 +16,9 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from relsvc.core.so3 import quat_to_R
-from relsvc.io import recorder as rec
-from relsvc.io.recorder import (FRAME_B, FRAME_ENU, FRAME_W, TICK_SCHEMA, TOPIC_RECORDER, TOPIC_TF,
-                                LogError, LogReader, Recorder, frame_transform, recover)
+from relsvc.logs import writer as rec
+from relsvc.logs import TICK_SCHEMA, TOPIC_RECORDER, LogError, LogReader, Recorder, recover
+from relsvc.logs.foxglove import FRAME_B, FRAME_ENU, FRAME_W, Q_ENU_NED, TOPIC_TF, frame_transform
 
 
 def validate(obj, schema, path="$"):
@@ -145,7 +145,7 @@ def test_frame_transform_convention():
     np.testing.assert_allclose(qrot((r["x"], r["y"], r["z"], r["w"]), x_B) + [4, 5, 6],
                                quat_to_R(q) @ x_B + [4, 5, 6], atol=1e-12)
     # the fixed enu -> world (NED) frame: north is ENU y, down is ENU -z
-    qe = rec._Q_ENU_NED
+    qe = Q_ENU_NED
     e = (qe[1], qe[2], qe[3], qe[0])
     np.testing.assert_allclose(qrot(e, [1, 0, 0]), [0, 1, 0], atol=1e-12)
     np.testing.assert_allclose(qrot(e, [0, 1, 0]), [1, 0, 0], atol=1e-12)
@@ -356,7 +356,7 @@ def test_refuses_logs_it_cannot_read(tmp_path):
 
 CHILD = textwrap.dedent("""
     import sys, time
-    from relsvc.io.recorder import Recorder, TICK_SCHEMA
+    from relsvc.logs import Recorder, TICK_SCHEMA
     r = Recorder(sys.argv[1], {"/relsvc/tick": TICK_SCHEMA}, flush_interval_s=1.0)
     t0 = time.monotonic()
     i = 0
@@ -401,64 +401,6 @@ def test_sigkill_leaves_a_log_readable_up_to_its_last_second(tmp_path):
     assert recover(p, out)["messages"] >= len(seqs)
 
 
-@pytest.mark.benchmark
-def test_reading_speed(tmp_path):
-    """Figures for issue 6 (a 10-minute log should analyse in seconds); no assertion on time."""
-    p = tmp_path / "big.mcap"
-    n = 6000
-    t0 = time.perf_counter()
-    with Recorder(p, {"/relsvc/tick": TICK_SCHEMA}, queue_size=n + 10) as r:
-        for i in range(n):
-            r.record("/relsvc/tick", tick(i, estimate={"v": list(range(12))}))
-        t1 = time.perf_counter()
-    t2 = time.perf_counter()
-    got = len(LogReader(p).read("/relsvc/tick"))
-    t3 = time.perf_counter()
-    assert got == n
-    print(f"\n{n} ticks: record() {(t1 - t0) / n * 1e6:.1f} us each, close {t2 - t1:.2f} s, "
-          f"file {p.stat().st_size / n:.0f} B/tick, read {n / (t3 - t2):.0f} ticks/s")
-
-
-@pytest.mark.benchmark
-def test_loop_lateness_figures(tmp_path):
-    """Benchmark, printed not asserted: how late a 100 Hz sleeper wakes while the recorder
-    writes a ~1 KB tick and two transforms per tick, with Python's default GIL switch interval
-    and with 0.5 ms (what the service should set)."""
-    rng = np.random.default_rng(0)
-
-    def run(recorder, n=150):
-        late, cost = [], []
-        t0 = time.monotonic() + 0.01
-        for k in range(n):
-            dl = t0 + k * 0.01
-            while (d := dl - time.monotonic()) > 0:
-                time.sleep(d)
-            late.append(time.monotonic() - dl)
-            if recorder is not None:
-                tk = tick(k, estimate={"x": rng.standard_normal(40).tolist()})
-                a = time.perf_counter()
-                recorder.record("/relsvc/tick", tk)
-                recorder.record_tf(time.time_ns(), FRAME_W, FRAME_B, [1, 2, 3], [1, 0, 0, 0])
-                recorder.record_tf(time.time_ns(), FRAME_W, "object", [1, 2, 3], [1, 0, 0, 0])
-                cost.append(time.perf_counter() - a)
-        late = np.array(late) * 1e3
-        s = f"late p50 {np.percentile(late, 50):.3f} p99 {np.percentile(late, 99):.3f} max {late.max():.3f} ms"
-        if cost:
-            s += f"; 3 record() calls p50 {np.percentile(cost, 50) * 1e6:.0f} us p99 {np.percentile(cost, 99) * 1e6:.0f} us"
-        return s
-
-    old = sys.getswitchinterval()
-    try:
-        lines = [f"no recorder:                 {run(None)}"]
-        for sw in (old, 0.0005):
-            sys.setswitchinterval(sw)
-            with Recorder(tmp_path / f"b{sw}.mcap", {"/relsvc/tick": TICK_SCHEMA}, flush_interval_s=0.5) as r:
-                lines.append(f"recorder, switch {sw * 1e3:.1f} ms: {run(r)}")
-    finally:
-        sys.setswitchinterval(old)
-    print("\n" + "\n".join(lines))
-
-
 def test_configuration_round_trips_through_the_log(tmp_path):
     """Replay (issue 6) rebuilds the run's Config from the log's metadata."""
     from relsvc import config as C
@@ -478,7 +420,7 @@ def test_dataclass_records_with_nonfinite_values(tmp_path):
     """The service logs the controller's input dataclasses; a NaN inside one is written as null
     (counted), not lost as unencodable."""
     from relsvc.core.samples import PoseSample
-    from relsvc.records import decode
+    from relsvc.logs.encode import decode_record as decode
     p = tmp_path / "dc.mcap"
     good = PoseSample(1.5, 1.6, "body", np.array([1.0, 2.0, 0.1]), np.array([1.0, 0, 0, 0]))
     bad = PoseSample(1.5, 1.6, "body", np.array([np.nan, 2.0, 3.0]), np.array([1.0, 0, 0, 0]))
