@@ -69,27 +69,31 @@ def _cmd_tune(a) -> int:
     hook = TuneHook(cfg)
     rt = f"{daemon.scheduling}, loop thread {daemon.schedule_loop_thread()}"
     print(f"relsvc tune: {cfg.mavlink.connection}, {rt}. The vehicle will keep station where it is "
-          f"relative to the object, with a small excitation, while Mbar rises from "
-          f"{hook.tuner.settings.start_fraction:.0%} of the configured values (at most "
-          f"{hook.tuner.settings.max_s:.0f} s). Arm, select an allowed mode and engage with a query on "
+          f"relative to the object, with a small excitation: {hook.settings.identify_s:.0f} s to "
+          f"identify its effective inertia, then Mbar rises from {hook.settings.start_fraction:.0%} of "
+          f"the configured values scaled to it (at most {hook.settings.max_s:.0f} s in all). Arm, select an allowed mode and engage with a query on "
           f"'{cfg.zenoh.cmd_key}' (payload {{\"cmd\": \"engage\"}}); any failsafe or disengage "
           f"ends it with neutral commands.", file=sys.stderr, flush=True)
 
     def on_tick(svc, now):
         hook(svc, now)
         if hook.engaged_at is not None and svc.seq % 500 == 0:
-            print(hook.tuner.progress(), file=sys.stderr, flush=True)
+            print(hook.progress(now), file=sys.stderr, flush=True)
     with daemon:
         daemon.run(duration_s=a.duration, on_tick=on_tick)
-    return _report_tune(hook.tuner, None if daemon.recorder is None else daemon.recorder.path, a.json,
+    return _report_tune(hook, None if daemon.recorder is None else daemon.recorder.path, a.json,
                         "relsvc tune")
 
 
-def _report_tune(tuner, log_path, as_json: bool, prog: str) -> int:
-    """The tune's outcome: the chosen Mbar as TOML, why per axis, and what `identify` finds in
-    its log (the vehicle's effective inertia and thrust lag)."""
+def _report_tune(hook, log_path, as_json: bool, prog: str) -> int:
+    """The tune's outcome: the chosen Mbar and the model inertia the tune flew with as TOML,
+    why per axis, and what `identify` finds in its whole log (the vehicle's effective inertia
+    and thrust lag)."""
     from relsvc.tune import toml_fragment
+    tuner = hook.tuner
     res = tuner.result()
+    res["identification"] = hook.identification
+    res["model_inertia"] = None if hook.model_inertia is None else list(hook.model_inertia)
     res["log"] = None if log_path is None else str(log_path)
     ident = None
     if log_path is not None and not tuner.aborted and tuner.done:
@@ -108,6 +112,9 @@ def _report_tune(tuner, log_path, as_json: bool, prog: str) -> int:
             for axis, why in res["axes"].items():
                 print(f"# {axis:5s} {why}")
             print(toml_fragment(tuner.Mbar), end="")
+            if hook.model_inertia is not None:
+                print("[model]\nM = [" + ", ".join(f"{v:.4g}" for v in hook.model_inertia) + "]   "
+                      "# the identification flight's M_eff: the twist filter's inertia")
             if ident is not None:
                 print("# identified from the tune's log (relsvc identify):")
                 print("\n".join("# " + line for line in ident.text().splitlines()))

@@ -103,9 +103,11 @@ def build_daemon(cfg, *, priority: int | None = None, foxglove: str | None = Non
     from relsvc.io.live import LiveUnavailable, describe, live_for_config
     from relsvc.io.mavlink import LinkSettings, MavlinkLink
     from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, Recorder
+    from relsvc.logs.writer import limit_malloc_arenas
     from relsvc.params import step_params
     from relsvc.service import Service, hold_cpu_latency, install_signal_handlers, tune_process
 
+    limit_malloc_arenas()           # before any thread allocates: the heap stays flat over a dive
     scheduling = ""
     if priority is not None:
         # before any thread starts: they inherit the helpers' scheduling (tune_process)

@@ -162,15 +162,22 @@ def dry_run(duration_s: float = 120.0, *, config_path=None, log_dir: str | None 
         from relsvc.tunehook import TuneHook
         hook = TuneHook(base)
         if say is not None:
-            say(f"tune: Mbar from {hook.tuner.settings.start_fraction:.0%} of the configured values, "
-                f"at most {hook.tuner.settings.max_s:.0f} s")
+            say(f"tune: {hook.settings.identify_s:.0f} s identification flight, then Mbar from "
+                f"{hook.settings.start_fraction:.0%} of the configured values scaled to the vehicle, at most "
+                f"{hook.settings.max_s:.0f} s")
         t = _fly(base, None, hook=hook, prefix="dry-run-tune", progress=None, **fly)
         if hook.tuner.aborted or not hook.tuner.done:
             raise RuntimeError(f"dry run: the tune procedure stopped: {hook.tuner.aborted or 'not done'}")
-        tuned = {**hook.tuner.result(), "log": t["log"]}
+        tuned = {**hook.tuner.result(), "log": t["log"], "identification": hook.identification,
+                 "model_inertia": None if hook.model_inertia is None else list(hook.model_inertia)}
         if say is not None:
-            say("tune: Mbar = [" + ", ".join(f"{v:.4g}" for v in hook.tuner.Mbar) + "]")
+            say("tune: Mbar = [" + ", ".join(f"{v:.4g}" for v in hook.tuner.Mbar) + "]"
+                + ("" if hook.model_inertia is None else
+                   ", [model] M = [" + ", ".join(f"{v:.4g}" for v in hook.model_inertia) + "]"))
         base = replace(base, controller=replace(base.controller, Mbar=tuple(hook.tuner.Mbar)))
+        if hook.model_inertia is not None:
+            # the mission's twist filter predicts with what the tune identified, as it did then
+            base = replace(base, model=replace(base.model, M=tuple(hook.model_inertia)))
     m = _fly(base, duration_s, progress=progress, **fly)
     m["tune"] = tuned
     return m

@@ -163,6 +163,7 @@ class Service:
         self._gain_in_use = getattr(params.actuation, "pilot_gain", None)
         self._announced: set = set()
         self.Mbar_override: tuple | None = None     # the tune procedure's Mbar (StepInputs.Mbar)
+        self.model_inertia_override: tuple | None = None    # ... its M_eff (StepInputs.model_inertia)
         self._pending_references: list = []         # use_reference(), for the next tick
         self._guard_actions = 0
         self._guard_reason: str | None = None
@@ -287,6 +288,11 @@ class Service:
                 return
             self._use_reference(now, cmd.reference, cmd.kind, cmd.params, f"reference #{cmd.id}", id=cmd.id)
 
+    def event(self, now: float, kind: str, message: str, **detail) -> None:
+        """From the loop's thread (a hook): an event in the log and the status, as the
+        daemon's own."""
+        self._event(now, kind, message, **detail)
+
     def use_reference(self, reference, kind: str, params, what: str) -> None:
         """From the loop's thread: fly `reference` (the configuration's `kind` with `params`)
         from the next tick on, taken like a reference command at that tick's start."""
@@ -365,7 +371,7 @@ class Service:
                             attitude=self._new("attitude", att),
                             position=self._new("position", pos),
                             poses=() if self.zlink is None else self.zlink.take_poses(),
-                            pilot_gain=gain, Mbar=self.Mbar_override)
+                            pilot_gain=gain, Mbar=self.Mbar_override, model_inertia=self.model_inertia_override)
         self._inputs = (reset, inputs)
         self.state, out = step(self.params, self.state, inputs)
         t_computed = self.clock()

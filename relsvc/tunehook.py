@@ -6,30 +6,54 @@ loop's on_tick. On the loop's thread, after every tick:
   present pose relative to the object (re-set when the vehicle has moved by more than
   RESET_M or RESET_RAD, so that the engage starts from where the vehicle is); each setting is
   logged as a reference event, which the replay applies;
-- while engaged, it gives the tuner the tick's error and the guard's scores, and the next
-  tick the tuner's Mbar (the Service's Mbar_override, logged as StepInputs.Mbar);
+- engaged, it first flies the identification flight (TuneSettings.identify_s at the tuner's
+  starting Mbar), then runs `relsvc identify` on the daemon's own log in a child process (its
+  seconds of numpy never touch the loop's thread or its GIL; the vehicle keeps station
+  meanwhile) and, with the vehicle's M_eff, gives every later tick the twist filter's inertia
+  (the Service's model_inertia_override, logged as StepInputs.model_inertia) and restarts the
+  tuner on the scaled Mbar (relsvc.tune.identified_start); no log, or identify refusing it:
+  the configured values stay, said in an event;
+- then it gives the tuner the tick's error and the guard's scores, and the next tick the
+  tuner's Mbar (the Service's Mbar_override, logged as StepInputs.Mbar);
 - once the tuner is done it disengages (the daemon's hand-back sends neutral) and stops the loop; a
   failsafe or a disengage by anyone else ends the procedure without a result.
 """
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 
-from relsvc.tune import TuneSettings, Tuner
+from relsvc.tune import TuneSettings, Tuner, identified_start
 
 RESET_M = 0.5
 RESET_RAD = math.radians(10.0)
+IDENTIFY_TIMEOUT_S = 60.0       # the child identify may take (2-7 s measured on 30 s of log)
 
 
 class TuneHook:
     def __init__(self, cfg, settings: TuneSettings = TuneSettings()):
         self.cfg = cfg
-        self.tuner = Tuner(cfg.controller.Mbar, settings)
+        self.settings = settings
+        self.identifying = settings.identify_s > 0
+        self.tuner = Tuner(cfg.controller.Mbar, settings.remark5() if self.identifying else settings)
+        self.identification: dict | None = None     # identify's JSON, or {"error": why}
+        self.model_inertia: tuple | None = None      # the twist filter's inertia after it
+        self._identify = None                        # (child process, started at)
         self._ref_pose = None           # (P, R_CB) the excite reference was set at
         self._was_engaged = False
         self.engaged_at: float | None = None
+        self._tuning_from: float | None = None
+
+    def progress(self, now: float) -> str:
+        if self.identifying:
+            flown = 0.0 if self.engaged_at is None else now - self.engaged_at
+            return (f"tune: identification flight {min(flown, self.settings.identify_s):.0f} of "
+                    f"{self.settings.identify_s:.0f} s" + (", identifying" if self._identify else ""))
+        return self.tuner.progress()
 
     def __call__(self, svc, now: float) -> None:
         t = self.tuner
@@ -41,7 +65,12 @@ class TuneHook:
             if self.engaged_at is None:
                 self.engaged_at = now
             self._was_engaged = True
-            t.observe(now - self.engaged_at, None if out.terms is None else out.terms.Cx_e,
+            if self.identifying:
+                self._identification_flight(svc, now)
+                return
+            if self._tuning_from is None:
+                self._tuning_from = now
+            t.observe(now - self._tuning_from, None if out.terms is None else out.terms.Cx_e,
                       None if out.guard is None else out.guard.score)
             svc.Mbar_override = tuple(t.Mbar)
             if t.done:
@@ -49,6 +78,7 @@ class TuneHook:
                 svc.stop()
             return
         if self._was_engaged:
+            self._stop_identify()
             t.abort(f"{svc.mode}: {svc.reason}")
             svc.stop()
             return
@@ -64,3 +94,55 @@ class TuneHook:
         params = {"P_m": [float(v) for v in P], "R_d": [[float(v) for v in r] for r in R]}
         svc.use_reference(self.cfg.reference.build("excite", params), "excite", params, "tune: station keeping here")
         self._ref_pose = (P, R)
+
+    # -- the identification flight --------------------------------------------------------------
+    def _identification_flight(self, svc, now: float) -> None:
+        if now - self.engaged_at < self.settings.identify_s:
+            return
+        if self._identify is None:
+            path = None if svc.recorder is None else svc.recorder.path
+            if path is None:
+                return self._identified(svc, now, {"error": "no log to identify from (log.enabled is false)"})
+            # the recorder has flushed all but its last second: identify reads a log being written
+            proc = subprocess.Popen([sys.executable, "-m", "relsvc.cli", "identify", str(path), "--json"],
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    text=True)
+            self._identify = (proc, now)
+            return
+        proc, started = self._identify
+        if proc.poll() is None:
+            if now - started > IDENTIFY_TIMEOUT_S:
+                self._stop_identify()
+                self._identified(svc, now, {"error": f"identify took over {IDENTIFY_TIMEOUT_S:.0f} s"})
+            return
+        stdout, stderr = proc.communicate()
+        self._identify = None
+        try:
+            found = json.loads(stdout) if proc.returncode == 0 else {"error": stderr.strip() or "identify failed"}
+        except ValueError:
+            found = {"error": f"identify printed no JSON: {stdout[:200]!r}"}
+        self._identified(svc, now, found)
+
+    def _identified(self, svc, now: float, found: dict) -> None:
+        M_eff = found.get("M_eff") if isinstance(found.get("M_eff"), list) else [None] * 6
+        start, model = identified_start(self.cfg.controller.Mbar, self.cfg.model.M, M_eff)
+        self.identification, self.model_inertia = found, model
+        svc.model_inertia_override = model
+        self.tuner = Tuner(start, self.settings.remark5())
+        svc.Mbar_override = tuple(self.tuner.Mbar)
+        self.identifying = False
+        if "error" in found:
+            svc.event(now, "tune", f"tune: not identified ({found['error']}): the configured Mbar and "
+                      f"[model] M stay", model_inertia=list(model))
+        else:
+            svc.event(now, "tune", "tune: identified M_eff [" + ", ".join(f"{m:.4g}" for m in model)
+                      + "]: the twist filter predicts with it, Mbar rises from ["
+                      + ", ".join(f"{m:.4g}" for m in self.tuner.Mbar) + "]",
+                      model_inertia=list(model), M_eff=M_eff)
+
+    def _stop_identify(self) -> None:
+        if self._identify is not None:
+            proc, _ = self._identify
+            proc.kill()
+            proc.wait()
+            self._identify = None

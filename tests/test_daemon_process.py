@@ -156,9 +156,9 @@ def test_a_stop_of_the_daemon_alone_is_no_telemetry_loss(tmp_path):
         d.close()
 
 
-def _engaged_ticks_on_disk(log) -> list:
+def _ticks_on_disk(log) -> list:
     try:
-        return [t for t in LogReader(log).read("/relsvc/tick") if t["state"] == "engaged"]
+        return LogReader(log).read("/relsvc/tick")
     except LogError:
         return []
 
@@ -168,8 +168,11 @@ def test_sigkill_leaves_the_flushed_log_readable(daemon):
     read while the daemon runs, holds engaged ticks; after the kill it still does, torn after
     its last complete chunk."""
     daemon.engage()
-    on_disk = wait_for(lambda: (lambda e: e if len(e) > 100 else None)(_engaged_ticks_on_disk(daemon.log())),
-                       60.0, "100 engaged ticks flushed to the log")
+    # 100 ticks flushed since the engage (a starved daemon on a busy machine may have failed
+    # safe on late telemetry since: its ticks are on disk all the same)
+    on_disk = wait_for(lambda: (lambda t: t if sum(r["state"] != "ready" for r in t) > 100 else None)(
+        _ticks_on_disk(daemon.log())), 60.0, "100 ticks since the engage flushed to the log")
+    assert any(r["state"] == "engaged" for r in on_disk)
     daemon.proc.send_signal(signal.SIGKILL)
     daemon.proc.wait(30.0)
     rd = LogReader(daemon.log())

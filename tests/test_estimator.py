@@ -273,7 +273,10 @@ def test_vehicle_filter_converges_with_late_samples(late):
 
 
 def test_params_are_checked():
-    for bad in (dict(object_model="kf"), dict(vehicle_model="y"), dict(L=0.0), dict(pose_gate_floor_m=-1.0),
+    # a name where an ObjectModel belongs: the compiled class refuses its type, the source its value
+    with pytest.raises((TypeError, ValueError)):
+        E.EstimatorParams(object_model="kf")
+    for bad in (dict(vehicle_model="y"), dict(L=0.0), dict(pose_gate_floor_m=-1.0),
                 dict(model_inertia=(1.0, 2.0)), dict(output_tau_s=-1.0),
                 dict(max_coast_s=math.nan), dict(wave_damping=1.0), dict(wave_period_s=0.0),
                 dict(wave_track_tau_s=-1.0)):

@@ -157,27 +157,38 @@ def test_offline_tune_flies_a_vehicle_with_three_times_the_rotational_authority(
 # -- through the daemon ------------------------------------------------------------------------
 def test_the_tune_procedure_flies_through_the_daemon_and_replays(tmp_path):
     """The daemon's loop on loopback with the hook as `relsvc tune` runs it (short stages):
-    it keeps station with the excitation, raises Mbar, ends done, disengaged with a neutral
-    command, and its log replays bit for bit (every tick's Mbar is an input)."""
+    it keeps station with the excitation, identifies the vehicle from its own log (a child
+    `relsvc identify`), raises Mbar, ends done, disengaged with a neutral command, and its log
+    replays bit for bit (every tick's Mbar and twist-filter inertia are inputs)."""
     from relsvc.replay import replay
     from relsvc.service import NEUTRAL_MANUAL
     from relsvc.tunehook import TuneHook
     from tests.rig import Rig, wait_for
-    short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, max_s=8.0)
+    # identify needs about 17 s engaged (five 3 s blocks after the first second); then short stages
+    short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, identify_s=20.0, max_s=28.0)
     def lenient(cfg):       # the subject is the procedure: a stall of a loaded machine must not end it
         return replace(cfg, failsafe=replace(cfg.failsafe, telemetry_timeout_s=3.0, object_timeout_s=5.0))
     r = Rig(tmp_path, hook=lambda cfg: TuneHook(cfg, short), cfg_changes=lenient)
     try:
         hook = r.hook
         r.arm_and_engage()
-        wait_for(lambda: hook.tuner.done, 120.0, "the tune procedure done")
+        wait_for(lambda: hook.tuner.done, 180.0, "the tune procedure done")
         assert not hook.tuner.aborted, hook.tuner.aborted
+        # the identification flight found the simulated Heavy's inertia (rigid body + added mass),
+        # and every tick after it gave the twist filter that inertia
+        assert "error" not in hook.identification, hook.identification
+        truth = (17.0, 24.2, 26.07, 0.28, 0.28, 0.28)
+        for m, t in zip(hook.identification["M_eff"], truth):
+            assert m is None or 0.6 * t < m < 1.6 * t, (hook.identification["M_eff"], truth)
+        assert r.svc.model_inertia_override == hook.model_inertia
         assert hook.tuner.stage >= 2
         assert hook.tuner.Mbar != [0.1 * v for v in r.cfg.controller.Mbar]
         wait_for(lambda: r.svc.mode == "ready", 30.0, "disengaged")
         assert r.link.last_command.values == NEUTRAL_MANUAL
     finally:
         r.close()
+    from relsvc.logs import LogReader, TOPIC_EVENT
+    assert any("identified M_eff" in e["message"] for e in LogReader(r.log_path).read(TOPIC_EVENT))
     res = replay(r.log_path)
     assert res["ticks"] > 100 and res["max_abs_diff"] == 0.0 and res["first_mismatch_tick"] is None, res
 

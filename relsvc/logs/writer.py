@@ -347,6 +347,24 @@ _LIBC_TRIM = None
 TRIM_EVERY_S = 30.0
 
 
+MALLOC_ARENAS = 2
+_M_ARENA_MAX = -8           # glibc's mallopt parameter
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """At most `n` glibc malloc arenas for this process (mallopt M_ARENA_MAX; elsewhere
+    nothing), before the daemon's threads start. Why: each thread that allocates gets an arena
+    of its own up to 8 per core, and the free pages spread over them stay mapped between trims:
+    a 10-minute dry run grew 2.6 MB after its first minute with the default and 0.2-0.6 MB with
+    two arenas (docs/memory.md). The loop, the MAVLink reader, zenoh's and the writer's threads
+    then share two, a lock taken only for a malloc. True if the limit was set."""
+    try:
+        import ctypes
+        return bool(ctypes.CDLL("libc.so.6").mallopt(_M_ARENA_MAX, int(n)))
+    except (OSError, AttributeError):
+        return False
+
+
 def release_free_memory() -> None:
     """Hand the C heap's free pages back to the system (glibc malloc_trim; elsewhere nothing).
     Why: the daemon's native heap (zenoh's threads, zstd, the decoders) frees as much as it
