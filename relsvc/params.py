@@ -2,6 +2,8 @@
 configuration into the controller they run (so a log's configuration rebuilds it exactly)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from relsvc import thrusters
@@ -45,9 +47,16 @@ def wrench_limits(alloc) -> tuple:
     return tuple(out)
 
 
+GUARD_GAINS = (0.25, 0.5, 0.75, 1.0)     # ArduSub's JS_GAIN_MIN .. JS_GAIN_MAX in JS_GAIN_STEPS
+
+
 def guard(cfg, alloc) -> GuardParams:
     c = cfg.controller
-    return GuardParams(mode=c.guard, wrench_scale=wrench_limits(alloc), threshold=c.guard_threshold,
+    gains = sorted(set(GUARD_GAINS) | {float(alloc.pilot_gain)})
+    by_gain = tuple((g, wrench_limits(alloc if g == alloc.pilot_gain else replace(alloc, pilot_gain=g)))
+                    for g in gains)
+    return GuardParams(mode=c.guard, wrench_scale=dict(by_gain)[float(alloc.pilot_gain)], gain_scales=by_gain,
+                       threshold=c.guard_threshold,
                        min_frequency_hz=c.guard_min_frequency_hz, window_s=c.guard_window_s,
                        scale_step=c.guard_step, floor=c.guard_floor, settle_s=c.guard_settle_s,
                        period_s=1.0 / c.rate_hz)

@@ -97,6 +97,35 @@ def test_guard_params_from_the_configuration():
     assert std.wrench_scale[4] == 0.0 and all(w > 0 for i, w in enumerate(std.wrench_scale) if i != 4)
 
 
+def test_the_guards_unit_follows_the_pilot_gain_in_force():
+    """ArduSub scales MANUAL_CONTROL by its PilotGain: at 1.0 the allocation reaches 2.9x the
+    surge force it reaches at 0.5, so the same oscillation of H_hat is a third of the share of
+    the authority (the score's unit is the reach at the gain the vehicle reports)."""
+    from relsvc.params import step_params, wrench_limits
+    p = step_params(C.Config())
+    g = p.guard
+    assert [x for x, _ in g.gain_scales] == [0.25, 0.5, 0.75, 1.0]
+    full = wrench_limits(replace(p.actuation, pilot_gain=1.0))
+    assert G.scale_at(g, None) == g.wrench_scale == G.scale_at(g, 0.5) == wrench_limits(p.actuation)
+    assert G.scale_at(g, 1.0) == full and G.scale_at(g, 2.0) == full
+    mid = G.scale_at(g, 0.625)                  # halfway between the 0.5 and 0.75 entries
+    w5, w75 = dict(g.gain_scales)[0.5], dict(g.gain_scales)[0.75]
+    assert mid == pytest.approx([(a + b) / 2 for a, b in zip(w5, w75)])
+    assert full[0] > 2.5 * g.wrench_scale[0]
+
+    def score(gain, amplitude_N):
+        s, v = G.GuardState(), None
+        for k in range(300):                       # a 12 Hz cycle in surge
+            H = (amplitude_N * np.sin(2 * np.pi * 12.0 * k * 0.01), 0.0, 0.0, 0.0, 0.0, 0.0)
+            s, v = G.update(g, s, H, (10.0,) * 6, gain)
+        return v.score[0]
+    # the same share of the reach scores the same; the same newtons score less at gain 1
+    assert score(1.0, 20.0 * full[0] / g.wrench_scale[0]) == pytest.approx(score(0.5, 20.0), rel=1e-9)
+    assert score(1.0, 20.0) < 0.5 * score(0.5, 20.0)
+    with pytest.raises(ValueError, match="gain_scales"):
+        G.GuardParams(gain_scales=((1.0, full), (0.5, full)))
+
+
 @pytest.mark.parametrize("text, key", [
     ('guard = "maybe"', "controller.guard: expected one of 'scale', 'neutral', 'off'"),
     ("guard_step = 1.0", "controller.guard_step: expected a number > 0.0 and <= 0.95"),

@@ -83,7 +83,14 @@ def controller_params(chain: str, estimator: str | None, cfg=None) -> tuple[Step
     if cfg is None:
         spec = actuator_spec(chain)
         est = estimator_for(chain, estimator or "wave")
-        return StepParams(moving_object=True, actuation=actuation_for(spec), estimator=est), 0.01
+        alloc = actuation_for(spec)
+        if alloc is None:
+            return StepParams(moving_object=True, estimator=est), 0.01
+        # the guard's unit per axis is the allocation's reach at each pilot gain, as the daemon's
+        from relsvc import config as config_mod
+        from relsvc.params import guard
+        return StepParams(moving_object=True, actuation=alloc, estimator=est,
+                          guard=guard(config_mod.load(None), alloc)), 0.01
     if estimator is not None:
         raise SystemExit("table1: --estimator applies without --config (with one, the estimator is the daemon's)")
     from relsvc.params import step_params

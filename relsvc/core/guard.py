@@ -70,6 +70,10 @@ class GuardParams:
     floor: float = 0.1                  # lowest Mbar factor; oscillating there: neutral
     settle_s: float = 1.0               # after an action, the axis waits this long
     period_s: float = 0.01              # control period
+    # (pilot gain, wrench_scale at that gain) ascending: the available wrench follows the gain
+    # in force (ArduSub's PilotGain scales MANUAL_CONTROL: at 1.0 surge has 2.9x what it has at
+    # 0.5), interpolated between; empty: wrench_scale at every gain
+    gain_scales: Tuple[Tuple[float, V6], ...] = ()
     # per-tick constants, made once: (high-pass alpha, window alpha, settle ticks)
     consts: Tuple[float, float, int] = field(init=False, repr=False, compare=False)
 
@@ -86,6 +90,10 @@ class GuardParams:
             raise ValueError(f"scale_step must be within (0, 1), got {self.scale_step!r}")
         if not 0.0 < self.floor <= 1.0:
             raise ValueError(f"floor must be within (0, 1], got {self.floor!r}")
+        gains = [g for g, _ in self.gain_scales]
+        if gains != sorted(set(gains)) or not all(0.0 < g <= 1.0 for g in gains) or not all(
+                len(w) == 6 and all(math.isfinite(x) and x >= 0.0 for x in w) for _, w in self.gain_scales):
+            raise ValueError("gain_scales must be (gain in (0, 1], 6 non-negative numbers), gains ascending")
         a_hp = 1.0 - math.exp(-2.0 * math.pi * self.highpass_hz * self.period_s)
         a_w = 1.0 - math.exp(-self.period_s / self.window_s)
         object.__setattr__(self, "consts", (a_hp, a_w, max(1, int(round(self.settle_s / self.period_s)))))
@@ -124,9 +132,29 @@ def disengaged(state: GuardState) -> GuardState:
     return GuardState(state.scale, _Z6, _Z6, _Z6, _Z6, _Z6, (0, 0, 0, 0, 0, 0), False, False, state.actions)
 
 
-def update(p: GuardParams, s: GuardState, H_hat: V6, Mbar: V6) -> Tuple[GuardState, GuardVerdict]:
-    """One tick: the TDE's H_hat just computed (6) and the configured Mbar (for the messages)
-    -> the next state and this tick's verdict."""
+def scale_at(p: GuardParams, gain: Optional[float]) -> V6:
+    """The available wrench per axis at the pilot gain in force (None: the configured one)."""
+    gs = p.gain_scales
+    if gain is None or not gs:
+        return p.wrench_scale
+    if gain <= gs[0][0]:
+        return gs[0][1]
+    for k in range(1, len(gs)):
+        g1, w1 = gs[k]
+        if gain <= g1:
+            if gain == g1:
+                return w1
+            g0, w0 = gs[k - 1]
+            f = (gain - g0) / (g1 - g0)
+            return _t6([w0[i] + f * (w1[i] - w0[i]) for i in range(6)])
+    return gs[-1][1]
+
+
+def update(p: GuardParams, s: GuardState, H_hat: V6, Mbar: V6,
+           pilot_gain: Optional[float] = None) -> Tuple[GuardState, GuardVerdict]:
+    """One tick: the TDE's H_hat just computed (6), the configured Mbar (for the messages) and
+    the pilot gain in force (the score's unit follows it, scale_at) -> the next state and this
+    tick's verdict."""
     a_hp, a_w, settle = p.consts
     if not s.primed:
         # the low-pass starts at the first value: the jump from rest is no oscillation
@@ -134,7 +162,7 @@ def update(p: GuardParams, s: GuardState, H_hat: V6, Mbar: V6) -> Tuple[GuardSta
         return st, GuardVerdict(_Z6, s.scale, s.neutral)
     inv_L = 1.0 / p.period_s
     f2 = 2.0 * p.min_frequency_hz      # sign changes per second of an oscillation at that rate
-    lp, lp2, hp0, ms, cr, ws = s.lowpass, s.lowpass2, s.hp_prev, s.mean_sq, s.crossings, p.wrench_scale
+    lp, lp2, hp0, ms, cr, ws = s.lowpass, s.lowpass2, s.hp_prev, s.mean_sq, s.crossings, scale_at(p, pilot_gain)
     lp_n, lp2_n, hp_n = [0.0] * 6, [0.0] * 6, [0.0] * 6
     ms_n, cr_n, score = [0.0] * 6, [0.0] * 6, [0.0] * 6
     for i in range(6):

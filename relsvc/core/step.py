@@ -180,6 +180,6 @@ def step(params: StepParams, state: StepState, inputs: StepInputs) -> tuple[Step
             params.actuation.allocate(state.actuation, tau, pilot_gain=inputs.pilot_gain))
     verdict = None
     if g is not None:
-        g, verdict = guard_update(params.guard, g, H_hat, Mbar_base)
+        g, verdict = guard_update(params.guard, g, H_hat, Mbar_base, inputs.pilot_gain)
     new_state = StepState(TdcState(vec(applied), nu, coup, True), act_state, est_state, g)
     return new_state, StepOutputs(tau, applied, terms, Relative.of(rel), ref, commands, est, verdict)
