@@ -6,7 +6,7 @@ allocation: relsvc.core.COMPILED) and what the offline runner runs every plant s
 rigid body, pilot input, mixing and thrusters: sim.COMPILED; campaigns multiply it). mypyc compiles their own source, type annotations included, into one C extension
 per module; the .py files stay the reference and are what runs with RELSVC_PURE=1. Why: on a
 2-core companion computer CPython's per-tick cost was the daemon's largest (docs/timing.md, Speed).
-The results are the same to the last bit (tests/test_compiled.py).
+The results are the same to the last bit (tests/core/test_compiled.py).
 
     pip install -e .                  compiled core (needs a C compiler: gcc or clang)
     RELSVC_PURE=1 pip install -e .    interpreted core, nothing compiled

@@ -19,7 +19,7 @@ Inputs (INPUTS): random bytes, truncations and bit flips of valid encodings, val
 carrying extreme numbers (NaN, +-inf, 1e308, huge integers, -0), MAVLink frames with a correct
 CRC around random field bytes, deep JSON and TOML, wrong types. Prints per decoder
 {"inputs", "rejected", "crashes"} (accepted = inputs - rejected - crashes) and the first few
-crashes. Exit status 1 when any decoder crashed. tests/test_fuzz_decoders.py runs the same
+crashes. Exit status 1 when any decoder crashed. tests/daemon/test_fuzz_decoders.py runs the same
 targets under hypothesis.
 """
 from __future__ import annotations

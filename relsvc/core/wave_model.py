@@ -64,7 +64,7 @@ def _wave_Q1(h: float, w0: float, z: float, qu: float, qb: float) -> S10:
     22, 23, 33): the drift's random walk exactly, the oscillator's by 5-point Gauss-Legendre of
     int F(s) g g^T F(s)^T ds, g = e_3 (the column F(s) g = (i1, 0, f01, f11)), smooth over
     1 / w0 >= 0.5 s: within 1e-14 of the matrix exponential (Van Loan, scipy) for h = 0.07 and
-    0.5 s when this was written; tests/test_estimator.py checks it against a fine quadrature."""
+    0.5 s when this was written; tests/core/test_estimator.py checks it against a fine quadrature."""
     wd = w0 * math.sqrt(1.0 - z * z)
     zw = z * w0
     k = 1.0 / (w0 * w0)

@@ -29,7 +29,7 @@ def main() -> int:
     tmp.unlink(missing_ok=True)
     recorded_run(Config(), tmp, duration_s=DURATION_S, engage_at_s=ENGAGE_AT_S,
                  reference_change=REFERENCE_CHANGE, chunk_size=1 << 15,
-                 metadata={"purpose": "golden log for tests/test_replay.py"})
+                 metadata={"purpose": "golden log for tests/logs/test_replay.py"})
     tmp.replace(GOLDEN)
     print(f"{GOLDEN}: {GOLDEN.stat().st_size} bytes")
     return 0

@@ -17,7 +17,7 @@ from relsvc.io.zenoh import (PosePublisher, ZenohError, ZenohLink, exposure_warn
                              session_config)
 from tests.waits import poll
 
-ZDIR = Path(__file__).resolve().parent.parent / "config" / "zenoh"
+ZDIR = Path(__file__).resolve().parents[2] / "config" / "zenoh"
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="make_certs.sh needs openssl")
 
 

@@ -18,7 +18,7 @@ import pytest
 import relsvc.core
 from relsvc.core import COMPILED
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CORE = ROOT / "relsvc" / "core"
 BUILT = sorted(p.name.split(".", 1)[0] for p in CORE.glob("*.so"))
 needs_build = pytest.mark.skipif(not BUILT, reason="interpreted install (RELSVC_PURE=1): nothing compiled")

@@ -18,7 +18,7 @@ FRAMES = (FRAME_VECTORED, FRAME_VECTORED_6DOF)
 
 def static_allocation(spec: ChainSpec) -> Allocation:
     """The allocation without its lag lead: the static inverse alone, whose commands aim at
-    the request itself (with the lead they aim ahead of it; tests/test_pitch_lag_lead.py)."""
+    the request itself (with the lead they aim ahead of it; tests/core/test_pitch_lag_lead.py)."""
     return dataclasses.replace(build_allocation(spec), lead_filter_lags=None)
 
 

@@ -12,7 +12,7 @@ from relsvc.core import trajectory
 from relsvc.core.tdc import theorem1_margin
 from sim.vehicle import VehicleParams
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 
 def err(text):

@@ -22,7 +22,7 @@ from relsvc.core.step import StepInputs
 from relsvc.identify import IdentifyError, _allocation, _segments, _Wrench, identify
 from relsvc.logs import TICK_SCHEMA, TICK_TOPIC, Recorder, timing_record
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tools"))
 
 M_MODEL = np.array([17.0, 24.2, 26.07, 0.28, 0.28, 0.28])    # rigid body + added mass, diagonal

@@ -8,7 +8,7 @@ import numpy as np
 from relsvc.core import estimator as E
 from relsvc.core.samples import PoseSample
 from relsvc.core.so3 import R_to_quat
-from tests.test_estimator import M, OBJ, P_WB, R_WB, errors, feed
+from tests.core.test_estimator import M, OBJ, P_WB, R_WB, errors, feed
 
 OFFSET = np.array([1.6, -1.2, 1.0])       # 2.2 m: the second stream was 2-2.6 m away
 

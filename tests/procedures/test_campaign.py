@@ -12,7 +12,7 @@ import pytest
 from relsvc import campaign
 from sim.plant import load_family
 
-FAMILY = Path(__file__).resolve().parent.parent / "config" / "plants" / "bluerov2_like.toml"
+FAMILY = Path(__file__).resolve().parents[2] / "config" / "plants" / "bluerov2_like.toml"
 HEAVY = FAMILY.parent / "bluerov2_heavy.toml"
 SHORT = dict(chain="full", duration_s=1.5, controller="both")
 

@@ -21,7 +21,7 @@ from sim.thrusters import T200, ChainSpec, QuadraticThruster, ThrusterBank, buil
 from sim.vehicle import GRAVITY, Plant, VehicleParams
 from relsvc.thrusters import t200_curve_at, thruster_layout
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PLANTS = ROOT / "config" / "plants"
 HEAVY, STANDARD, FAMILY = PLANTS / "bluerov2_heavy.toml", PLANTS / "bluerov2.toml", PLANTS / "bluerov2_like.toml"
 

@@ -13,7 +13,7 @@ import pytest
 import sim
 from sim import COMPILED
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SIM = ROOT / "sim"
 BUILT = sorted(p.name.split(".", 1)[0] for p in SIM.glob("*.so"))
 needs_build = pytest.mark.skipif(not BUILT, reason="interpreted install (RELSVC_PURE=1): nothing compiled")

@@ -123,7 +123,7 @@ def test_offline_tune_flies_a_vehicle_with_three_times_the_rotational_authority(
     nominal vehicle's error, under 5 % of ticks saturated after 10 s, full chain."""
     import sys
     from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
     import table1
     from relsvc import config as C
     from relsvc.core.tdc import TdcGains
@@ -201,7 +201,7 @@ def test_offline_tune_identifies_a_weak_vehicle_then_flies_it():
     mission flies within 3x the nominal vehicle's error; untuned it does not."""
     import sys
     from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
     import table1
     from sim.plant import PlantSpec
     weak = replace(PlantSpec(), authority=(0.35,) * 6, js_gain_default=1.0)
