@@ -32,11 +32,14 @@ def vehicle_with_authority(k: float) -> VehicleParams:
                    added_mass=v.added_mass[:3] + tuple(x / k for x in v.added_mass[3:]))
 
 
-def guarded_run(chain: str, duration_s: float, authority: float = 1.0, mode: str = "scale",
-                plant_lag_s: float | None = None) -> dict:
-    """`plant_lag_s`: the simulated thrusters' lag when it differs from the controller's model
+def guarded_log(chain: str, duration_s: float, authority: float = 1.0, mode: str = "scale",
+                plant_lag_s: float | None = None):
+    """One offline run with the daemon's guard (relsvc.params.guard of the default
+    configuration, in `mode`): (StepParams, Scenario, RunLog, the guard's verdict per tick).
+    `plant_lag_s`: the simulated thrusters' lag when it differs from the controller's model
     (0.08 s); 0 is a vehicle whose thrusters have no measurable lag."""
-    from relsvc.params import wrench_limits
+    from relsvc import config as config_mod
+    from relsvc.params import guard as guard_params
     spec = actuator_spec(chain)
     plant_spec = spec if spec is None or plant_lag_s is None else replace(spec, lag_s=plant_lag_s)
     sensing = None
@@ -46,7 +49,7 @@ def guarded_run(chain: str, duration_s: float, authority: float = 1.0, mode: str
     sc = runner.Scenario(duration_s=duration_s, actuators=plant_spec, sensing=sensing,
                          vehicle=vehicle_with_authority(authority))
     alloc = actuation_for(spec)
-    g = GuardParams(mode=mode) if alloc is None else GuardParams(mode=mode, wrench_scale=wrench_limits(alloc))
+    g = GuardParams(mode=mode) if alloc is None else replace(guard_params(config_mod.load(None), alloc), mode=mode)
     params = StepParams(actuation=alloc, estimator=estimator_for(chain, "wave"), guard=g)
     if mode == "off":       # the detector alone: scores, no action
         params = replace(params, guard=replace(g, mode="scale", threshold=1e9))
@@ -62,6 +65,13 @@ def guarded_run(chain: str, duration_s: float, authority: float = 1.0, mode: str
         log = runner.run(sc, params)
     finally:
         runner.step = inner
+    return params, sc, log, seen
+
+
+def guarded_run(chain: str, duration_s: float, authority: float = 1.0, mode: str = "scale",
+                plant_lag_s: float | None = None) -> dict:
+    """guarded_log's run in figures: the guard's scores, actions and the tracking after them."""
+    params, sc, log, seen = guarded_log(chain, duration_s, authority, mode, plant_lag_s)
     dt = sc.control_dt_s
     t = np.arange(len(seen)) * dt
     score = np.array([(0.0,) * 6 if v is None else v.score for v in seen])

@@ -8,7 +8,6 @@ edit after the build is refused rather than silently ignored.
 """
 import importlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,19 +16,12 @@ import pytest
 
 import relsvc.core
 from relsvc.core import COMPILED
+from tests.build import built_modules, child_env, skip_unless_built
 
 ROOT = Path(__file__).resolve().parents[2]
 CORE = ROOT / "relsvc" / "core"
-BUILT = sorted(p.name.split(".", 1)[0] for p in CORE.glob("*.so"))
-needs_build = pytest.mark.skipif(not BUILT, reason="interpreted install (RELSVC_PURE=1): nothing compiled")
-
-
-def _env(pure: bool) -> dict:
-    env = dict(os.environ)
-    env.pop("RELSVC_PURE", None)
-    if pure:
-        env["RELSVC_PURE"] = "1"
-    return env
+BUILT = built_modules(CORE)
+needs_build = skip_unless_built(BUILT)
 
 
 @needs_build
@@ -51,7 +43,7 @@ def test_the_compiled_modules_type_check():
 
 def _table1(pure: bool) -> dict:
     cmd = [sys.executable, "tools/table1.py", "--chain", "full", "--duration", "6", "--json"]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=_env(pure), timeout=300)
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=child_env(pure), timeout=300)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     out.pop("realtime_factor")          # wall clock: the one figure that should differ
@@ -73,7 +65,7 @@ def _which(env: dict) -> str:
 
 @needs_build
 def test_pure_runs_the_source_and_a_stale_build_is_refused(tmp_path):
-    assert _which(_env(True)).endswith("so3.py")
+    assert _which(child_env(True)).endswith("so3.py")
     # a copy of the package whose so3.py was edited after the build
     copy = tmp_path / "pkg"
     (copy / "relsvc").mkdir(parents=True)
@@ -85,7 +77,7 @@ def test_pure_runs_the_source_and_a_stale_build_is_refused(tmp_path):
             (core / f.name).write_bytes(f.read_bytes())
     for lib in ROOT.glob(relsvc.core.GROUP + "*"):
         (copy / lib.name).write_bytes(lib.read_bytes())
-    env = _env(False)
+    env = child_env(False)
     env["PYTHONPATH"] = str(copy)
     r = subprocess.run([sys.executable, "-c", "import relsvc.core.so3 as m; print(m.__file__)"],
                        capture_output=True, text=True, cwd=copy, env=env)

@@ -17,9 +17,8 @@ from relsvc.core.step import StepInputs, StepParams, VehicleState, initial_state
 from relsvc.core.tdc import TdcGains
 from relsvc.core.trajectory import Hold
 from relsvc.core.views import ObjectMotion
-from sim import runner
-from tools.guard_check import vehicle_with_authority
-from tools.table1 import actuation_for, actuator_spec, estimator_for, rmse_from
+from tools.guard_check import guarded_log, vehicle_with_authority
+from tools.table1 import rmse_from
 
 M = np.array([17.0, 24.2, 26.07, 0.28, 0.28, 0.28])     # the plant's true inertia, diagonal
 L = 0.01
@@ -142,28 +141,7 @@ def test_bad_guard_keys_name_the_key(text, key):
 
 def guarded(chain: str, duration_s: float, authority: float = 1.0):
     """An offline run with the daemon's default guard; (RunLog, verdicts per tick)."""
-    from relsvc.params import guard as guard_params
-    spec = actuator_spec(chain)
-    sensing = None
-    if chain == "full":
-        from sim.sensors import SensingConfig
-        sensing = SensingConfig()
-    alloc = actuation_for(spec)
-    params = StepParams(actuation=alloc, estimator=estimator_for(chain, "wave"),
-                        guard=G.GuardParams() if alloc is None else guard_params(C.Config(), alloc))
-    seen = []
-    inner = runner.step
-
-    def spy(p, s, i):
-        s, o = inner(p, s, i)
-        seen.append(o.guard)
-        return s, o
-    runner.step = spy
-    try:
-        log = runner.run(runner.Scenario(duration_s=duration_s, actuators=spec, sensing=sensing,
-                                         vehicle=vehicle_with_authority(authority)), params)
-    finally:
-        runner.step = inner
+    _, _, log, seen = guarded_log(chain, duration_s, authority)
     return log, seen
 
 

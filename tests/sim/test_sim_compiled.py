@@ -3,7 +3,6 @@ build compiled what sim.COMPILED names, the source type-checks (mypyc compiles f
 annotations), campaign missions give the same numbers to the last bit both ways, and an edit
 after the build is refused (relsvc.core.guard_compiled, shared with the core)."""
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,19 +11,12 @@ import pytest
 
 import sim
 from sim import COMPILED
+from tests.build import built_modules, child_env, skip_unless_built
 
 ROOT = Path(__file__).resolve().parents[2]
 SIM = ROOT / "sim"
-BUILT = sorted(p.name.split(".", 1)[0] for p in SIM.glob("*.so"))
-needs_build = pytest.mark.skipif(not BUILT, reason="interpreted install (RELSVC_PURE=1): nothing compiled")
-
-
-def _env(pure: bool) -> dict:
-    env = dict(os.environ)
-    env.pop("RELSVC_PURE", None)
-    if pure:
-        env["RELSVC_PURE"] = "1"
-    return env
+BUILT = built_modules(SIM)
+needs_build = skip_unless_built(BUILT)
 
 
 @needs_build
@@ -57,7 +49,7 @@ print(json.dumps(out))
 
 def _missions(pure: bool) -> dict:
     r = subprocess.run([sys.executable, "-c", _MISSIONS], capture_output=True, text=True, cwd=ROOT,
-                       env=_env(pure), timeout=600)
+                       env=child_env(pure), timeout=600)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
@@ -83,7 +75,7 @@ def test_a_stale_build_is_refused(tmp_path):
                 (dst / f.name).write_bytes(f.read_bytes())
     for lib in ROOT.glob("relsvc_*__mypyc*"):
         (copy / lib.name).write_bytes(lib.read_bytes())
-    env = _env(False)
+    env = child_env(False)
     env["PYTHONPATH"] = str(copy)
     code = "import sim.vehicle as m; print(m.__file__)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=copy, env=env)
