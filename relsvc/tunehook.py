@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
+import os
 import sys
 
 import numpy as np
@@ -32,6 +32,58 @@ from relsvc.tune import TuneSettings, Tuner, identified_start
 RESET_M = 0.5
 RESET_RAD = math.radians(10.0)
 IDENTIFY_TIMEOUT_S = 60.0       # the child identify may take (2-7 s measured on 30 s of log)
+
+
+class _Child:
+    """A child process started at normal scheduling (posix_spawn's scheduler setting): spawned
+    from the loop's thread it would inherit SCHED_FIFO, and its seconds of numpy then held a CPU
+    above the simulated vehicle and the MAVLink reader (a dry run's tune failed safe on a stale
+    attitude, taken for an 88 deg jump, right after its identification flight). Its stdout and
+    stderr go to pipes that are read once it has exited (identify prints a few kB)."""
+
+    def __init__(self, argv: list):
+        out_r, out_w = os.pipe()
+        err_r, err_w = os.pipe()
+        try:
+            self.pid = os.posix_spawn(argv[0], argv, os.environ, file_actions=[
+                (os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
+                (os.POSIX_SPAWN_DUP2, out_w, 1), (os.POSIX_SPAWN_DUP2, err_w, 2)],
+                scheduler=(os.SCHED_OTHER, os.sched_param(0)))
+        finally:
+            os.close(out_w)
+            os.close(err_w)
+        self._fds = (out_r, err_r)
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def output(self) -> tuple[str, str]:
+        texts = []
+        for fd in self._fds:
+            chunks = []
+            while True:
+                b = os.read(fd, 65536)
+                if not b:
+                    break
+                chunks.append(b)
+            os.close(fd)
+            texts.append(b"".join(chunks).decode(errors="replace"))
+        return texts[0], texts[1]
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, 9)
+            self.returncode = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
+        for fd in self._fds:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
 
 
 class TuneHook:
@@ -104,10 +156,7 @@ class TuneHook:
             if path is None:
                 return self._identified(svc, now, {"error": "no log to identify from (log.enabled is false)"})
             # the recorder has flushed all but its last second: identify reads a log being written
-            proc = subprocess.Popen([sys.executable, "-m", "relsvc.cli", "identify", str(path), "--json"],
-                                    stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    text=True)
-            self._identify = (proc, now)
+            self._identify = (_Child([sys.executable, "-m", "relsvc.cli", "identify", str(path), "--json"]), now)
             return
         proc, started = self._identify
         if proc.poll() is None:
@@ -115,7 +164,7 @@ class TuneHook:
                 self._stop_identify()
                 self._identified(svc, now, {"error": f"identify took over {IDENTIFY_TIMEOUT_S:.0f} s"})
             return
-        stdout, stderr = proc.communicate()
+        stdout, stderr = proc.output()
         self._identify = None
         try:
             found = json.loads(stdout) if proc.returncode == 0 else {"error": stderr.strip() or "identify failed"}
@@ -142,7 +191,5 @@ class TuneHook:
 
     def _stop_identify(self) -> None:
         if self._identify is not None:
-            proc, _ = self._identify
-            proc.kill()
-            proc.wait()
+            self._identify[0].kill()
             self._identify = None

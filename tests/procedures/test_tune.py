@@ -225,3 +225,33 @@ def test_offline_tune_identifies_a_weak_vehicle_then_flies_it():
         assert v <= 3 * nominal[axis], (axis, got, nominal)
     assert max(untuned[a] / nominal[a] for a in untuned) > 3, untuned
     assert res["controllers"]["proposed"]["saturated_after_10s"] < 0.05
+
+
+def test_the_identify_child_runs_at_normal_scheduling_whatever_the_loop_runs_at():
+    """The hook spawns identify from the loop's thread, which runs SCHED_FIFO as root: the child
+    must not inherit that (its numpy would hold a CPU above the vehicle's I/O). Its output is
+    read once it exits; a child still running when the tune ends is killed."""
+    import os
+    import sys
+    import threading
+    import time
+    from relsvc.tunehook import _Child
+    if os.geteuid() != 0:
+        pytest.skip("SCHED_FIFO needs root")
+    got = {}
+
+    def loop_thread():
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        c = _Child([sys.executable, "-c", "import os, sys; print(os.sched_getscheduler(0)); sys.stderr.write('x')"])
+        deadline = time.monotonic() + 60
+        while c.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        got["rc"], got["out"] = c.returncode, c.output()
+        slow = _Child([sys.executable, "-c", "import time; time.sleep(60)"])
+        slow.kill()
+        got["killed"] = slow.returncode
+    t = threading.Thread(target=loop_thread)
+    t.start()
+    t.join(120)
+    assert got["rc"] == 0 and got["out"] == (f"{os.SCHED_OTHER}\n", "x"), got
+    assert got["killed"] == -9
