@@ -154,7 +154,7 @@ class TuneHook:
         if self._identify is None:
             path = None if svc.recorder is None else svc.recorder.path
             if path is None:
-                return self._identified(svc, now, {"error": "no log to identify from (log.enabled is false)"})
+                return self.identified(svc, now, {"error": "no log to identify from (log.enabled is false)"})
             # the recorder has flushed all but its last second: identify reads a log being written
             self._identify = (_Child([sys.executable, "-m", "relsvc.cli", "identify", str(path), "--json"]), now)
             return
@@ -162,7 +162,7 @@ class TuneHook:
         if proc.poll() is None:
             if now - started > IDENTIFY_TIMEOUT_S:
                 self._stop_identify()
-                self._identified(svc, now, {"error": f"identify took over {IDENTIFY_TIMEOUT_S:.0f} s"})
+                self.identified(svc, now, {"error": f"identify took over {IDENTIFY_TIMEOUT_S:.0f} s"})
             return
         stdout, stderr = proc.output()
         self._identify = None
@@ -170,10 +170,17 @@ class TuneHook:
             found = json.loads(stdout) if proc.returncode == 0 else {"error": stderr.strip() or "identify failed"}
         except ValueError:
             found = {"error": f"identify printed no JSON: {stdout[:200]!r}"}
-        self._identified(svc, now, found)
+        self.identified(svc, now, found)
 
-    def _identified(self, svc, now: float, found: dict) -> None:
-        M_eff = found.get("M_eff") if isinstance(found.get("M_eff"), list) else [None] * 6
+    def identified(self, svc, now: float, found: dict) -> None:
+        """The identification flight's outcome (identify's JSON, or {"error": why}): the twist
+        filter's inertia and the scaled Mbar Remark 5 starts from, from the next tick on."""
+        M_eff = found.get("M_eff") if isinstance(found, dict) else None
+        if not (isinstance(M_eff, list) and len(M_eff) == 6 and all(
+                m is None or (isinstance(m, (int, float)) and math.isfinite(m) and m > 0) for m in M_eff)):
+            if not isinstance(found, dict) or "error" not in found:
+                found = {"error": f"identify gave no M_eff of 6 positive numbers: {str(found)[:200]}"}
+            M_eff = [None] * 6
         start, model = identified_start(self.cfg.controller.Mbar, self.cfg.model.M, M_eff)
         self.identification, self.model_inertia = found, model
         svc.model_inertia_override = model

@@ -255,3 +255,30 @@ def test_the_identify_child_runs_at_normal_scheduling_whatever_the_loop_runs_at(
     t.join(120)
     assert got["rc"] == 0 and got["out"] == (f"{os.SCHED_OTHER}\n", "x"), got
     assert got["killed"] == -9
+
+
+@pytest.mark.parametrize("found", [{"M_eff": [1.0, 2.0]}, {"M_eff": [float("nan")] * 6}, {"M_eff": [-1.0] * 6},
+                                   [1, 2, 3], "not a dict", {"error": "too little engaged data"}])
+def test_an_identification_that_gives_no_usable_M_eff_keeps_the_configured_values(found):
+    """Whatever the identify child printed, the hook goes on with the configured Mbar and
+    [model] M and says why in an event; a partial one keeps the configured value where an axis
+    is None."""
+    from relsvc import config as C
+    from relsvc.tunehook import TuneHook
+
+    class Svc:
+        model_inertia_override = Mbar_override = None
+        events: list = []
+
+        def event(self, now, kind, message, **detail):
+            self.events.append((kind, message))
+    cfg = C.load(None)
+    hook, svc = TuneHook(cfg), Svc()
+    hook.identified(svc, 1.0, found)
+    assert hook.model_inertia == tuple(cfg.model.M) == svc.model_inertia_override
+    assert hook.tuner.Mbar == [0.1 * m for m in cfg.controller.Mbar]
+    assert svc.events[-1][0] == "tune" and "not identified" in svc.events[-1][1]
+    hook, svc = TuneHook(cfg), Svc()
+    hook.identified(svc, 1.0, {"M_eff": [34.0, None, 26.07, 0.14, 0.28, 0.28]})
+    assert hook.model_inertia == (34.0, 24.2, 26.07, 0.14, 0.28, 0.28)
+    assert hook.tuner.Mbar == pytest.approx([2.0, 1.0, 1.0, 0.015, 0.03, 0.03])
