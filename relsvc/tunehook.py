@@ -24,6 +24,7 @@ import json
 import math
 import os
 import sys
+from dataclasses import replace
 
 import numpy as np
 
@@ -31,7 +32,9 @@ from relsvc.tune import TuneSettings, Tuner, identified_start
 
 RESET_M = 0.5
 RESET_RAD = math.radians(10.0)
-IDENTIFY_TIMEOUT_S = 60.0       # the child identify may take (2-7 s measured on 30 s of log)
+IDENTIFY_TIMEOUT_S = 60.0       # identify's tries may take (2-7 s each measured on 30 s of log)
+TOO_LITTLE = "too little engaged data"      # identify's refusal of a log with too short a stretch
+RETRY_S = 3.0                   # ... after which it tries again, the flight going on
 
 
 class _Child:
@@ -95,6 +98,8 @@ class TuneHook:
         self.identification: dict | None = None     # identify's JSON, or {"error": why}
         self.model_inertia: tuple | None = None      # the twist filter's inertia after it
         self._identify = None                        # (child process, started at)
+        self._identify_began: float | None = None    # the first try's start
+        self._retry_at = -math.inf
         self._ref_pose = None           # (P, R_CB) the excite reference was set at
         self._was_engaged = False
         self.engaged_at: float | None = None
@@ -152,6 +157,8 @@ class TuneHook:
         if now - self.engaged_at < self.settings.identify_s:
             return
         if self._identify is None:
+            if now < self._retry_at:
+                return
             path = None if svc.recorder is None else svc.recorder.path
             if path is None:
                 return self.identified(svc, now, {"error": "no log to identify from (log.enabled is false)"})
@@ -159,8 +166,10 @@ class TuneHook:
             self._identify = (_Child([sys.executable, "-m", "relsvc.cli", "identify", str(path), "--json"]), now)
             return
         proc, started = self._identify
+        if self._identify_began is None:
+            self._identify_began = started
         if proc.poll() is None:
-            if now - started > IDENTIFY_TIMEOUT_S:
+            if now - self._identify_began > IDENTIFY_TIMEOUT_S:
                 self._stop_identify()
                 self.identified(svc, now, {"error": f"identify took over {IDENTIFY_TIMEOUT_S:.0f} s"})
             return
@@ -170,6 +179,12 @@ class TuneHook:
             found = json.loads(stdout) if proc.returncode == 0 else {"error": stderr.strip() or "identify failed"}
         except ValueError:
             found = {"error": f"identify printed no JSON: {stdout[:200]!r}"}
+        if (isinstance(found, dict) and TOO_LITTLE in str(found.get("error", ""))
+                and now - self._identify_began < IDENTIFY_TIMEOUT_S):
+            # telemetry gaps (a busy companion computer) broke the flight into short stretches:
+            # the vehicle keeps station, the log grows, the next try (in RETRY_S) has more
+            self._retry_at = now + RETRY_S
+            return
         self.identified(svc, now, found)
 
     def identified(self, svc, now: float, found: dict) -> None:
@@ -184,7 +199,10 @@ class TuneHook:
         start, model = identified_start(self.cfg.controller.Mbar, self.cfg.model.M, M_eff)
         self.identification, self.model_inertia = found, model
         svc.model_inertia_override = model
-        self.tuner = Tuner(start, self.settings.remark5())
+        # Remark 5 has what is left of max_s (the identification may have taken longer than
+        # identify_s on a busy machine): the whole procedure stays within its limit
+        flown = 0.0 if self.engaged_at is None else now - self.engaged_at
+        self.tuner = Tuner(start, replace(self.settings, identify_s=0.0, max_s=max(self.settings.max_s - flown, 1.0)))
         svc.Mbar_override = tuple(self.tuner.Mbar)
         self.identifying = False
         if "error" in found:

@@ -165,7 +165,7 @@ def test_the_tune_procedure_flies_through_the_daemon_and_replays(tmp_path):
     from relsvc.tunehook import TuneHook
     from tests.rig import Rig, wait_for
     # identify needs about 17 s engaged (five 3 s blocks after the first second); then short stages
-    short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, identify_s=20.0, max_s=28.0)
+    short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, identify_s=20.0, max_s=60.0)
     def lenient(cfg):       # the subject is the procedure: a stall of a loaded machine must not end it
         return replace(cfg, failsafe=replace(cfg.failsafe, telemetry_timeout_s=3.0, object_timeout_s=5.0))
     r = Rig(tmp_path, hook=lambda cfg: TuneHook(cfg, short), cfg_changes=lenient)
