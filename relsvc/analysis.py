@@ -18,6 +18,7 @@ matrices.
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -27,6 +28,9 @@ import numpy as np
 from relsvc.logs.reader import LogReader, TopicReader, read_topics, without_gc
 from relsvc.logs.topics import (SIM_STALL_TOPIC, STALL_REPORT_KEY, TICK_TOPIC, TOPIC_EVENT, TOPIC_RECORDER,
                                 TRUTH_TOPIC, truth_log_path)
+from relsvc.rotations import angle_of, euler_of, mT_m, mT_v, quats_to_R  # noqa: F401 (the plots' and identify's)
+from relsvc.spill import Spill, maximum, median, percentile
+from relsvc.truth import TruthStream, TruthTable, truth_arrays
 
 AXES = ("X", "Y", "Z", "K", "M", "N")
 
@@ -92,141 +96,6 @@ def load(path: str | Path) -> LogData:
                    label=Path(path).stem, sim_stalls=stalls)
 
 
-# -- vectorised rotations (relsvc.core.so3's formulas on stacks) ----------------------------------
-
-def quats_to_R(q: np.ndarray) -> np.ndarray:
-    """(N, 4) (w, x, y, z) -> (N, 3, 3), normalised first (as so3.quat_to_R)."""
-    q = np.asarray(q, float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((len(q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - w * z)
-    R[:, 0, 2] = 2 * (x * z + w * y)
-    R[:, 1, 0] = 2 * (x * y + w * z)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - w * x)
-    R[:, 2, 0] = 2 * (x * z - w * y)
-    R[:, 2, 1] = 2 * (y * z + w * x)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def euler_of(R: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) -> (N, 3) roll, pitch, yaw of R = Rz Ry Rx (so3.R_to_euler)."""
-    pitch = -np.arcsin(np.clip(R[:, 2, 0], -1.0, 1.0))
-    roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
-    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
-    return np.stack((roll, pitch, yaw), axis=1)
-
-
-def angle_of(R: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) -> (N,) rotation angle acos((tr R - 1) / 2) (so3.rotation_angle)."""
-    c = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
-    return np.arccos(np.clip(c, -1.0, 1.0))
-
-
-def _mT_m(A, B):
-    """A^T B per row."""
-    return np.einsum("nji,njk->nik", A, B)
-
-
-def _mT_v(A, v):
-    return np.einsum("nji,nj->ni", A, v)
-
-
-# -- the truth ----------------------------------------------------------------------------------
-
-_TRUTH_KEYS = ("t_ns", "p_WB", "q_WB", "p_WC", "q_WC")
-
-
-class TruthColumns:
-    """The truth records, kept as float columns as they are read (a 2-hour log holds 720 000
-    of them: as decoded dicts that was gigabytes). arrays() sorts them by time."""
-
-    def __init__(self):
-        from array import array
-        self.t_ns = array("q")          # a list instead once a stamp is not an int64
-        self.lag = array("d")
-        self.cols = {k: array("d") for k in ("p_WB", "q_WB", "p_WC", "q_WC")}
-
-    def add(self, r) -> None:
-        from array import array
-        if not (isinstance(r, dict) and all(k in r for k in _TRUTH_KEYS)):
-            return
-        lag = r.get("lag_us")
-        lag = math.nan if lag is None else float(lag)
-        rows = []
-        for k in ("p_WB", "q_WB", "p_WC", "q_WC"):
-            v = r[k]
-            if not isinstance(v, list) or len(v) != (4 if k[0] == "q" else 3):
-                raise ValueError(f"a truth record's {k} has the wrong shape: {str(v)[:60]}")
-            try:
-                rows.append(array("d", v))
-            except TypeError:       # None (a non-finite value in the log) or junk: NaN, as numpy reads it
-                rows.append(array("d", [float(x) if isinstance(x, (int, float)) else math.nan for x in v]))
-        try:
-            self.t_ns.append(r["t_ns"])
-        except (TypeError, OverflowError):
-            self.t_ns = list(self.t_ns)
-            self.t_ns.append(r["t_ns"])
-        for k, vals in zip(("p_WB", "q_WB", "p_WC", "q_WC"), rows):
-            self.cols[k].extend(vals)
-        self.lag.append(lag)
-
-    def arrays(self) -> dict | None:
-        """Sorted by time: t [s], lag_us, p_WB, q_WB, p_WC, q_WC (the attitudes stay quaternions:
-        truth_at makes the matrices it needs)."""
-        if not self.t_ns:
-            return None
-        if isinstance(self.t_ns, list):
-            order = np.array(sorted(range(len(self.t_ns)), key=self.t_ns.__getitem__), np.intp)
-        else:           # the same order: a stable sort by the stamp
-            ts = np.frombuffer(self.t_ns, np.int64)
-            # written in time order, as a simulator does: no sort, no copies
-            order = None if np.all(ts[1:] >= ts[:-1]) else np.argsort(ts, kind="stable")
-
-        def arranged(a):
-            return a if order is None else a[order]
-        t = arranged(np.array(self.t_ns, float)) * 1e-9
-        out = {"t": t, "lag_us": arranged(np.frombuffer(self.lag, float))}
-        for k, col in self.cols.items():
-            out[k] = arranged(np.frombuffer(col, float).reshape(-1, 4 if k[0] == "q" else 3))
-        return out
-
-
-def truth_arrays(truth: list) -> dict | None:
-    tc = TruthColumns()
-    for r in truth:
-        tc.add(r)
-    return tc.arrays()
-
-
-def truth_at(tr: dict, t: np.ndarray) -> dict:
-    """The true vehicle and object at the times t [s]: positions interpolated linearly (held
-    outside the truth's span), attitudes from the nearest sample (100 Hz: at most 5 ms away).
-    Returns p_WB, R_WB, p_WC, R_WC and the relative P, R_CB."""
-    ts = tr["t"]
-    t = np.asarray(t, float)
-    if len(ts) == 1:
-        i = np.zeros(len(t), int)
-        a = np.zeros(len(t))
-        i0 = i
-    else:
-        i = np.clip(np.searchsorted(ts, t), 1, len(ts) - 1)
-        i0 = i - 1
-        span = ts[i] - ts[i0]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            a = np.where(span == 0.0, 0.0, np.clip((t - ts[i0]) / np.where(span == 0.0, 1.0, span), 0.0, 1.0))
-    j = np.where(a >= 0.5, i, i0)
-    aa = a[:, None]
-    p_WB = tr["p_WB"][i0] + aa * (tr["p_WB"][i] - tr["p_WB"][i0])
-    p_WC = tr["p_WC"][i0] + aa * (tr["p_WC"][i] - tr["p_WC"][i0])
-    R_WB, R_WC = quats_to_R(tr["q_WB"][j]), quats_to_R(tr["q_WC"][j])
-    return {"p_WB": p_WB, "R_WB": R_WB, "p_WC": p_WC, "R_WC": R_WC,
-            "P": _mT_v(R_WC, p_WB - p_WC), "R_CB": _mT_m(R_WC, R_WB)}
-
-
 # -- columns ------------------------------------------------------------------------------------
 
 def column(rows, get, n: int) -> np.ndarray:
@@ -255,8 +124,9 @@ def engaged_ticks(ticks: list) -> list:
     return [r for r in ticks if r["state"] == "engaged" and "error_C" in r]
 
 
-def tracking_columns(eng: list, tr: dict | None) -> dict:
-    """Per engaged tick: t [s], P and R_CB (the truth's if given, else the controller's view),
+def tracking_columns(eng: list, tr) -> dict:
+    """Per engaged tick: t [s], P and R_CB (the truth's if given: a TruthTable or TruthStream,
+    else the controller's view),
     the reference P_d, R_d, the wrench requested and applied."""
     n = len(eng)
     t = np.array([r["t_ns"] for r in eng], float) * 1e-9
@@ -266,7 +136,7 @@ def tracking_columns(eng: list, tr: dict | None) -> dict:
             "tau_req": column(eng, lambda r: r["tau_req"], 6),
             "tau_applied": column(eng, lambda r: r.get("tau_applied"), 6)}
     if tr is not None:
-        cols.update(truth_at(tr, t))
+        cols.update(tr.at(t))
     else:
         cols["P"] = column(eng, lambda r: r["error_C"]["P"], 3)
         cols["R_CB"] = column(eng, lambda r: r["error_C"]["R_CB"], 9).reshape(n, 3, 3)
@@ -281,13 +151,6 @@ def _fcol(dicts, key) -> np.ndarray:
         return np.array([d.get(key) for d in dicts], dtype=float)
     except (TypeError, ValueError):
         return np.array([_num(d.get(key)) for d in dicts], dtype=float)
-
-
-def _pct(a, q):
-    """Percentile q of the finite values of a (list or array); None when there are none."""
-    a = a if isinstance(a, np.ndarray) else _fcol([{"v": v} for v in a], "v")
-    a = a[np.isfinite(a)]
-    return float(np.percentile(a, q)) if a.size else None
 
 
 def _ms(v, scale=1e-3):
@@ -371,23 +234,7 @@ def guard_actions(ticks: list) -> dict:
     return g.result()
 
 
-class _Columns:
-    """Numeric columns built from blocks of ticks: numpy blocks, joined once at the end."""
-
-    def __init__(self):
-        self.blocks: dict[str, list] = {}
-
-    def add(self, **cols) -> None:
-        for k, v in cols.items():
-            self.blocks.setdefault(k, []).append(v)
-
-    def get(self, key: str, empty=(0,), dtype=float) -> np.ndarray:
-        b = self.blocks.get(key)
-        if not b:
-            return np.zeros(empty, dtype)
-        if len(b) > 1:
-            b[:] = [np.concatenate(b)]      # joined in place: the blocks go, never both at once
-        return b[0]
+_LOOP = ("lat", "comp", "cpu", "wakeups", "dl", "seq", "ts")      # a Spill's loop columns
 
 
 def _loop_columns(ticks: list) -> dict:
@@ -400,41 +247,142 @@ def _loop_columns(ticks: list) -> dict:
 
 
 def loop_figures(ticks: list, dt: float, sim_stalls: list | None = None) -> dict:
-    c = _Columns()
-    if ticks:
-        c.add(**_loop_columns(ticks))
-    return _loop_result(c, dt, sim_stalls)
+    c = Spill()
+    try:
+        if ticks:
+            c.add(**_loop_columns(ticks))
+        return _loop_result(c, dt, pause_windows(sim_stalls))
+    finally:
+        c.close()
 
 
-def _loop_result(c: _Columns, dt: float, sim_stalls: list | None = None) -> dict:
-    lat, comp = c.get("lat"), c.get("comp")
-    dl = c.get("dl", dtype=np.int64)
-    missed = np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0) if len(dl) > 1 else np.zeros(0)
-    misses = int(np.sum(missed))
-    seq = c.get("seq", dtype=np.int64)
-    # each tick's cpu_us is the daemon's CPU since the tick before it started: over the
-    # intervals whose both ends are in the log (a record the recorder dropped takes its own)
-    cpu = c.get("cpu")
-    ts = c.get("ts", dtype=np.int64)
-    both = (np.diff(seq) == 1) & np.isfinite(cpu[1:]) if len(ts) > 1 else np.zeros(0, bool)
-    cpu_pct = (float(100.0 * np.sum(cpu[1:][both]) * 1e-6 / (np.sum(np.diff(ts)[both]) * 1e-9))
-               if both.sum() >= 0.5 * max(len(ts) - 1, 1) and both.any() else None)
-    gaps = int(np.sum(np.maximum(np.diff(seq) - 1, 0))) if len(seq) > 1 else 0
-    alat = np.abs(lat)
-    fin = np.isfinite(alat)
-    # a tick whose start lateness plus compute exceeds the period ran into the next deadline
-    over = np.isfinite(lat) & np.isfinite(comp)
-    overruns = int(np.sum((lat[over] + comp[over]) * 1e-6 > dt))
-    return {"period_jitter_p99_ms": _ms(_npct(alat[fin], 99)), "deadline_misses": misses,
-            "tick_p50_us": _npct(comp[np.isfinite(comp)], 50),
-            "tick_p99_us": _npct(comp[np.isfinite(comp)], 99),
-            "period_jitter_p50_ms": _ms(_npct(alat[fin], 50)),
-            "period_jitter_max_ms": _ms(float(alat[fin].max()) if fin.any() else None),
-            "tick_max_us": float(comp[np.isfinite(comp)].max()) if np.isfinite(comp).any() else None,
-            "overruns": overruns, "ticks": len(ts), "seq_gaps": gaps, "period_ms": dt * 1e3,
-            "deadline_misses_paused": (None if sim_stalls is None else
-                                       _misses_in_pauses(dl, c.get("wakeups"), ts * 1e-9, missed, sim_stalls, dt)),
+def _loop_result(c: Spill, dt: float, pauses: tuple | None = None) -> dict:
+    """The loop's figures over the ticks whose _LOOP columns are in c, read back a chunk at a
+    time (`pauses`: pause_windows of a simulator's stalls, None without a simulator)."""
+    misses = overruns = gaps = both_n = 0
+    cpu_us, span_ns = 0.0, 0
+    skipped = []                            # deadlines skipped inside the pauses' span (_skipped_in)
+    n = c.rows("ts")
+    prev = None                             # the chunk before's last row: the differences span chunks
+    for lat, comp, cpu, _, dl, seq, ts in c.aligned(_LOOP):
+        # a tick whose start lateness plus compute exceeds the period ran into the next deadline
+        over = np.isfinite(lat) & np.isfinite(comp)
+        overruns += int(np.sum((lat[over] + comp[over]) * 1e-6 > dt))
+        if prev is not None:
+            dl, seq, ts, cpu = (np.concatenate((p, x)) for p, x in zip(prev, (dl, seq, ts, cpu)))
+        prev = (dl[-1:], seq[-1:], ts[-1:], cpu[-1:])
+        if len(dl) < 2:
+            continue
+        missed = np.maximum(np.round(np.diff(dl) * 1e-9 / dt) - 1, 0)
+        misses += int(np.sum(missed))
+        if pauses is not None:
+            skipped.append(_skipped_in(dl[:-1], missed, dt, pauses))
+        d_seq = np.diff(seq)
+        gaps += int(np.sum(np.maximum(d_seq - 1, 0)))
+        # each tick's cpu_us is the daemon's CPU since the tick before it started: over the
+        # intervals whose both ends are in the log (a record the recorder dropped takes its own)
+        both = (d_seq == 1) & np.isfinite(cpu[1:])
+        both_n += int(both.sum())
+        cpu_us += float(np.sum(cpu[1:][both]))
+        span_ns += int(np.sum(np.diff(ts)[both]))
+    cpu_pct = (float(100.0 * cpu_us * 1e-6 / (span_ns * 1e-9))
+               if both_n >= 0.5 * max(n - 1, 1) and both_n else None)
+    alat, comp = c.source("lat", np.abs), c.source("comp")
+    return {"period_jitter_p99_ms": _ms(percentile(alat, 99)), "deadline_misses": misses,
+            "tick_p50_us": percentile(comp, 50), "tick_p99_us": percentile(comp, 99),
+            "period_jitter_p50_ms": _ms(percentile(alat, 50)), "period_jitter_max_ms": _ms(maximum(alat)),
+            "tick_max_us": maximum(comp), "overruns": overruns, "ticks": n, "seq_gaps": gaps,
+            "period_ms": dt * 1e3,
+            "deadline_misses_paused": (None if pauses is None else
+                                       _misses_in_pauses(c, np.concatenate(skipped) if skipped else np.zeros(0),
+                                                         pauses)),
             "cpu_percent": cpu_pct}
+
+
+def pause_windows(stalls) -> tuple | None:
+    """A simulator's stall records as pause windows: their starts [s], sorted, and the latest
+    end [s] of any window begun by then (each widened by PAUSE_SLACK_S: a 2.5 ms loop, a 2 ms
+    report threshold: a stall begins up to that much before its report says). None: no
+    simulator reported."""
+    if stalls is None:
+        return None
+    if isinstance(stalls, tuple):
+        return stalls
+    starts, ends = array("d"), array("d")
+    for r in stalls:
+        if isinstance(r, dict) and isinstance(r.get("t_ns"), int) and isinstance(r.get("late_us"), (int, float)):
+            starts.append(r["t_ns"] * 1e-9 - PAUSE_SLACK_S)
+            ends.append(r["t_ns"] * 1e-9 + r["late_us"] * 1e-6 + PAUSE_SLACK_S)
+    s, e = np.frombuffer(starts, float), np.frombuffer(ends, float)
+    order = np.lexsort((e, s))
+    return s[order], np.maximum.accumulate(e[order]) if len(e) else e
+
+
+def _skipped_in(d0_ns: np.ndarray, missed: np.ndarray, dt: float, pauses: tuple) -> np.ndarray:
+    """The deadlines skipped after each tick (d0 + k dt, k = 1 .. missed) that can lie in a
+    pause: those within the windows' whole span (a deadline jump of hours skips ~10^6)."""
+    starts, ends = pauses
+    out = []
+    if len(starts):
+        first, last = float(starts[0]), float(ends[-1])
+        for i in np.nonzero(missed > 0)[0]:
+            d0 = int(d0_ns[i]) * 1e-9
+            k0 = max(1, math.floor((first - d0) / dt))
+            k1 = min(int(missed[i]), math.ceil((last - d0) / dt) + 1)
+            if k1 >= k0:
+                out.append(d0 + dt * np.arange(k0, k1 + 1))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _misses_in_pauses(c: Spill, skipped: np.ndarray, pauses: tuple) -> int:
+    """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
+    stopped (dl, wakeups, t: the ticks' deadlines [ns], their timing records' loop_wakeups and
+    their start times [s]). A deadline the loop
+    skipped (after tick i's, due at d0: d0 + k dt, k = 1 .. missed[i]) counts when, at it,
+    - the loop's CPU was stopped: its thread was not woken again and again for the GIL (a
+      thread of ours holding it wakes the waiter every switch interval, 0.5 ms, so a hold that
+      costs a deadline wakes it 20 times): the timing record whose window (the previous tick's
+      start to its own) holds the deadline has at most PAUSE_WAKEUPS wake-ups. (Its time
+      runnable is no witness: a pause that strikes between its timer and its switch-in is
+      charged to it as waiting, 14-26 ms in dry runs where it was the only SCHED_FIFO 20 task
+      on its CPU.)
+    - the other CPU was stopped: the simulator's loop there was in one of its reported stalls
+      (/sim/stall), widened by PAUSE_SLACK_S (a 2.5 ms loop, a 2 ms report threshold: a stall
+      begins up to that much before its report says).
+    Per deadline, not per late tick: the work after a pause (the late tick's compute, 0.3-2 ms
+    with the backlog of telemetry) is the daemon's, and a pause that covers only part of a long
+    miss explains only that part. Neither the CPU times nor the simulator's own wait can tell a
+    pause from a busy thread: a pause is charged to whatever was on each CPU when it began (no
+    steal time is counted here), e.g. 80.5 ms of daemon CPU in a 90 ms window in which the
+    simulator stalled 81 ms, or a simulator "waiting" 51 ms behind a helper. Why it matters: on
+    a 2-vCPU VM two bare 100 Hz SCHED_FIFO loops, one per CPU, stopped together for 50-77 ms
+    about once a minute; no code in the guest meets a deadline through that. Counted apart,
+    never hidden: deadline_misses keeps every miss."""
+    starts, ends = pauses
+    if not skipped.size:
+        return 0
+    # the record j covers (t[j-1], t[j]]: the late tick's own or, for a deadline passed in its
+    # compute, the next one's (the first tick at or after the deadline: counted chunk by chunk)
+    n = c.rows("ts")
+    j = np.zeros(len(skipped), np.int64)
+    for ts in c.chunks("ts"):
+        j += np.searchsorted(ts * 1e-9, skipped, side="left")
+    j = np.minimum(j, n - 1)
+    wake = np.full(len(skipped), np.nan)
+    off = 0
+    for w in c.chunks("wakeups"):
+        here = (j >= off) & (j < off + len(w))
+        wake[here] = w[j[here] - off]
+        off += len(w)
+    quiet = np.isfinite(wake) & (wake <= PAUSE_WAKEUPS)
+    # in a stall: the last stall to begin before the deadline, or any before it, reaches past it
+    k = np.searchsorted(starts, skipped, side="right") - 1
+    stalled = (k >= 0) & (ends[np.maximum(k, 0)] >= skipped)
+    return int(np.sum(quiet & stalled))
+
+
+def _num(v):
+    return v if isinstance(v, (int, float)) else math.nan
 
 
 _EST_TAIL = 512     # ready ticks kept from the block before: a sample is placed with the tick nearest
@@ -447,11 +395,13 @@ class _EstimatorFigures:
     estimate of the tick before it (predicted to the sample's time), and, with a truth, the
     estimate's error. Ticks come in order, in blocks (add)."""
 
-    def __init__(self, tr: dict | None):
-        self.tr = tr
+    def __init__(self, tr, spill: Spill):
+        self.tr = tr                        # TruthTable, TruthStream or None
         self.n_est = self.n_ready = self.n_stale = 0
         self.age_max: float | None = None
-        self.c = _Columns()
+        self.c = spill
+        self.obj, self.pos = _Innovations(spill, "est_obj"), _Innovations(spill, "est_pos")
+        self.ev, self.eo, self.er = _Rms(), _Rms(), _Rms()
         self.tail: dict | None = None       # the newest _EST_TAIL ready ticks' columns
 
     def add(self, ticks: list) -> None:
@@ -465,7 +415,7 @@ class _EstimatorFigures:
         ages = ages[np.isfinite(ages)]
         if ages.size:
             self.age_max = float(ages.max()) if self.age_max is None else max(self.age_max, float(ages.max()))
-        self.c.add(sigma=_fcol([r["estimate"] for r in ready], "sigma_p_m"))
+        self.c.add(est_sigma=_fcol([r["estimate"] for r in ready], "sigma_p_m"))
         if ready:
             self._innovations(ready)
         self.n_ready += len(ready)
@@ -478,12 +428,14 @@ class _EstimatorFigures:
                "R_WB": quats_to_R(column(ready, lambda r: r["estimate"]["q_WB"], 4)),
                "nu": column(ready, lambda r: r["estimate"]["nu"], 6)}
         if self.tr is not None:
-            tt = truth_at(self.tr, cur["t"])
+            tt = self.tr.at(cur["t"])
             R_WC = quats_to_R(column(ready, lambda r: r["estimate"]["q_WC"], 4))
-            P_hat = _mT_v(R_WC, cur["p_WB"] - cur["p_WC"])
-            self.c.add(ev=np.linalg.norm(cur["p_WB"] - tt["p_WB"], axis=1),
-                       eo=np.linalg.norm(cur["p_WC"] - tt["p_WC"], axis=1),
-                       er=np.linalg.norm(P_hat - tt["P"], axis=1))
+            P_hat = mT_v(R_WC, cur["p_WB"] - cur["p_WC"])
+            er = np.linalg.norm(P_hat - tt["P"], axis=1)
+            self.ev.add(np.linalg.norm(cur["p_WB"] - tt["p_WB"], axis=1))
+            self.eo.add(np.linalg.norm(cur["p_WC"] - tt["p_WC"], axis=1))
+            self.er.add(er)
+            self.c.add(est_er=er)
         tail = self.tail
         off = 0 if tail is None else len(tail["t"])
         a = cur if tail is None else {k: np.concatenate((tail[k], v)) for k, v in cur.items()}
@@ -510,110 +462,82 @@ class _EstimatorFigures:
             # a pose in B is placed in W with the vehicle estimate nearest its measurement time
             j = np.clip(np.searchsorted(t, tm), 0, len(t) - 1)
             meas = np.where(body[:, None], p_WB[j] + np.einsum("nij,nj->ni", R_WB[j], pm), pm)
-            self.c.add(obj=meas - pred)
+            self.obj.add(meas - pred)
         if pos_rows:
             k = np.array([r[0] for r in pos_rows])
             tm = np.array([r[1] for r in pos_rows])
             pm = np.array([r[2] for r in pos_rows], float)
             v_W = np.einsum("nij,nj->ni", R_WB[k - 1], nu[k - 1, :3])
             pred = p_WB[k - 1] + v_W * (tm - t[k - 1])[:, None]
-            self.c.add(pos=pm - pred)
+            self.pos.add(pm - pred)
         self.tail = {k: v[-_EST_TAIL:] for k, v in a.items()}
 
     def result(self) -> dict:
         if not self.n_est:
             return {}
-        sigma = self.c.get("sigma")
+        sigma = self.c.source("est_sigma")
         out = {"ticks": self.n_est, "not_ready_ticks": self.n_est - self.n_ready,
                "pose_stale_fraction": self.n_stale / self.n_est,
                "pose_age_max_ms": _ms(self.age_max, 1e3),
-               "sigma_p_p50_mm": _ms(_pct(sigma, 50), 1e3), "sigma_p_p99_mm": _ms(_pct(sigma, 99), 1e3)}
+               "sigma_p_p50_mm": _ms(percentile(sigma, 50), 1e3), "sigma_p_p99_mm": _ms(percentile(sigma, 99), 1e3)}
         if self.n_ready < 2:
             return out
-        if self.c.blocks.get("obj"):
-            out["object_innovation_mm"] = _innov(self.c.get("obj", (0, 3)))
-        if self.c.blocks.get("pos"):
-            out["position_innovation_mm"] = _innov(self.c.get("pos", (0, 3)))
+        if self.obj.seen:
+            out["object_innovation_mm"] = self.obj.result()
+        if self.pos.seen:
+            out["position_innovation_mm"] = self.pos.result()
         if self.tr is not None:
-            er = self.c.get("er")
-            out["error_vs_truth"] = {"vehicle_pos_rms_mm": _rms(self.c.get("ev")),
-                                     "object_pos_rms_mm": _rms(self.c.get("eo")),
-                                     "relative_pos_rms_mm": _rms(er),
-                                     "relative_pos_p99_mm": float(np.nanpercentile(er, 99) * 1e3)}
+            out["error_vs_truth"] = {"vehicle_pos_rms_mm": self.ev.result(),
+                                     "object_pos_rms_mm": self.eo.result(),
+                                     "relative_pos_rms_mm": self.er.result(),
+                                     "relative_pos_p99_mm": _ms(percentile(self.c.source("est_er"), 99), 1e3)}
         return out
 
 
-def _estimator_figures(ticks: list, tr: dict | None) -> dict:
-    e = _EstimatorFigures(tr)
-    e.add(ticks)
-    return e.result()
+class _Rms:
+    """The RMS [mm] of the finite values of a column given in blocks, from its running sum."""
+
+    def __init__(self):
+        self.n, self.sq = 0, 0.0
+
+    def add(self, x: np.ndarray) -> None:
+        x = x[np.isfinite(x)]
+        self.n += x.size
+        self.sq += float(np.add.reduce(x ** 2))
+
+    def result(self) -> float | None:
+        return float(np.sqrt(self.sq / self.n) * 1e3) if self.n else None
 
 
-def _misses_in_pauses(dl, wakeups, t, missed, stalls, dt) -> int:
-    """How many of the missed deadlines fell in a pause of the whole machine: both its CPUs
-    stopped (dl, wakeups, t: the ticks' deadlines [ns], their timing records' loop_wakeups and
-    their start times [s]). A deadline the loop
-    skipped (after tick i's, due at d0: d0 + k dt, k = 1 .. missed[i]) counts when, at it,
-    - the loop's CPU was stopped: its thread was not woken again and again for the GIL (a
-      thread of ours holding it wakes the waiter every switch interval, 0.5 ms, so a hold that
-      costs a deadline wakes it 20 times): the timing record whose window (the previous tick's
-      start to its own) holds the deadline has at most PAUSE_WAKEUPS wake-ups. (Its time
-      runnable is no witness: a pause that strikes between its timer and its switch-in is
-      charged to it as waiting, 14-26 ms in dry runs where it was the only SCHED_FIFO 20 task
-      on its CPU.)
-    - the other CPU was stopped: the simulator's loop there was in one of its reported stalls
-      (/sim/stall), widened by PAUSE_SLACK_S (a 2.5 ms loop, a 2 ms report threshold: a stall
-      begins up to that much before its report says).
-    Per deadline, not per late tick: the work after a pause (the late tick's compute, 0.3-2 ms
-    with the backlog of telemetry) is the daemon's, and a pause that covers only part of a long
-    miss explains only that part. Neither the CPU times nor the simulator's own wait can tell a
-    pause from a busy thread: a pause is charged to whatever was on each CPU when it began (no
-    steal time is counted here), e.g. 80.5 ms of daemon CPU in a 90 ms window in which the
-    simulator stalled 81 ms, or a simulator "waiting" 51 ms behind a helper. Why it matters: on
-    a 2-vCPU VM two bare 100 Hz SCHED_FIFO loops, one per CPU, stopped together for 50-77 ms
-    about once a minute; no code in the guest meets a deadline through that. Counted apart,
-    never hidden: deadline_misses keeps every miss."""
-    if not stalls or not missed.any():
-        return 0
-    st = sorted((r["t_ns"] * 1e-9 - PAUSE_SLACK_S, r["t_ns"] * 1e-9 + r["late_us"] * 1e-6 + PAUSE_SLACK_S)
-                for r in stalls)
-    starts, ends = np.array([a for a, _ in st]), np.maximum.accumulate([b for _, b in st])
-    n = 0
-    for i in np.nonzero(missed > 0)[0]:
-        skipped = int(dl[i]) * 1e-9 + dt * np.arange(1, int(missed[i]) + 1)
-        # the record j covers (t[j-1], t[j]]: the late tick's own (i) or, for a deadline passed
-        # in its compute, the next one's
-        j = np.minimum(np.searchsorted(t, skipped, side="left"), len(t) - 1)
-        quiet = np.isfinite(wakeups[j]) & (wakeups[j] <= PAUSE_WAKEUPS)
-        # in a stall: the last stall to begin before the deadline, or any before it, reaches past it
-        k = np.searchsorted(starts, skipped, side="right") - 1
-        stalled = (k >= 0) & (ends[np.maximum(k, 0)] >= skipped)
-        n += int(np.sum(quiet & stalled))
-    return n
+class _Innovations:
+    """Per-axis RMS, count and norm percentiles [mm] of innovation vectors given in blocks:
+    running sums, and the norms in the spill for their percentiles."""
 
+    def __init__(self, spill: Spill, name: str):
+        self.spill, self.name = spill, name
+        self.seen = False                   # a block of them came, finite or not
+        self.n = 0
+        self.sq = np.zeros(3)
+        self.max = -math.inf
 
-def _num(v):
-    return v if isinstance(v, (int, float)) else math.nan
+    def add(self, d: np.ndarray) -> None:
+        self.seen = True
+        d = d[np.all(np.isfinite(d), axis=1)]
+        if not len(d):
+            return
+        self.n += len(d)
+        self.sq = self.sq + np.add.reduce(d ** 2, axis=0)
+        norm = np.linalg.norm(d, axis=1) * 1e3
+        self.max = max(self.max, float(norm.max()))
+        self.spill.add(**{self.name: norm})
 
-
-def _npct(a: np.ndarray, q):
-    return float(np.percentile(a, q)) if a.size else None
-
-
-def _rms(x):
-    x = x[np.isfinite(x)]
-    return float(np.sqrt(np.mean(x ** 2)) * 1e3) if x.size else None
-
-
-def _innov(d: np.ndarray) -> dict:
-    d = d[np.all(np.isfinite(d), axis=1)]
-    if not len(d):
-        return {"samples": 0}
-    n = np.linalg.norm(d, axis=1) * 1e3
-    rms = np.sqrt(np.mean(d ** 2, axis=0)) * 1e3
-    return {"samples": int(len(d)), "rms_x": float(rms[0]), "rms_y": float(rms[1]), "rms_z": float(rms[2]),
-            "norm_p50": float(np.percentile(n, 50)), "norm_p99": float(np.percentile(n, 99)),
-            "norm_max": float(n.max())}
+    def result(self) -> dict:
+        if not self.n:
+            return {"samples": 0}
+        rms = np.sqrt(self.sq / self.n) * 1e3
+        src = self.spill.source(self.name)
+        return {"samples": self.n, "rms_x": float(rms[0]), "rms_y": float(rms[1]), "rms_z": float(rms[2]),
+                "norm_p50": percentile(src, 50), "norm_p99": percentile(src, 99), "norm_max": self.max}
 
 
 class _Table1Sums:
@@ -629,7 +553,7 @@ class _Table1Sums:
         self.sq_pos = np.zeros(3)
         self.sq_ori = np.zeros(3)
         self.pos = self.theta = self.tau_p = self.tau_o = 0.0
-        self.rate: list = []            # (the block's period, sum |dF/dt|, sum |dF_R/dt|, rows)
+        self.rate: dict = {}            # a block's period: [sum |dF/dt|, sum |dF_R/dt|, rows] of such blocks
         self.last_tau: np.ndarray | None = None
 
     def add(self, pos_err, ori, theta, tau, dt_block: float) -> None:
@@ -643,17 +567,20 @@ class _Table1Sums:
         t = tau if self.last_tau is None else np.concatenate((self.last_tau, tau))
         if len(t) > 1:
             d = np.diff(t, axis=0) / dt_block
-            self.rate.append((dt_block, float(np.add.reduce(np.linalg.norm(d[:, :3], axis=1))),
-                              float(np.add.reduce(np.linalg.norm(d[:, 3:], axis=1))), len(d)))
+            acc = self.rate.setdefault(dt_block, [0.0, 0.0, 0])
+            acc[0] += float(np.add.reduce(np.linalg.norm(d[:, :3], axis=1)))
+            acc[1] += float(np.add.reduce(np.linalg.norm(d[:, 3:], axis=1)))
+            acc[2] += len(d)
         self.last_tau = tau[-1:]
 
     def result(self, dt: float) -> dict:
         n = self.n
         rmse_p = np.sqrt(self.sq_pos / n) * 1e3
         rmse_o = np.degrees(np.sqrt(self.sq_ori / n))
-        rows = sum(r[3] for r in self.rate)
-        mti_p = sum(r[1] * (r[0] / dt if r[0] != dt else 1.0) for r in self.rate) / rows if rows else 0.0
-        mti_o = sum(r[2] * (r[0] / dt if r[0] != dt else 1.0) for r in self.rate) / rows if rows else 0.0
+        rate = [(p, *acc) for p, acc in self.rate.items()]
+        rows = sum(r[3] for r in rate)
+        mti_p = sum(r[1] * (r[0] / dt if r[0] != dt else 1.0) for r in rate) / rows if rows else 0.0
+        mti_o = sum(r[2] * (r[0] / dt if r[0] != dt else 1.0) for r in rate) / rows if rows else 0.0
         return {
             "rmse": {"x_mm": float(rmse_p[0]), "y_mm": float(rmse_p[1]), "z_mm": float(rmse_p[2]),
                      "roll_deg": float(rmse_o[0]), "pitch_deg": float(rmse_o[1]),
@@ -678,21 +605,24 @@ class NothingToMeasure(ValueError):
 class MissionMetrics:
     """Table 1's record M over the engaged ticks plus the operator's figures, from ticks fed in
     order in blocks of any size (add), so that a log of any length is measured with the memory
-    of its few numeric columns, never of its decoded records. `tr`: truth_arrays' truth, or
-    None; sim_stalls: a dry run's simulator's late wake-ups, to tell the machine's pauses from
-    the daemon's misses."""
+    of a chunk of its numeric columns (the rest are in `spill`, on disk), never of its decoded
+    records. `tr`: a TruthTable, a TruthStream or None; sim_stalls: a dry run's simulator's
+    late wake-ups (or their pause_windows), to tell the machine's pauses from the daemon's
+    misses."""
 
-    def __init__(self, tr: dict | None, sim_stalls: list | None = None):
+    def __init__(self, tr, sim_stalls=None, spill: Spill | None = None):
         self.tr = tr
-        self.sim_stalls = sim_stalls
-        self.c = _Columns()
+        self.pauses = pause_windows(sim_stalls)
+        self.c = Spill() if spill is None else spill
+        self.n_sat = self.n_sat_any = 0
+        self.sat_axes = np.zeros(6, np.int64)
         self.n_eng = 0
         self.t_eng = None               # first and last engaged tick's t_ns
         self.states: dict[str, int] = {}
         self.held = 0
         self.episodes = _Episodes()
         self.guard = _GuardActions()
-        self.est = _EstimatorFigures(tr)
+        self.est = _EstimatorFigures(tr, self.c)
         self.table1 = _Table1Sums()
         self.last_dl: np.ndarray | None = None      # the block before's last deadline
 
@@ -703,6 +633,7 @@ class MissionMetrics:
         self.c.add(**loop)
         dl = loop["dl"] if self.last_dl is None else np.concatenate((self.last_dl, loop["dl"]))
         self.last_dl = loop["dl"][-1:]
+        self.c.add(ddl=np.diff(dl))         # the period: their median
         for r in ticks:
             s = r["state"]
             self.states[s] = self.states.get(s, 0) + 1
@@ -718,14 +649,17 @@ class MissionMetrics:
         self.t_eng = (eng[0]["t_ns"] if self.t_eng is None else self.t_eng[0], eng[-1]["t_ns"])
         self.n_eng += len(eng)
         c = tracking_columns(eng, self.tr)
-        E = _mT_m(c["R_d"], c["R_CB"])
+        E = mT_m(c["R_d"], c["R_CB"])
         tim = [r.get("timing") or {} for r in eng]
         self.table1.add(c["P"] - c["P_d"], euler_of(E), angle_of(E), c["tau_req"], _period_of(dl))
         self.c.add(to_send=_fcol(tim, "to_send_us"), age=_fcol(tim, "sample_age_us"),
                    pose_age=_fcol([r["estimate"] for r in eng if r.get("estimate")], "pose_age_s"))
         sat = [r["commands"]["saturated"] for r in eng if r.get("commands")]
         if sat:
-            self.c.add(sat=np.array(sat, bool))
+            sat = np.array(sat, bool).reshape(len(sat), 6)
+            self.n_sat += len(sat)
+            self.n_sat_any += int(np.count_nonzero(sat.any(axis=1)))
+            self.sat_axes += np.count_nonzero(sat, axis=0)
 
     def _context(self, events: list | None) -> str:
         n = sum(self.states.values())
@@ -734,42 +668,51 @@ class MissionMetrics:
                 f"last events: {last or 'none'})")
 
     def result(self, events: list | None = None, recorder: list | None = None) -> dict:
-        """The record; once (it lets the truth's per-sample columns go)."""
+        """The record; once (it lets the truth go, and then the spill)."""
+        try:
+            return self._result(events, recorder)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """The spilled columns' files go (result does it; call it if result is never reached)."""
+        self.c.close()
+        if self.tr is not None:
+            self.tr.close()
+
+    def _result(self, events: list | None, recorder: list | None) -> dict:
         if not self.n_eng:
             raise NothingToMeasure("the log has no engaged tick with a controller output: nothing to measure",
                                    self._context(events))
         c, tr = self.c, self.tr
+        lags = None
         if tr is not None:
-            # every tick has been placed against the truth: its positions and attitudes go
-            # (2 hours: ~90 MB) before the sums and percentiles make their temporaries
-            for k in ("p_WB", "q_WB", "p_WC", "q_WC"):
-                tr.pop(k, None)
-        dt = _period_of(c.get("dl", dtype=np.int64))
+            # the simulated vehicle's own stalls (dry runs): a late step reads the daemon's commands
+            # late, which lengthens the actuation latency the allocation models
+            lags = tr.lags(self.t_eng[0] * 1e-9, self.t_eng[1] * 1e-9)
+            tr.done()
+        dt = median(c.source("ddl"))
+        dt = 0.01 if dt is None else dt * 1e-9
         m = self.table1.result(dt)
         m["error_source"] = "truth" if tr is not None else "estimate"
         m["engaged_s"] = self.n_eng * dt
-        if c.blocks.get("sat"):
-            s = c.get("sat")
-            m["saturated_fraction"] = float(np.mean(s.any(axis=1)))
-            m["saturated_by_axis"] = {a: float(v) for a, v in zip(AXES, s.mean(axis=0))}
+        if self.n_sat:
+            m["saturated_fraction"] = self.n_sat_any / self.n_sat
+            m["saturated_by_axis"] = {a: int(v) / self.n_sat for a, v in zip(AXES, self.sat_axes)}
             # a loop that saturates an axis this often is not tracking but limit-cycling or
             # under-actuated (issue 15: 97 % with the guard absent)
             m["saturation_warning"] = [a for a, v in m["saturated_by_axis"].items() if v > SATURATION_WARN]
         m["guard"] = self.guard.result()
         # loop figures over every tick the daemon ran
-        m["loop"] = _loop_result(c, dt, self.sim_stalls)
-        age = c.get("age")
-        m["latency_ms"] = {"tick_to_send_p99": _ms(_pct(c.get("to_send"), 99)),
-                           "sample_age_p50": _ms(_pct(age, 50)), "sample_age_p99": _ms(_pct(age, 99))}
-        ages = c.get("pose_age")
-        m["object_pose_age_ms"] = {"p50": _ms(_pct(ages, 50), 1e3), "p99": _ms(_pct(ages, 99), 1e3)}
-        if tr is not None and np.isfinite(tr["lag_us"]).any():
-            # the simulated vehicle's own stalls (dry runs): a late step reads the daemon's commands
-            # late, which lengthens the actuation latency the allocation models
-            t0, t1 = self.t_eng[0] * 1e-9, self.t_eng[1] * 1e-9
-            lag = tr["lag_us"][(tr["t"] >= t0) & (tr["t"] <= t1)]
-            m["sim_lag_ms"] = {"p50": _ms(_pct(lag, 50)), "p99": _ms(_pct(lag, 99)),
-                               "max": _ms(_pct(lag, 100))}
+        m["loop"] = _loop_result(c, dt, self.pauses)
+        age = c.source("age")
+        m["latency_ms"] = {"tick_to_send_p99": _ms(percentile(c.source("to_send"), 99)),
+                           "sample_age_p50": _ms(percentile(age, 50)), "sample_age_p99": _ms(percentile(age, 99))}
+        ages = c.source("pose_age")
+        m["object_pose_age_ms"] = {"p50": _ms(percentile(ages, 50), 1e3), "p99": _ms(percentile(ages, 99), 1e3)}
+        if lags is not None:
+            m["sim_lag_ms"] = {"p50": _ms(percentile(lags, 50)), "p99": _ms(percentile(lags, 99)),
+                               "max": _ms(percentile(lags, 100))}
         m["failsafe_episodes"] = self.episodes.result(dt)
         if events is not None:
             m["events"] = len(events)
@@ -796,7 +739,8 @@ def mission_metrics(ticks: list, truth: list | None = None, events: list | None 
                     recorder: list | None = None, sim_stalls: list | None = None) -> dict:
     """Table 1's record M over the engaged ticks plus the operator's figures (sim_stalls: a dry
     run's simulator's late wake-ups, to tell the machine's pauses from the daemon's misses)."""
-    mm = MissionMetrics(truth_arrays(truth or []), sim_stalls)
+    tr = truth_arrays(truth or [])
+    mm = MissionMetrics(None if tr is None else TruthTable(tr), sim_stalls)
     mm.add(ticks)
     return mm.result(events, recorder)
 
@@ -807,42 +751,35 @@ BLOCK = 256         # ticks decoded at a time by analyze() and the replay (~8 kB
 @dataclass
 class LogSide:
     """What a log holds besides its ticks, read in a first pass (analyze, replay): events,
-    recorder records, the truth as columns (its own or the sibling truth log's) and the
-    simulator's stalls."""
+    recorder records, its truth (its own or the sibling truth log's, streamed along the
+    ticks) and the simulator's stalls as pause windows."""
     config: dict
     metadata: dict
     events: list
     recorder: list
-    truth: dict | None
-    sim_stalls: list | None
+    truth: TruthStream | None
+    sim_stalls: tuple | None
 
 
 def read_side(path: str | Path, truth: bool = True) -> LogSide:
-    """The first pass over a log (raises LogError as load does): everything but the ticks."""
+    """The first pass over a log (raises LogError as load does): everything but the ticks
+    and the truth, which are read in the second (truth=False: no truth, no stalls)."""
     reader = LogReader(path)
     p = Path(path)
     got = {TOPIC_EVENT: [], TOPIC_RECORDER: []}
-    tc = TruthColumns()
-    want = (TRUTH_TOPIC, TOPIC_EVENT, TOPIC_RECORDER) if truth else (TOPIC_EVENT, TOPIC_RECORDER)
-    for topic, d in TopicReader(want).records(p):
-        if topic == TRUTH_TOPIC:
-            tc.add(d)
-        elif isinstance(d, dict):
+    rd = TopicReader((TOPIC_EVENT, TOPIC_RECORDER))
+    for topic, d in rd.records(p):
+        if isinstance(d, dict):
             got[topic].append(d)
-    stalls = None
-    sibling = truth_log_path(p)
-    if truth and not tc.t_ns and sibling.exists() and sibling != p:
-        sim_meta = LogReader(sibling).metadata
-        raw_stalls = []
-        for topic, d in TopicReader((TRUTH_TOPIC, SIM_STALL_TOPIC)).records(sibling):
-            if topic == TRUTH_TOPIC:
-                tc.add(d)
-            else:
-                raw_stalls.append(d)
-        if STALL_REPORT_KEY in sim_meta:
-            stalls = _stall_records(raw_stalls)
-    return LogSide(reader.config, reader.metadata, got[TOPIC_EVENT], got[TOPIC_RECORDER],
-                   tc.arrays() if truth else None, stalls)
+    stream, pauses = None, None
+    if truth:
+        stream = TruthStream.open(p) if TRUTH_TOPIC in rd.topics else None
+        sibling = truth_log_path(p)
+        if stream is None and sibling.exists() and sibling != p:
+            stream = TruthStream.open(sibling)
+            if STALL_REPORT_KEY in LogReader(sibling).metadata:
+                pauses = pause_windows(d for _, d in TopicReader((SIM_STALL_TOPIC,)).records(sibling))
+    return LogSide(reader.config, reader.metadata, got[TOPIC_EVENT], got[TOPIC_RECORDER], stream, pauses)
 
 
 def tick_blocks(path: str | Path, reader: "TopicReader | None" = None, size: int | None = None) -> Iterator[list]:
@@ -868,19 +805,22 @@ def tick_blocks(path: str | Path, reader: "TopicReader | None" = None, size: int
 @without_gc
 def analyze(path: str | Path) -> dict:
     """One log's metrics, with where it came from and whether it was torn. Two passes, each
-    streaming: the events and the truth, then the ticks, BLOCK at a time (peak memory: the
-    truth's and the metrics' numeric columns, not the log's records)."""
+    streaming: the events, then the ticks BLOCK at a time with the truth alongside (peak
+    memory: a block of records, a window of the truth and a chunk of each numeric column;
+    the columns themselves go to a Spill on disk)."""
     side = read_side(path)
     mm = MissionMetrics(side.truth, side.sim_stalls)
     rd = TopicReader((TICK_TOPIC,))
-    for block in tick_blocks(path, rd):
-        mm.add(block)
-    block = None                    # noqa: F841 (the last block's records, freed before the sums)
     try:
+        for block in tick_blocks(path, rd):
+            mm.add(block)
+        block = None                # noqa: F841 (the last block's records, freed before the sums)
         m = mm.result(side.events, side.recorder)
     except NothingToMeasure as e:
         e.complete, e.error = rd.complete, rd.error
         raise
+    finally:
+        mm.close()
     m["log"] = str(Path(path))
     m["controller"] = str(side.config.get("controller", {}).get("variant", "?"))
     m["complete"] = rd.complete

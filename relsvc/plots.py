@@ -53,7 +53,7 @@ def series(d: A.LogData) -> dict:
     if not eng:
         raise ValueError(f"{d.path}: no engaged tick to plot")
     tr = A.truth_arrays(d.truth)
-    c = A.tracking_columns(eng, tr)
+    c = A.tracking_columns(eng, None if tr is None else A.TruthTable(tr))
     if tr is None:
         # no truth: the controller's own estimate of vehicle and object in W
         n = len(eng)

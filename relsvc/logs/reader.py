@@ -273,6 +273,7 @@ class TopicReader:
         self.loads = _json_loads()
         self.want = want
         self.channels: dict[int, str | None] = {}
+        self.topics: set[str] = set()      # every channel's topic seen, wanted or not
         self.u16 = struct.Struct("<H").unpack_from
         self.u32 = struct.Struct("<I").unpack_from
         self.u64 = struct.Struct("<Q").unpack_from
@@ -280,6 +281,7 @@ class TopicReader:
         self.error: str | None = None
 
     def channel(self, cid: int, topic: str, enc: str) -> None:
+        self.topics.add(topic)
         self.channels[cid] = topic if (topic in self.want and enc == "json") else None
 
     def message(self, cid: int, payload, out: list) -> None:

@@ -1,8 +1,7 @@
-"""`relsvc analyze` and `relsvc replay` stream a log (issue 19, item 6): the numbers are those
-of the whole decoded log (to the bit when it is read in one block, to the last digits when the
-sums come from several), and
-the memory the analysis holds grows by its few numeric columns per tick, not by the decoded
-records (measured with tracemalloc: allocations, not the machine's speed)."""
+"""`relsvc analyze` and `relsvc replay` stream a log: the numbers are those of the whole
+decoded log (to the bit when it is read in one block, to the last digits when the sums come
+from several), and the memory the analysis holds does not grow with the log's length
+(measured with tracemalloc: allocations, not the machine's speed)."""
 import json
 import tracemalloc
 
@@ -75,15 +74,21 @@ def _peak(path) -> int:
         tracemalloc.stop()
 
 
-def test_memory_grows_by_columns_not_records(tmp_path):
+def test_memory_does_not_grow_with_the_log(tmp_path, monkeypatch):
+    """The columns go to the spill's files (small limits here, so that both logs spill), the
+    truth is a window: 4x the ticks, the same peak but for the chunks in flight."""
+    from relsvc import spill
+    monkeypatch.setattr(spill, "SPILL_ROWS", 256)
+    monkeypatch.setattr(spill, "CHUNK", 256)
     short, long = tmp_path / "short.mcap", tmp_path / "long.mcap"
     n1, n2 = 4000, 16000
     write_long_log(short, n1)
     write_long_log(long, n2)
     per_tick = (_peak(long) - _peak(short)) / (n2 - n1)
-    # the columns: ~0.5 kB per tick (its truth, timing, tracking errors, estimator figures);
-    # a decoded tick record alone is ~10 kB of Python objects
-    assert per_tick < 1500, f"{per_tick:.0f} bytes per tick"
+    # measured 39 bytes per tick (a decoded chunk's records differ); with the columns held in
+    # memory it was ~500 (truth, timing, tracking errors, estimator figures), a decoded tick
+    # record alone is ~10 kB of Python objects
+    assert per_tick < 100, f"{per_tick:.0f} bytes per tick"
 
 
 def test_a_cycled_long_log_is_read_whole(tmp_path):
