@@ -36,6 +36,7 @@ from relsvc.core.step import disengaged_state, initial_state, step
 from relsvc.logs.encode import decode_record
 from relsvc.logs.tickrecord import tick_record, timing_record
 
+
 COMPARED = ("tau_req", "tau_applied", "commands", "reference", "error_C", "estimate", "guard")
 NOT_OUTPUTS = {"sent", "sent_ok"}       # what the daemon did with the commands, not step's output
 
@@ -210,16 +211,48 @@ def replay(path, *, data=None) -> dict:
 def what_if(path, cfg, *, data=None) -> dict:
     """The logged inputs through `cfg` (open loop): per-axis RMS and max differences of the
     wrench and the commands against the logged ones, over the engaged ticks (all ticks if the
-    log has none)."""
-    from relsvc.analysis import AXES, load
-    d = data if data is not None else load(path)
-    rows = {"tau_req": ([], []), "tau_applied": ([], []), "manual": ([], []), "motor_pwm": ([], []),
-            "saturated": ([], [])}
-    any_engaged = any(r["state"] == "engaged" for r in d.ticks)
+    log has none). Streamed as replay is: the differences are summed as they come, for both
+    sets of ticks, so memory does not grow with the log. `data`: an analysis.LogData instead
+    of reading `path`."""
+    from relsvc.analysis import read_side, tick_blocks
+    from relsvc.logs.reader import TopicReader
+    from relsvc.logs.topics import TICK_TOPIC
+    rd = None
+    if data is not None:
+        events, ticks = data.events, data.ticks
+    else:
+        events = read_side(path, truth=False).events
+        rd = TopicReader((TICK_TOPIC,))
+        ticks = (r for block in tick_blocks(path, rd) for r in block)
+    sums = {"engaged": _WhatIfSums(), "all": _WhatIfSums()}
 
     def on_tick(k, r, inputs, out):
-        if any_engaged and r["state"] != "engaged":
-            return
+        for which in (("all", "engaged") if r["state"] == "engaged" else ("all",)):
+            sums[which].add(r, out)
+
+    drive(ticks, events, cfg, on_tick)
+    res = (sums["engaged"] if sums["engaged"].ticks else sums["all"]).result()
+    res["complete"] = data.complete if rd is None else rd.complete
+    if res["complete"] is False:
+        res["read_error"] = data.error if rd is None else rd.error
+    return res
+
+
+class _WhatIfSums:
+    """Logged (A) and replayed (B) rows per key, buffered and folded into running sums of
+    (B - A)^2, A^2, B^2 (NaN-free counts) and max |B - A| every FOLD rows."""
+
+    FOLD = 4096
+
+    def __init__(self):
+        self.ticks = 0
+        self.rows = {k: ([], []) for k in ("tau_req", "tau_applied", "manual", "motor_pwm", "saturated")}
+        self.acc: dict = {}
+        self.sat = [0, 0, 0]                # rows, logged any, replayed any
+
+    def add(self, r: dict, out) -> None:
+        self.ticks += 1
+        rows = self.rows
         rows["tau_req"][0].append(r.get("tau_req"))
         rows["tau_req"][1].append(out.tau_req)
         rows["tau_applied"][0].append(r.get("tau_applied"))
@@ -232,29 +265,60 @@ def what_if(path, cfg, *, data=None) -> dict:
             rows["motor_pwm"][1].append(out.commands.motor_pwm)
             rows["saturated"][0].append(c["saturated"])
             rows["saturated"][1].append(out.commands.saturated)
+        if len(rows["tau_req"][0]) >= self.FOLD:
+            self._fold()
 
-    drive(d.ticks, d.events, cfg, on_tick)
-    names = {"tau_req": AXES, "tau_applied": AXES, "manual": ("x", "y", "z", "r", "s", "t")}
-    res = {"ticks": len(rows["tau_req"][0]), "open_loop": True}
-    for key, (a, b) in rows.items():
-        if not a or key == "saturated":
-            continue
-        A = np.array([[math.nan if v is None else v for v in row] for row in a], float)
-        B = np.array(b, float)
-        if A.shape != B.shape:
-            res[key] = {"error": f"shape {A.shape} in the log, {B.shape} replayed"}
-            continue
+    def _fold(self) -> None:
+        for key, (a, b) in self.rows.items():
+            if not a:
+                continue
+            if key == "saturated":
+                self.sat[0] += len(a)
+                self.sat[1] += int(np.count_nonzero(np.any(np.array(a, bool), axis=1)))
+                self.sat[2] += int(np.count_nonzero(np.any(np.array(b, bool), axis=1)))
+            elif self.acc.get(key, {}).get("error") is None:
+                A = np.array([[math.nan if v is None else v for v in row] for row in a], float)
+                B = np.array(b, float)
+                self._sum(key, A, B)
+            a.clear()
+            b.clear()
+
+    def _sum(self, key: str, A: np.ndarray, B: np.ndarray) -> None:
+        acc = self.acc.get(key)
+        if acc is None:
+            acc = self.acc[key] = {"shape": A.shape[1:], "error": None}
+            m = A.shape[1] if A.ndim == 2 else 0
+            for name in ("d2", "a2", "b2"):
+                acc[name], acc["n_" + name] = np.zeros(m), np.zeros(m, np.int64)
+            acc["max"] = np.full(m, np.nan)
+        if A.shape != B.shape or A.ndim != 2 or A.shape[1:] != acc["shape"]:
+            acc["error"] = f"shape {A.shape} in the log, {B.shape} replayed"
+            return
         D = B - A
-        labels = names.get(key, tuple(f"m{i + 1}" for i in range(D.shape[1])))
-        res[key] = {lab: {"rms": float(np.sqrt(np.nanmean(D[:, i] ** 2))), "max": float(np.nanmax(np.abs(D[:, i]))),
-                          "logged_rms": float(np.sqrt(np.nanmean(A[:, i] ** 2))),
-                          "new_rms": float(np.sqrt(np.nanmean(B[:, i] ** 2)))}
-                    for i, lab in enumerate(labels)}
-    a, b = rows["saturated"]
-    if a:
-        res["saturated_fraction"] = {"logged": float(np.mean(np.any(np.array(a, bool), axis=1))),
-                                     "new": float(np.mean(np.any(np.array(b, bool), axis=1)))}
-    return res
+        for name, x in (("d2", D), ("a2", A), ("b2", B)):
+            acc[name] = acc[name] + np.nansum(x ** 2, axis=0)
+            acc["n_" + name] = acc["n_" + name] + np.count_nonzero(~np.isnan(x), axis=0)
+        with np.errstate(invalid="ignore"):
+            acc["max"] = np.fmax(acc["max"], np.nanmax(np.abs(D), axis=0) if np.any(~np.isnan(D)) else np.nan)
+
+    def result(self) -> dict:
+        from relsvc.analysis import AXES
+        names = {"tau_req": AXES, "tau_applied": AXES, "manual": ("x", "y", "z", "r", "s", "t")}
+        self._fold()
+        res = {"ticks": self.ticks, "open_loop": True}
+        for key, acc in self.acc.items():
+            if acc["error"] is not None:
+                res[key] = {"error": acc["error"]}
+                continue
+            labels = names.get(key, tuple(f"m{i + 1}" for i in range(len(acc["d2"]))))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rms = {n: np.sqrt(acc[n] / acc["n_" + n]) for n in ("d2", "a2", "b2")}
+            res[key] = {lab: {"rms": float(rms["d2"][i]), "max": float(acc["max"][i]),
+                              "logged_rms": float(rms["a2"][i]), "new_rms": float(rms["b2"][i])}
+                        for i, lab in enumerate(labels)}
+        if self.sat[0]:
+            res["saturated_fraction"] = {"logged": self.sat[1] / self.sat[0], "new": self.sat[2] / self.sat[0]}
+        return res
 
 
 # -- configuration edits ------------------------------------------------------------------------
@@ -307,18 +371,18 @@ def main(argv=None, prog: str = "replay") -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="change one configuration key, e.g. controller.KD=[10,10,10,10,10,10] (repeatable)")
     a = ap.parse_args(argv)
-    from relsvc.analysis import load
+    from relsvc.analysis import read_side
     from relsvc.logs import LogError
     try:
-        if a.config or a.set:       # open loop: every engaged tick's outputs, in memory
-            d = load(a.log)
-            if not d.ticks:
+        if a.config or a.set:       # open loop: every engaged tick's outputs, summed as they come
+            side = read_side(a.log, truth=False)
+            base = config_mod.load(a.config).to_dict() if a.config else log_config(side.config)
+            cfg = config_mod.from_dict(apply_sets(base, a.set))
+            res = what_if(a.log, cfg)
+            if not res["ticks"]:
                 print(f"{prog}: {a.log}: no tick records to replay", file=sys.stderr)
                 return 2
-            base = config_mod.load(a.config).to_dict() if a.config else log_config(d.config)
-            cfg = config_mod.from_dict(apply_sets(base, a.set))
-            res = what_if(a.log, cfg, data=d)
-            complete, error = d.complete, d.error
+            complete, error = res["complete"], res.get("read_error")
         else:
             res = replay(a.log)
             if not res["ticks"]:
