@@ -59,6 +59,9 @@ class TuneSettings:
     # first, an identification flight this long at the starting Mbar (relsvc.identify: M_eff,
     # identified_start); the Tuner itself then has max_s - identify_s. 0: none
     identify_s: float = 30.0
+    # identify's tries (again while the flight was too broken up by telemetry gaps) may take
+    # this long, the vehicle keeping station; then the configured values stay
+    identify_wait_s: float = 60.0
 
     def remark5(self) -> "TuneSettings":
         """The settings of the Tuner that follows the identification flight."""
@@ -73,7 +76,7 @@ class TuneSettings:
                   ("sign_score", self.sign_score > 0),
                   ("approach_s", self.approach_s >= 0), ("settle_s", self.settle_s >= 0),
                   ("measure_s", self.measure_s > 0), ("max_s", self.max_s > 0),
-                  ("identify_s", self.identify_s >= 0))
+                  ("identify_s", self.identify_s >= 0), ("identify_wait_s", self.identify_wait_s > 0))
         for name, ok in checks:
             if not ok:
                 raise ValueError(f"tune.{name}: out of range ({getattr(self, name)!r})")

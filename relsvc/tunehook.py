@@ -32,7 +32,6 @@ from relsvc.tune import TuneSettings, Tuner, identified_start
 
 RESET_M = 0.5
 RESET_RAD = math.radians(10.0)
-IDENTIFY_TIMEOUT_S = 60.0       # identify's tries may take (2-7 s each measured on 30 s of log)
 TOO_LITTLE = "too little engaged data"      # identify's refusal of a log with too short a stretch
 RETRY_S = 3.0                   # ... after which it tries again, the flight going on
 
@@ -169,9 +168,10 @@ class TuneHook:
         if self._identify_began is None:
             self._identify_began = started
         if proc.poll() is None:
-            if now - self._identify_began > IDENTIFY_TIMEOUT_S:
+            if now - self._identify_began > self.settings.identify_wait_s:
                 self._stop_identify()
-                self.identified(svc, now, {"error": f"identify took over {IDENTIFY_TIMEOUT_S:.0f} s"})
+                self.identified(svc, now, {"error": f"identify gave no result within {self.settings.identify_wait_s:g} s "
+                                                    f"(tune.identify_wait_s)"})
             return
         stdout, stderr = proc.output()
         self._identify = None
@@ -180,7 +180,7 @@ class TuneHook:
         except ValueError:
             found = {"error": f"identify printed no JSON: {stdout[:200]!r}"}
         if (isinstance(found, dict) and TOO_LITTLE in str(found.get("error", ""))
-                and now - self._identify_began < IDENTIFY_TIMEOUT_S):
+                and now - self._identify_began < self.settings.identify_wait_s):
             # telemetry gaps (a busy companion computer) broke the flight into short stretches:
             # the vehicle keeps station, the log grows, the next try (in RETRY_S) has more
             self._retry_at = now + RETRY_S

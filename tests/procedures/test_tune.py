@@ -164,15 +164,18 @@ def test_the_tune_procedure_flies_through_the_daemon_and_replays(tmp_path):
     from relsvc.service import NEUTRAL_MANUAL
     from relsvc.tunehook import TuneHook
     from tests.rig import Rig, wait_for
-    # identify needs about 17 s engaged (five 3 s blocks after the first second); then short stages
-    short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, identify_s=20.0, max_s=60.0)
+    # identify needs about 17 s engaged (five 3 s blocks after the first second); then short
+    # stages. A loaded machine breaks the flight up with telemetry gaps and slows identify's
+    # child: its tries may take minutes (on a quiet machine the procedure is done in ~45 s)
+    short = TuneSettings(approach_s=1.0, settle_s=0.3, measure_s=0.6, identify_s=20.0, max_s=400.0,
+                         identify_wait_s=300.0)
     def lenient(cfg):       # the subject is the procedure: a stall of a loaded machine must not end it
         return replace(cfg, failsafe=replace(cfg.failsafe, telemetry_timeout_s=3.0, object_timeout_s=5.0))
     r = Rig(tmp_path, hook=lambda cfg: TuneHook(cfg, short), cfg_changes=lenient)
     try:
         hook = r.hook
         r.arm_and_engage()
-        wait_for(lambda: hook.tuner.done, 180.0, "the tune procedure done")
+        wait_for(lambda: hook.tuner.done, 600.0, "the tune procedure done")
         assert not hook.tuner.aborted, hook.tuner.aborted
         # the identification flight found the simulated Heavy's inertia (rigid body + added mass),
         # and every tick after it gave the twist filter that inertia
