@@ -24,7 +24,13 @@ vehicle keeps station relative to the object with a small excitation on every ax
    first stages at a few percent of Mbar are dominated by the other axes' sluggishness
    (sway and roll, surge and pitch couple): a worse stage there is no reason to stop. The
    axes share thrusters (the Heavy's vertical four make heave, roll and pitch), so a stage
-   in which any axis backed off judges none: it is flown again;
+   in which any axis backed off judges none: it is flown again. An axis whose M_eff the
+   identification measured has a floor, `identified_floor` of its configured value scaled
+   to that M_eff: below it a worse error is the other axes' (they are being raised in the
+   same stages and share the thrusters), so the axis rises on, and a worse error above it
+   sets it back to its best stage's value or the floor, whichever is higher. The floor is
+   the configured ratio Mbar / M on the vehicle's own inertia (10 / 26 on the Heavy's heave:
+   Theorem 1's norm 0.62), which the identification measured within a few percent;
 4. at the first sign of an oscillation on an axis (the stability guard's score reaching
    `sign_score` of its threshold, relsvc/core/guard.py), that axis drops at once to
    `backoff` times the Mbar that showed it (a gain margin of 1 / backoff) and is done;
@@ -52,6 +58,9 @@ class TuneSettings:
     worsen_max: float = 0.5         # an axis stops rising once its error is twice in a row this much above its best
     satisfied: float = 0.5          # ... and only once its best is at most this share of its first stage's
     sign_score: float = 0.5         # the guard's score (1 = its threshold) read as a first sign
+    # an identified axis is not stopped by, nor set back below, a worse error under this share
+    # of its scaled configured value (identified_start; an oscillation still backs it off)
+    identified_floor: float = 1.0
     approach_s: float = 6.0         # the first stage's extra time: reach the reference
     settle_s: float = 2.0           # each stage: after a change of Mbar, before measuring
     measure_s: float = 6.0          # ... then the error is measured this long (whole excitation periods)
@@ -73,7 +82,7 @@ class TuneSettings:
         checks = (("start_fraction", 0 < self.start_fraction <= 1), ("raise_factor", self.raise_factor > 1),
                   ("ceiling_factor", self.ceiling_factor >= 1), ("backoff", 0 < self.backoff < 1),
                   ("worsen_max", self.worsen_max >= 0), ("satisfied", 0 < self.satisfied <= 1),
-                  ("sign_score", self.sign_score > 0),
+                  ("sign_score", self.sign_score > 0), ("identified_floor", 0 <= self.identified_floor <= 1),
                   ("approach_s", self.approach_s >= 0), ("settle_s", self.settle_s >= 0),
                   ("measure_s", self.measure_s > 0), ("max_s", self.max_s > 0),
                   ("identify_s", self.identify_s >= 0), ("identify_wait_s", self.identify_wait_s > 0))
@@ -86,11 +95,16 @@ class Tuner:
     """The procedure's state. `Mbar` is the diagonal for the next tick; `done` once every axis
     is decided; `result()` the outcome."""
 
-    def __init__(self, configured_Mbar, settings: TuneSettings = TuneSettings()):
+    def __init__(self, configured_Mbar, settings: TuneSettings = TuneSettings(), identified=(False,) * 6):
+        """`identified`: per axis, whether configured_Mbar was scaled to the vehicle's
+        identified M_eff (identified_start): those axes get the floor."""
         if len(configured_Mbar) != 6 or not all(math.isfinite(v) and v > 0 for v in configured_Mbar):
             raise ValueError(f"configured Mbar must be 6 positive numbers, got {list(configured_Mbar)}")
+        if len(identified) != 6:
+            raise ValueError(f"identified must be 6 flags, got {list(identified)}")
         self.settings = s = settings
         self.configured = tuple(float(v) for v in configured_Mbar)
+        self.floor = [v * s.identified_floor if bool(f) else 0.0 for v, f in zip(self.configured, identified)]
         self.Mbar = [v * s.start_fraction for v in self.configured]
         self.ceiling = [v * s.ceiling_factor for v in self.configured]
         self.rising = [True] * 6
@@ -135,8 +149,9 @@ class Tuner:
         if not self.done and self._t >= s.max_s:
             for i in range(6):
                 if self.rising[i]:
-                    self._decide(i, self.best_Mbar[i], f"time up ({s.max_s:g} s): kept the best "
-                                 f"{self.best_Mbar[i]:.4g}")
+                    back = max(self.best_Mbar[i], self.floor[i])
+                    self._decide(i, back, f"time up ({s.max_s:g} s): kept " + (
+                        f"the best {back:.4g}" if back == self.best_Mbar[i] else f"the identified floor {back:.4g}"))
             self.done = True
 
     def abort(self, reason: str) -> None:
@@ -171,10 +186,12 @@ class Tuner:
             if rmse[i] < self.best_rmse[i]:
                 self.best_rmse[i], self.best_Mbar[i] = rmse[i], self.Mbar[i]
             tracking = self.best_rmse[i] <= s.satisfied * self.first_rmse[i]
-            if tracking and rmse[i] > (1.0 + s.worsen_max) * self.best_rmse[i]:
+            if tracking and rmse[i] > (1.0 + s.worsen_max) * self.best_rmse[i] and self.Mbar[i] >= self.floor[i]:
                 if self.doubt[i]:
-                    self._decide(i, self.best_Mbar[i], f"tracking worse at {self.Mbar[i]:.4g}: back to the "
-                                 f"best, {self.best_Mbar[i]:.4g}")
+                    back = max(self.best_Mbar[i], self.floor[i])
+                    self._decide(i, back, f"tracking worse at {self.Mbar[i]:.4g}: back to the "
+                                 + (f"best, {back:.4g}" if back == self.best_Mbar[i] else
+                                    f"identified floor, {back:.4g} (the best stage: {self.best_Mbar[i]:.4g})"))
                 self.doubt[i] = True
             elif self.Mbar[i] >= self.ceiling[i]:
                 self._decide(i, self.Mbar[i], f"ceiling {self.ceiling[i]:.4g} reached")

@@ -202,7 +202,8 @@ class TuneHook:
         # Remark 5 has what is left of max_s (the identification may have taken longer than
         # identify_s on a busy machine): the whole procedure stays within its limit
         flown = 0.0 if self.engaged_at is None else now - self.engaged_at
-        self.tuner = Tuner(start, replace(self.settings, identify_s=0.0, max_s=max(self.settings.max_s - flown, 1.0)))
+        self.tuner = Tuner(start, replace(self.settings, identify_s=0.0, max_s=max(self.settings.max_s - flown, 1.0)),
+                           identified=tuple(m is not None for m in M_eff))
         svc.Mbar_override = tuple(self.tuner.Mbar)
         self.identifying = False
         if "error" in found:

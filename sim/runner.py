@@ -179,7 +179,7 @@ def start_pose_in_C(sc: Scenario) -> tuple:
     return obj.R_WC.T @ (np.asarray(sc.vehicle_p0_m, float) - obj.p_WC), obj.R_WC.T @ R_WB
 
 
-def tune(scenario: Scenario, params: StepParams, settings=None, reference_config=None):
+def tune(scenario: Scenario, params: StepParams, settings=None, reference_config=None, identified=(False,) * 6):
     """Remark 5 offline, as `relsvc tune` does it on a vehicle (relsvc/tune.py): the scenario's
     vehicle keeps station where it starts relative to the object, with the `excite`
     reference's excitation, while the tuner raises Mbar. Returns the done Tuner."""
@@ -190,7 +190,7 @@ def tune(scenario: Scenario, params: StepParams, settings=None, reference_config
     refs = config_mod.load(None).reference if reference_config is None else reference_config
     P0, R0 = start_pose_in_C(scenario)
     ref = refs.build("excite", {"P_m": [float(v) for v in P0], "R_d": [[float(v) for v in r] for r in R0]})
-    tuner = Tuner(params.gains.floats[0], settings)
+    tuner = Tuner(params.gains.floats[0], settings, identified)
     sc = replace(scenario, duration_s=settings.max_s + settings.approach_s + settings.settle_s + settings.measure_s)
     run(sc, replace(params, reference=ref), tuner)
     return tuner

@@ -138,8 +138,8 @@ def tune_on_plant(sc, params: StepParams, cfg=None):
     if est is not None:
         est = replace(est, model_inertia=model)
     scaled = replace(params, estimator=est, gains=TdcGains(np.array(start, float), g.KD, g.KP, g.L))
-    tuner = tune_offline(sc, scaled, settings.remark5(),
-                         reference_config=cfg.reference)
+    tuner = tune_offline(sc, scaled, settings.remark5(), reference_config=cfg.reference,
+                         identified=tuple(m is not None for m in M_eff))
     ident["model_inertia"] = list(model)
     return tuner, scaled, ident
 

@@ -102,6 +102,38 @@ def test_a_worse_stage_is_measured_again_before_an_axis_stops():
     assert tn.Mbar[0] == pytest.approx(30.0)                        # one bad stage did not stop it
 
 
+def test_an_identified_axis_rises_through_worse_stages_below_its_floor():
+    """Heave's error worsens at 30-45 % of its configured Mbar (the other axes being raised, as
+    on a vehicle whose vertical thrusters also make roll and pitch) and improves beyond:
+    without the identification it stops there; identified, it rises on through its floor, and
+    an oscillation still backs it off below the floor."""
+    def err(M):
+        e = [0.01 / m for m in M]
+        if 3.0 <= M[2] < 4.5:
+            e[2] *= 40.0
+        return tuple(e)
+    plain = fly(Tuner(PAPER_MBAR, FAST), err)
+    assert plain.Mbar[2] == pytest.approx(2.25) and "worse" in plain.why[2]
+    found = fly(Tuner(PAPER_MBAR, FAST, identified=(False, False, True, False, False, False)), err)
+    assert found.Mbar[2] == pytest.approx(3 * PAPER_MBAR[2]) and "ceiling" in found.why[2]
+    assert found.floor[2] == pytest.approx(PAPER_MBAR[2]) and found.floor[0] == 0.0
+    # worse from 30 % of its Mbar on for good: back to the best stage without the
+    # identification, to the floor with it
+    worse = fly(Tuner(PAPER_MBAR, FAST), lambda M: tuple(0.01 / m * (40.0 if i == 2 and m >= 3.0 else 1.0)
+                                                         for i, m in enumerate(M)))
+    assert worse.Mbar[2] == pytest.approx(2.25) and "best" in worse.why[2]
+    floored = fly(Tuner(PAPER_MBAR, FAST, identified=(True,) * 6),
+                  lambda M: tuple(0.01 / m * (40.0 if i == 2 and m >= 3.0 else 1.0) for i, m in enumerate(M)))
+    assert floored.Mbar[2] == pytest.approx(PAPER_MBAR[2]) and "identified floor" in floored.why[2]
+
+    def score(M):
+        return (0.0, 0.0, 0.9 if M[2] >= 3.0 else 0.0, 0.0, 0.0, 0.0)
+    shaky = fly(Tuner(PAPER_MBAR, FAST, identified=(True,) * 6), err, score)
+    assert "oscillation" in shaky.why[2] and shaky.Mbar[2] < shaky.floor[2]
+    with pytest.raises(ValueError, match="identified"):
+        Tuner(PAPER_MBAR, FAST, identified=(True,))
+
+
 def test_time_up_keeps_the_best_and_abort_gives_no_result():
     s = replace(FAST, max_s=3.5)
     tn = fly(Tuner(PAPER_MBAR, s), lambda M: tuple(0.01 / m for m in M))
