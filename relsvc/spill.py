@@ -50,9 +50,6 @@ class Spill:
             if self._mem_rows[name] >= self.spill_rows:
                 self._write(name)
 
-    def has(self, name: str) -> bool:
-        return self.rows(name) > 0
-
     def rows(self, name: str) -> int:
         return self._mem_rows.get(name, 0) + self._file_rows.get(name, 0)
 
