@@ -139,7 +139,7 @@ def _select(src: Source, k: int, n: int, lo: float, hi: float) -> float:
     top = float(np.nextafter(hi, math.inf))
     inside = n
     while True:                     # the wanted value lies in [lo, top), with `inside` values
-        if lo == hi or float(np.nextafter(lo, math.inf)) >= top:
+        if float(np.nextafter(lo, math.inf)) >= top:        # one representable value left
             return lo
         if inside <= SELECT_ROWS:
             vals = np.concatenate([v for v in (_in(c, lo, top) for c in src()) if v.size])
@@ -147,8 +147,7 @@ def _select(src: Source, k: int, n: int, lo: float, hi: float) -> float:
         edges = np.linspace(lo, top, BINS + 1)
         counts = np.zeros(BINS, np.int64)
         for c in src():
-            c = _finite(c)
-            c = c[(c >= lo) & (c < top)]
+            c = _in(c, lo, top)
             if c.size:
                 counts += np.bincount(np.searchsorted(edges, c, side="right") - 1, minlength=BINS)[:BINS]
         cum = np.cumsum(counts)
@@ -160,7 +159,6 @@ def _select(src: Source, k: int, n: int, lo: float, hi: float) -> float:
         below += int(cum[b - 1]) if b else 0
         inside = int(counts[b])
         lo, top = new_lo, new_top
-        hi = float(np.nextafter(top, -math.inf))
 
 
 def _in(c, lo, top):

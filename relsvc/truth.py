@@ -154,6 +154,7 @@ class TruthStream:
     def _restart(self) -> None:
         self._records = (d for _, d in TopicReader((TRUTH_TOPIC,)).records(self.path))
         self.win: dict | None = None
+        self.last_ns: int | None = None     # the newest stamp read
         self.read = 0                       # samples read since the restart
         self.dropped = False                # samples left behind the window
         self.exhausted = False
@@ -182,16 +183,15 @@ class TruthStream:
                 self.exhausted = True
         if not batch.t_ns:
             return False
-        last = None if self.win is None else self.win["t_ns_last"]
         stamps = batch.t_ns
         in_order = (isinstance(stamps, array) and
-                    (last is None or stamps[0] >= last) and
+                    (self.last_ns is None or stamps[0] >= self.last_ns) and
                     bool(np.all(np.diff(np.frombuffer(stamps, np.int64)) >= 0)))
         if not in_order:
             self._read_whole()
             return False
         a = batch.arrays()
-        a["t_ns_last"] = stamps[-1]
+        self.last_ns = stamps[-1]
         if self.read + len(a["t"]) > self.spilled:
             new = slice(max(self.spilled - self.read, 0), None)
             self.spill.add(truth_t=a["t"][new], truth_lag=a["lag_us"][new])
@@ -200,7 +200,7 @@ class TruthStream:
         if self.win is None:
             self.win = a
         else:
-            self.win = {k: (v if k == "t_ns_last" else np.concatenate((self.win[k], v))) for k, v in a.items()}
+            self.win = {k: np.concatenate((self.win[k], v)) for k, v in a.items()}
         return True
 
     def _read_whole(self) -> None:
@@ -233,7 +233,7 @@ class TruthStream:
         neighbour of any later time, and one more)."""
         i = int(np.searchsorted(self.win["t"], before, side="left")) - 2
         if i > 0:
-            self.win = {k: (v if k == "t_ns_last" else v[i:]) for k, v in self.win.items()}
+            self.win = {k: v[i:] for k, v in self.win.items()}
             self.dropped = True
 
     def lags(self, t0: float, t1: float) -> Source | None:
@@ -241,6 +241,8 @@ class TruthStream:
             return self.table.lags(t0, t1)
         while self._more():                 # every sample's lag is in the spill
             self._trim(math.inf)
+        if self.table is not None:          # stamps that went back after the last tick
+            return self.table.lags(t0, t1)
         sp = self.spill
 
         def chunks():

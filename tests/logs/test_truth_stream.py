@@ -61,6 +61,22 @@ def test_the_stream_answers_what_the_whole_truth_answers(tmp_path, small_window,
     s.close()
 
 
+def test_stamps_that_go_back_after_the_last_tick_still_give_the_whole_lags(tmp_path, small_window):
+    rng = np.random.default_rng(13)
+    rows = _truth(1000, rng)
+    rows[900], rows[950] = rows[950], rows[900]         # beyond every tick asked about
+    path = write_log(tmp_path / "late.mcap", [], truth=rows)
+    whole = TruthTable(truth_arrays(rows))
+    s = TruthStream.open(path)
+    t = whole.tr["t"]
+    _same(s.at(t[:300]), whole.at(t[:300]))
+    assert s.table is None
+    lag = np.concatenate(list(s.lags(t[0], t[-1])()))
+    want = next(iter(whole.lags(t[0], t[-1])()))
+    assert np.array_equal(np.sort(lag[np.isfinite(lag)]), np.sort(want[np.isfinite(want)]))
+    s.close()
+
+
 def test_a_log_without_a_truth_sample_has_no_stream(tmp_path):
     path = write_log(tmp_path / "n.mcap", [], truth=[{"t_ns": 1, "p_WB": [0, 0, 0]}])
     assert TruthStream.open(path) is None
