@@ -17,8 +17,9 @@ the vertical thrusters with roll/pitch/throttle for Z, K, M (roll/throttle for Z
 the motor outputs y must lie in the mixer's range (m . y = 0 for the unit normal m) and the
 thrusts must give the wanted wrench (F = F0 + lambda n, n spanning null(T_g)). With the
 monotone inverse thrust curve G, m . G(F0 + lambda n) is monotone in lambda: one scalar root
-gives the exact thrusts, dead band and nonlinearity included. Saturation scales each group's
-request along its own ray (direction kept within the group, never a sign flipped).
+gives the exact thrusts, dead band and nonlinearity included. Saturation keeps a group's
+rotational axes whole and scales its translational ones, or, when the rotation alone is out of
+reach, scales the group's request along its own ray (never a sign flipped; _attitude_first).
 
 The 0.08 s thrust lag is compensated by a lead on the request (allocate(): the setpoint is
 tau + lag_s d/dt tau through a low-pass of 2 lag_s, which cancels the lag's delay at the
@@ -581,6 +582,28 @@ class Allocation:
                 break
         return s_lo, best
 
+    def _attitude_first(self, g: _Group, base: list[float], offset: list[float], lam0: float,
+                        lo: tuple[int, ...], hi: tuple[int, ...], fj: int, fwd_lim: float,
+                        sol1: Optional[_Sol]) -> tuple[tuple[Optional[float], _Sol], bool]:
+        """A group request out of reach keeps its rotational axes (K, M, N) whole and scales
+        only its translational ones, if the rotation alone is within limits; else the whole
+        request is scaled along its ray. Returns (_scaled_solve's (s, solution), whether the
+        rotation was kept). Why: the vertical thrusters make heave, roll and pitch together;
+        scaling all three when heave asks too much (a weak or heavy vehicle following a large
+        heave) takes roll and pitch authority away exactly when the vehicle needs it, and the
+        attitude errors then feed back into every axis. Depth may lag; the vehicle stays level."""
+        na = len(base)
+        rot = [g.axes[j] >= K for j in range(na)]
+        if sol1 is None:
+            sol1 = self._solve_group(g, [base[j] - offset[j] for j in range(na)], lam0)
+        if any(rot) and not all(rot):
+            trans = [0.0 if rot[j] else base[j] for j in range(na)]
+            held = [offset[j] - base[j] if rot[j] else offset[j] for j in range(na)]
+            res = self._scaled_solve(g, trans, held, lam0, lo, hi, fj, fwd_lim, sol1)
+            if res[0] is not None:
+                return res, res[0] < 1.0
+        return self._scaled_solve(g, base, offset, lam0, lo, hi, fj, fwd_lim, sol1), False
+
     def inverse(self, tau_req: Any, state: AllocState, lead: Optional[list[float]] = None
                 ) -> _Inverse:
         """Pilot inputs u (6, in units of 400 us of channel), the target wrench after
@@ -676,10 +699,11 @@ class Allocation:
                     res = (1.0, sol)
                 else:
                     request_sol = sol
+            rot_kept = False
             if res is None:
                 sl = 0.0
-                res = self._scaled_solve(g, base, offsets[gi], state.lam[gi], lo, hi, fj, flim,
-                                         sol1=request_sol)
+                res, rot_kept = self._attitude_first(g, base, offsets[gi], state.lam[gi], lo, hi, fj, flim,
+                                                     request_sol)
             s_opt, (F, y, ug, lam) = res
             if s_opt is None:
                 return None
@@ -692,7 +716,7 @@ class Allocation:
                 u[inputs[j]] = ug[j]
             for j in range(na):
                 a = axes[j]
-                target[a] = s * base[j]
+                target[a] = base[j] if rot_kept and a >= K else s * base[j]
                 setpoint[a] = target[a] + (sl * lead_g[j] if sl and lead_g is not None else 0.0)
             cg = coupling[gi]
             for hj in range(len(cg)):

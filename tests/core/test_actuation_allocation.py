@@ -131,7 +131,7 @@ def test_saturation_never_flips_a_sign(frame):
     al = static_allocation(ChainSpec(frame=frame))
     act = [a for a in range(6) if AXES[a] not in al.unactuated_axes]
     st = al.initial_state()
-    n_sat = 0
+    n_sat = n_kept = 0
     for k in range(800):
         tau = rng.normal(size=6) * cap * rng.choice([0.5, 2.0, 5.0, 20.0])
         if k % 5 == 0:
@@ -147,15 +147,48 @@ def test_saturation_never_flips_a_sign(frame):
         np.testing.assert_array_less(np.abs(fwd - tgt)[act], 0.02 * cap[act] + 1e-9)
         if any(cmd.saturated):
             n_sat += 1
-            # within each mixing group the direction is kept
+            # within each mixing group: the rotation whole and the translation scaled, or
+            # (the rotation alone out of reach) the whole group along its ray
             for g, s in zip(al._c["groups"], cmd.scale):
                 ax = list(g.axes)
+                rot, tr = [a for a in ax if a >= 3], [a for a in ax if a < 3]
                 if s < 1.0:
-                    np.testing.assert_allclose(tgt[ax], s * tau[ax], rtol=1e-9, atol=1e-12)
+                    if rot and tr and np.array_equal(tgt[rot], tau[rot]):
+                        np.testing.assert_allclose(tgt[tr], s * tau[tr], rtol=1e-9, atol=1e-12)
+                        n_kept += 1
+                    else:
+                        np.testing.assert_allclose(tgt[ax], s * tau[ax], rtol=1e-9, atol=1e-12)
                     assert all(cmd.saturated[a] for a in ax if tau[a] != 0)
         # never a command the vehicle would clip or normalise
         assert max(abs(p - 1500) for p in cmd.motor_pwm) <= 401
-    assert n_sat > 400
+    assert n_sat > 400 and n_kept > 50, (n_sat, n_kept)
+
+
+@pytest.mark.parametrize("frame", FRAMES)
+def test_saturation_keeps_the_attitude_first(frame):
+    """A heave request far out of reach beside a roll (and pitch) request within it: the
+    vertical group delivers the roll and pitch whole and scales heave; with the rotation
+    itself out of reach too, the whole group is scaled along its ray, as before."""
+    W = feasible_samples(frame, 400, seed=20 + frame)
+    cap = np.max(np.abs(W), axis=0)
+    al = static_allocation(ChainSpec(frame=frame))
+    rot = [a for a in (3, 4) if AXES[a] not in al.unactuated_axes]
+    tau = np.zeros(6)
+    tau[2] = 5.0 * cap[2]
+    tau[rot] = 0.2 * cap[rot] * np.array([1.0, -1.0])[:len(rot)]
+    st, cmd, _ = al.allocate(al.initial_state(), tau)
+    tgt, fwd = np.asarray(cmd.tau_target), al.forward_static(cmd)
+    assert cmd.saturated[2] and 0.0 < tgt[2] < tau[2]
+    assert np.array_equal(tgt[rot], tau[rot])
+    np.testing.assert_allclose(fwd[rot], tau[rot], atol=0.02 * cap[rot].max())
+    # the old rule (the group's ray) would have cut roll and pitch by the heave's factor
+    assert tgt[2] / tau[2] < 0.5
+    # rotation alone out of reach: the group's ray
+    tau[rot] = 3.0 * cap[rot] * np.array([1.0, -1.0])[:len(rot)]
+    st, cmd, _ = al.allocate(al.initial_state(), tau)
+    tgt = np.asarray(cmd.tau_target)
+    s = cmd.scale[[i for i, g in enumerate(al._c["groups"]) if 2 in g.axes][0]]
+    np.testing.assert_allclose(tgt[[2] + rot], s * tau[[2] + rot], rtol=1e-9)
 
 
 @pytest.mark.parametrize("frame,spec_kw", [(FRAME_VECTORED_6DOF, {}),
