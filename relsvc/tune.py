@@ -33,7 +33,8 @@ vehicle keeps station relative to the object with a small excitation on every ax
    Theorem 1's norm 0.62), which the identification measured within a few percent;
 4. at the first sign of an oscillation on an axis (the stability guard's score reaching
    `sign_score` of its threshold, relsvc/core/guard.py), that axis drops at once to
-   `backoff` times the Mbar that showed it (a gain margin of 1 / backoff) and is done;
+   `backoff` times the Mbar that showed it (by default the stage before, which flew without a
+   sign: a gain margin of 1.5 over the first sign) and is done;
 5. done when every axis is, or after `max_s`.
 
 Pure: no clock, no I/O. The daemon (relsvc tune, dry-run --tune) and the offline runner
@@ -54,7 +55,10 @@ class TuneSettings:
     start_fraction: float = 0.1     # Mbar starts at this fraction of the configured values
     raise_factor: float = 1.5       # an improving axis' Mbar is multiplied by this each stage
     ceiling_factor: float = 3.0     # ... never past this many times the configured value
-    backoff: float = 0.5            # first sign of oscillation: this times the Mbar that showed it
+    # first sign of oscillation: this times the Mbar that showed it; 1 / raise_factor is the
+    # stage before, flown whole without a sign (a gain margin of 1.5 over the first sign, itself
+    # at sign_score of the guard's threshold)
+    backoff: float = 2.0 / 3.0
     worsen_max: float = 0.5         # an axis stops rising once its error is twice in a row this much above its best
     satisfied: float = 0.5          # ... and only once its best is at most this share of its first stage's
     sign_score: float = 0.5         # the guard's score (1 = its threshold) read as a first sign

@@ -80,9 +80,10 @@ def test_the_first_sign_of_oscillation_backs_off_that_axis_at_once():
         tn.observe(t, tuple(0.01 / m for m in M), score(M))
         if seen is None and M[3] >= 0.2:
             seen = M[3]
-            assert tn.Mbar[3] == pytest.approx(0.5 * seen)          # in the same tick
+            # in the same tick, to the stage before (flown without a sign)
+            assert tn.Mbar[3] == pytest.approx(seen / FAST.raise_factor)
         t += 0.01
-    assert tn.Mbar[3] == pytest.approx(0.5 * seen) and "oscillation" in tn.why[3]
+    assert tn.Mbar[3] == pytest.approx(seen / FAST.raise_factor) and "oscillation" in tn.why[3]
     assert tn.Mbar[0] == pytest.approx(30.0)                        # the others went on
 
 
