@@ -3,6 +3,7 @@ calls, at 100 Hz with a zero-order hold, no sockets and no clock. Seeded and rep
 from __future__ import annotations
 
 import math
+import operator
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -11,9 +12,9 @@ import numpy as np
 
 from relsvc.core.metrics import orientation_errors, table1_metrics
 from relsvc.core.estimator import rejections
-from relsvc.core.relative import relative
+from relsvc.core.relative import relative_f
 from relsvc.core.step import StepInputs, StepParams, VehicleState, initial_state, step
-from relsvc.core.so3 import euler_to_R, rotation_angle
+from relsvc.core.so3 import euler_to_R, r9, vec
 
 from .ocean import DriftingObject, current_toward
 from .plant import PlantSpec
@@ -125,7 +126,7 @@ def run(scenario: Scenario, params: StepParams, tuner=None) -> RunLog:
             e = o.estimate
             if e.ready:
                 est_rows.append(_est_row(t, e, veh, obj, nu_last, dt))
-            nu_last = veh.nu
+            nu_last = vec(veh.nu)
         out["pos_err"].append(P - o.ref.P_d)
         out["R_CB"].append(R_CB)
         out["R_d"].append(o.ref.R_d)
@@ -196,22 +197,30 @@ def tune(scenario: Scenario, params: StepParams, settings=None, reference_config
     return tuner
 
 
+def _angle_between(A, B) -> float:
+    """The rotation angle of A B^T for row-major 9-sequences: tr(A B^T) is sum(A * B)."""
+    c = 0.5 * (sum(map(operator.mul, A, B)) - 1.0)
+    return math.acos(max(-1.0, min(1.0, c)))
+
+
 def _est_row(t, e, veh, obj, nu_last, dt):
     """One tick's estimation errors, all against the truth: the object's v, w, a in W, the
     relative velocity dP/dt in C (what the law's KD term sees, eq. 5), the vehicle's twist and
-    its acceleration over the last period, the pose age."""
-    o = e.obj
-    rel_hat = relative(e.p_WB, e.R_WB, e.nu, o)
-    rel_true = relative(veh.p_WB, veh.R_WB, veh.nu, obj)
-    acc_true = (veh.nu - nu_last) / dt if nu_last is not None else None
-    nd = e.nu_dot
-    return (np.linalg.norm(o.v_WC - obj.v_WC), np.linalg.norm(o.w_WC - obj.w_WC),
-            np.linalg.norm(o.a_WC - obj.a_WC), e.pose_age_s,
-            np.linalg.norm(rel_hat.Cnu[:3] - rel_true.Cnu[:3]), np.linalg.norm(rel_hat.P - rel_true.P),
-            np.linalg.norm(e.nu[:3] - veh.nu[:3]), np.linalg.norm(e.nu[3:] - veh.nu[3:]),
-            np.nan if nd is None or acc_true is None else np.linalg.norm(nd[:3] - acc_true[:3]),
-            rotation_angle(o.R_WC @ obj.R_WC.T), rotation_angle(rel_hat.R_CB @ rel_true.R_CB.T),
-            rotation_angle(e.R_WB @ veh.R_WB.T))
+    its acceleration over the last period, the pose age. On plain floats (e.floats, the
+    estimate the law used): statistics only, and numpy on 3-vectors would cost a fifth of an
+    offline mission."""
+    p_hat, R_hat, nu_hat, nd, o = e.floats
+    p_true, R_true, nu_true = vec(veh.p_WB), r9(veh.R_WB), vec(veh.nu)
+    tru = obj.floats
+    rel_hat = relative_f(p_hat, R_hat, nu_hat, o)
+    rel_true = relative_f(p_true, R_true, nu_true, tru)
+    acc_true = None if nu_last is None else [(a - b) / dt for a, b in zip(nu_true[:3], nu_last[:3])]
+    return (math.dist(o.v_WC, tru.v_WC), math.dist(o.w_WC, tru.w_WC), math.dist(o.a_WC, tru.a_WC), e.pose_age_s,
+            math.dist(rel_hat.Cnu[:3], rel_true.Cnu[:3]), math.dist(rel_hat.P, rel_true.P),
+            math.dist(nu_hat[:3], nu_true[:3]), math.dist(nu_hat[3:], nu_true[3:]),
+            math.nan if nd is None or acc_true is None else math.dist(nd[:3], acc_true),
+            _angle_between(o.R_WC, tru.R_WC), _angle_between(rel_hat.R_CB, rel_true.R_CB),
+            _angle_between(R_hat, R_true))
 
 
 def _est_stats(rows) -> dict:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Tuple
 
 import numpy as np
 
@@ -72,16 +73,27 @@ def damping(p: VehicleParams, nu_r) -> np.ndarray:
     return (np.array(p.lin_damping) + np.array(p.quad_damping) * np.abs(nu_r)) * nu_r
 
 
-def _sparse_solver(Minv: np.ndarray):
-    """rhs -> M^-1 rhs, skipping the zeros of M^-1 (with r_g on the z axis only surge-pitch and
-    sway-roll couple): a generated closure is several times faster than a 6x6 loop."""
-    rows = []
-    for i in range(6):
-        terms = [f"{float(Minv[i, j])!r} * r[{j}]" for j in range(6) if abs(Minv[i, j]) > 1e-15]
-        rows.append(" + ".join(terms) or "0.0")
-    ns: dict = {}
-    exec("def solve(r):\n    return (" + ", ".join(rows) + ")", ns)
-    return ns["solve"]
+V3 = Tuple[float, float, float]
+V6 = Tuple[float, float, float, float, float, float]
+
+
+def _f3(v) -> V3:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _f6(v) -> V6:
+    return (float(v[0]), float(v[1]), float(v[2]), float(v[3]), float(v[4]), float(v[5]))
+
+
+def _dot6(row: V6, r0: float, r1: float, r2: float, r3: float, r4: float, r5: float) -> float:
+    return row[0] * r0 + row[1] * r1 + row[2] * r2 + row[3] * r3 + row[4] * r4 + row[5] * r5
+
+
+def _solver_rows(Minv: np.ndarray) -> list:
+    """M^-1 as six rows of six floats, with the inversion's round-off (|x| <= 1e-15, where M
+    has structural zeros: with r_g on the z axis only surge-pitch and sway-roll couple) set to
+    exactly zero. Typed rows are what mypyc turns into native multiplies; a zero adds nothing."""
+    return [_f6([float(Minv[i, j]) if abs(Minv[i, j]) > 1e-15 else 0.0 for j in range(6)]) for i in range(6)]
 
 
 @dataclass
@@ -92,11 +104,18 @@ class Plant:
     dt_max: float = 0.0025                  # RK4 step bound [s]
     x: list = field(default_factory=lambda: [0.0] * 3 + [1.0, 0.0, 0.0, 0.0] + [0.0] * 6)
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
+        # typed copies of the parameters: mypyc computes with native floats on fixed tuples
         p = self.params
-        self._solve = _sparse_solver(np.linalg.inv(p.M()))
-        self._consts = (p.m, p.r_g, p.r_b, p.inertia, p.added_mass, p.lin_damping, p.quad_damping,
-                       p.W, p.B)
+        self._Minv: list[V6] = _solver_rows(np.linalg.inv(p.M()))
+        self._mWB: V3 = (float(p.m), float(p.W), float(p.B))
+        self._rg: V3 = _f3(p.r_g)
+        self._rb: V3 = _f3(p.r_b)
+        self._inertia: V3 = _f3(p.inertia)
+        self._ma: V6 = _f6(p.added_mass)
+        self._dl: V6 = _f6(p.lin_damping)
+        self._dq: V6 = _f6(p.quad_damping)
+        self._cW: V3 = _f3(self.current_W)
 
     # -- state access -----------------------------------------------------------------------
     def set_state(self, p_WB, R_WB, nu):
@@ -119,9 +138,19 @@ class Plant:
         return np.array(self.x[7:13])
 
     # -- dynamics ---------------------------------------------------------------------------
-    def deriv(self, x, tau):
-        m, rg, rb, I, ma, dl, dq, Wt, Bt = self._consts
-        px, py, pz, qw, qx, qy, qz, u, v, w, p, q, r = x
+    def deriv(self, x: list[float], tau: list[float]) -> list[float]:
+        m, Wt, Bt = self._mWB
+        rg, rb, I, ma, dl, dq = self._rg, self._rb, self._inertia, self._ma, self._dl, self._dq
+        qw: float = x[3]
+        qx: float = x[4]
+        qy: float = x[5]
+        qz: float = x[6]
+        u: float = x[7]
+        v: float = x[8]
+        w: float = x[9]
+        p: float = x[10]
+        q: float = x[11]
+        r: float = x[12]
         n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         qw, qx, qy, qz = qw * n, qx * n, qy * n, qz * n
         R00 = 1 - 2 * (qy * qy + qz * qz); R01 = 2 * (qx * qy - qw * qz); R02 = 2 * (qx * qz + qw * qy)
@@ -130,7 +159,7 @@ class Plant:
         dp = (R00 * u + R01 * v + R02 * w, R10 * u + R11 * v + R12 * w, R20 * u + R21 * v + R22 * w)
         dq_ = (0.5 * (-qx * p - qy * q - qz * r), 0.5 * (qw * p + qy * r - qz * q),
                0.5 * (qw * q + qz * p - qx * r), 0.5 * (qw * r + qx * q - qy * p))
-        cxW, cyW, czW = self.current_W
+        cxW, cyW, czW = self._cW
         # current in B and its body-frame derivative v_cB x w
         cu = R00 * cxW + R10 * cyW + R20 * czW
         cv = R01 * cxW + R11 * cyW + R21 * czW
@@ -167,21 +196,28 @@ class Plant:
         f0 -= net * dx; f1 -= net * dy; f2 -= net * dz
         hx = Wt * gx - Bt * rb[0]; hy = Wt * gy - Bt * rb[1]; hz = Wt * gz - Bt * rb[2]
         f3 -= hy * dz - hz * dy; f4 -= hz * dx - hx * dz; f5 -= hx * dy - hy * dx
-        rhs = (tau[0] - f0 + ma[0] * dcu, tau[1] - f1 + ma[1] * dcv, tau[2] - f2 + ma[2] * dcw,
-               tau[3] - f3, tau[4] - f4, tau[5] - f5)
-        return (*dp, *dq_, *self._solve(rhs))
+        r0 = tau[0] - f0 + ma[0] * dcu
+        r1 = tau[1] - f1 + ma[1] * dcv
+        r2 = tau[2] - f2 + ma[2] * dcw
+        r3 = tau[3] - f3
+        r4 = tau[4] - f4
+        r5 = tau[5] - f5
+        out = [dp[0], dp[1], dp[2], dq_[0], dq_[1], dq_[2], dq_[3]]
+        for row in self._Minv:
+            out.append(_dot6(row, r0, r1, r2, r3, r4, r5))
+        return out
 
-    def advance(self, tau, duration: float):
+    def advance(self, tau, duration: float) -> None:
         """Hold tau (in B) for `duration` seconds (zero-order hold), RK4 steps <= dt_max."""
         n = max(1, math.ceil(duration / self.dt_max - 1e-9))
         h = duration / n
-        tau = [float(t) for t in tau]
-        x = self.x
+        tau_f: list[float] = [float(t) for t in tau]
+        x: list[float] = [float(v) for v in self.x]
         for _ in range(n):
-            k1 = self.deriv(x, tau)
-            k2 = self.deriv([a + 0.5 * h * b for a, b in zip(x, k1)], tau)
-            k3 = self.deriv([a + 0.5 * h * b for a, b in zip(x, k2)], tau)
-            k4 = self.deriv([a + h * b for a, b in zip(x, k3)], tau)
+            k1 = self.deriv(x, tau_f)
+            k2 = self.deriv([a + 0.5 * h * b for a, b in zip(x, k1)], tau_f)
+            k3 = self.deriv([a + 0.5 * h * b for a, b in zip(x, k2)], tau_f)
+            k4 = self.deriv([a + h * b for a, b in zip(x, k3)], tau_f)
             x = [a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
             nq = 1.0 / math.sqrt(x[3] ** 2 + x[4] ** 2 + x[5] ** 2 + x[6] ** 2)
             x[3] *= nq; x[4] *= nq; x[5] *= nq; x[6] *= nq
@@ -189,4 +225,4 @@ class Plant:
 
     def accel(self, tau) -> np.ndarray:
         """nu_dot at the current state under tau."""
-        return np.array(self.deriv(self.x, [float(t) for t in tau])[7:13])
+        return np.array(self.deriv([float(v) for v in self.x], [float(t) for t in tau])[7:13])
