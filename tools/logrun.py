@@ -172,7 +172,10 @@ def recorded_run(cfg, path: str | Path, *, duration_s: float = 120.0, seed: int 
             rec.record(TRUTH_TOPIC, {"t_ns": t_ns, "p_WB": log.p_WB[k], "q_WB": R_to_quat(R_WB),
                                      "p_WC": log.p_WC[k], "q_WC": R_to_quat(obj.R_WC)}, log_time)
     finally:
-        stats = rec.close()
+        # the whole run is queued at once: wait for the writer however long it takes (close's
+        # default 10 s is the daemon's bound; on a loaded machine a 30 s identification flight
+        # took longer, and the writer was cut off mid-file)
+        stats = rec.close(timeout=None)
     if stats["dropped"] or stats["error"]:
         raise RuntimeError(f"recording {path} lost records: {stats}")
     return log, Path(path)

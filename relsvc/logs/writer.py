@@ -312,9 +312,10 @@ class Recorder:
             self._error = f"{type(e).__name__}: {e}"
             log.error("recorder: writing %s failed, recording stopped: %s", self.path, self._error)
 
-    def close(self, timeout: float = 10.0) -> dict:
+    def close(self, timeout: float | None = 10.0) -> dict:
         """Drain the queue, write the summary (the file becomes complete and indexed), close.
-        Returns the final stats. Safe to call twice."""
+        Waits `timeout` seconds for the writer thread (None: as long as it takes, for an
+        offline log queued at once). Returns the final stats. Safe to call twice."""
         with self._lock:
             if not self._closed:
                 self._closed = True         # record() refuses from here on

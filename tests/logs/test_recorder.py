@@ -243,6 +243,45 @@ def test_full_queue_drops_counts_and_never_blocks(tmp_path, monkeypatch):
     assert final["dropped"] == 84 and final["dropped_by_topic"] == {"/x": 84} and final["final"]
 
 
+def test_close_without_a_timeout_waits_for_the_writer(tmp_path, monkeypatch):
+    """An offline log is queued at once and closed right after (tools/logrun.py): close(None)
+    waits for a writer held up however long, and loses nothing; the daemon's bounded close
+    reports the writer it had to leave."""
+    entered, release = threading.Event(), threading.Event()
+    real_encode = rec.encode
+
+    def slow_encode(data):
+        if isinstance(data, dict) and data.get("stall"):
+            entered.set()
+            release.wait(30)
+        return real_encode(data)
+
+    monkeypatch.setattr(rec, "encode", slow_encode)
+    for timeout in (None, 0.05):
+        entered.clear()
+        release.clear()
+        p = tmp_path / f"w{timeout}.mcap"
+        r = Recorder(p, {"/x": {"title": "test.X"}})
+        r.record("/x", {"stall": True})
+        for i in range(50):
+            r.record("/x", {"i": i})
+        assert entered.wait(5)
+        result = {}
+        closer = threading.Thread(target=lambda: result.update(r.close(timeout=timeout)))
+        closer.start()
+        if timeout is None:
+            closer.join(0.3)
+            assert closer.is_alive()         # still waiting for the held-up writer
+        else:
+            closer.join(10)
+            assert not closer.is_alive() and "did not finish" in result["error"]
+        release.set()
+        closer.join(10)
+        if timeout is None:
+            assert result["error"] is None and result["written"] == 1 + 50 + 2
+            assert [d["i"] for d in LogReader(p).read("/x")[1:]] == list(range(50))
+
+
 def test_in_directory_names(tmp_path):
     a = Recorder.in_directory(tmp_path / "logs", prefix="dry")
     b = Recorder.in_directory(tmp_path / "logs", prefix="dry")
