@@ -212,18 +212,25 @@ def test_unknown_topic_unencodable_and_closed(tmp_path):
         Recorder(p)
 
 
-def test_full_queue_drops_counts_and_never_blocks(tmp_path, monkeypatch):
-    """A stalled writer (a disk that hangs) must not stall the producer."""
+def stall_on_marked_records(monkeypatch, hold_s: float = 10.0):
+    """The writer stops inside any record {"stall": True} until released (or hold_s):
+    (entered, release) events."""
     entered, release = threading.Event(), threading.Event()
     real_encode = rec.encode
 
     def slow_encode(data):
         if isinstance(data, dict) and data.get("stall"):
             entered.set()
-            release.wait(10)
+            release.wait(hold_s)
         return real_encode(data)
 
     monkeypatch.setattr(rec, "encode", slow_encode)
+    return entered, release
+
+
+def test_full_queue_drops_counts_and_never_blocks(tmp_path, monkeypatch):
+    """A stalled writer (a disk that hangs) must not stall the producer."""
+    entered, release = stall_on_marked_records(monkeypatch)
     p = tmp_path / "d.mcap"
     r = Recorder(p, {"/x": {"title": "test.X"}}, queue_size=16)
     r.record("/x", {"stall": True})
@@ -247,16 +254,7 @@ def test_close_without_a_timeout_waits_for_the_writer(tmp_path, monkeypatch):
     """An offline log is queued at once and closed right after (tools/logrun.py): close(None)
     waits for a writer held up however long, and loses nothing; the daemon's bounded close
     reports the writer it had to leave."""
-    entered, release = threading.Event(), threading.Event()
-    real_encode = rec.encode
-
-    def slow_encode(data):
-        if isinstance(data, dict) and data.get("stall"):
-            entered.set()
-            release.wait(30)
-        return real_encode(data)
-
-    monkeypatch.setattr(rec, "encode", slow_encode)
+    entered, release = stall_on_marked_records(monkeypatch, hold_s=30.0)
     for timeout in (None, 0.05):
         entered.clear()
         release.clear()
