@@ -100,7 +100,7 @@ def _solver_rows(Minv: np.ndarray) -> list:
 class Plant:
     """The vehicle's true state and its integrator. Mutable: the simulator owns it."""
     params: VehicleParams = field(default_factory=VehicleParams)
-    current_W: tuple = (0.0, 0.0, 0.0)      # water velocity in W [m/s]
+    current_W: tuple = (0.0, 0.0, 0.0)      # water velocity in W [m/s] (read at construction)
     dt_max: float = 0.0025                  # RK4 step bound [s]
     x: list = field(default_factory=lambda: [0.0] * 3 + [1.0, 0.0, 0.0, 0.0] + [0.0] * 6)
 
