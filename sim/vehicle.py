@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Tuple
 
 import numpy as np
 
-from relsvc.core.so3 import cross, quat_to_R, R_to_quat, skew
+from relsvc.core.so3 import V3, V6, cross, quat_to_R, R_to_quat, skew
 
 GRAVITY = 9.81
 
@@ -71,10 +70,6 @@ def damping(p: VehicleParams, nu_r) -> np.ndarray:
     """D(nu_r) nu_r with D = diag(lin + quad |nu_r|)."""
     nu_r = np.asarray(nu_r, float)
     return (np.array(p.lin_damping) + np.array(p.quad_damping) * np.abs(nu_r)) * nu_r
-
-
-V3 = Tuple[float, float, float]
-V6 = Tuple[float, float, float, float, float, float]
 
 
 def _f3(v) -> V3:
